@@ -1,0 +1,1 @@
+"""OpenCL C sources of the clbvh kernels, shipped as package data."""

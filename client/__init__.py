@@ -1,0 +1,1 @@
+"""clbvh client library: httpx + numpy only; never imports clbvh.service."""

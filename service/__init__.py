@@ -1,0 +1,1 @@
+"""clbvh engine, command line and HTTP service."""
