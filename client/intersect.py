@@ -1,0 +1,309 @@
+"""Closest-hit ray queries over a BVH in the engine's node layout, in float64 numpy.
+
+This module is both the backend of :meth:`clbvh.client.bvh.BVH.intersect` and the float64
+*twin* of the OpenCL kernel ``kernels/raycast.cl``: it runs the same traversal (same box
+test, same triangle test, same child order, same counters) so that the two can be compared
+ray by ray. It needs numpy only (the client package never imports pyopencl or trimesh).
+
+Node layout (see ``clbvh.service.result``): ``node_min``/``node_max`` (N, 3) boxes,
+``left``/``right`` children (-1 for a leaf), ``first``/``count`` a leaf's slots in
+``prim_index`` (``count == 0`` for interior nodes), ``prim_index`` triangle indices into
+``triangles`` (T, 3, 3).
+
+Robustness, in the order a ray meets the tests:
+
+* **Ray setup.** Direction components with magnitude below the smallest normal float32
+  (``FLT_MIN``) are flushed to exactly zero, as the kernel does, so both sides agree on
+  which slabs a ray is parallel to. Rays with a non-finite origin or direction, or a zero
+  direction, miss everything and visit no node.
+* **Ray-box: conservative slab test** (pbrt-v4 ``Bounds3::IntersectP``, after Ize,
+  "Robust BVH Ray Traversal", JCGT 2013). Each slab's far distance is scaled by
+  ``1 + 2*gamma(3)``, which covers the three roundings of ``(bound - o) * (1/d)`` on both
+  the near and the far side, so a box the exact ray touches is never culled. A direction
+  component of exactly 0 would give ``0 * inf = NaN`` at a slab plane through the origin;
+  that axis is decided by the exact test ``lo <= o <= hi`` instead.
+* **Ray-triangle: watertight test** (Woop, Benthin, Wald, "Watertight Ray/Triangle
+  Intersection", JCGT 2013). The ray is turned into +z by a permutation and a shear, the
+  three 2D edge functions U, V, W are evaluated on vertices translated by the origin, and a
+  point is inside when all three have the same sign (zero included). Two triangles sharing
+  an edge evaluate that edge's function from the same two sheared vertices with opposite
+  signs, so a ray through the edge is never lost between them.
+
+Traversal (identical in the kernel): the root box is tested first; at an interior node both
+children's boxes are tested (``node_visits += 2``), the nearer hit child is visited next
+and the farther one is pushed with its entry distance; a popped entry whose entry distance
+already exceeds the closest hit is dropped without another test. At a leaf every triangle
+is tested (``tri_tests += count``); a hit counts when ``0 < t < best_t`` (strict, so among
+equal distances the first one tested wins).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["GAMMA3_F32", "GAMMA3_F64", "brute_force_closest_hit", "closest_hit"]
+
+#: pbrt-v4's gamma(3) = 3u / (1 - 3u), u the unit roundoff of the arithmetic.
+GAMMA3_F64 = 3.0 * 2.0**-53 / (1.0 - 3.0 * 2.0**-53)
+GAMMA3_F32 = 3.0 * 2.0**-24 / (1.0 - 3.0 * 2.0**-24)
+
+#: Direction components below this magnitude are treated as exactly 0 (float32 FLT_MIN).
+_FLT_MIN = float(np.finfo(np.float32).tiny)
+
+
+# --------------------------------------------------------------------------- ray setup
+
+
+def _prepare_rays(origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-ray constants of both tests: flushed direction, slab reciprocals, shear.
+
+    The watertight test's permutation: ``kz`` is the axis of the largest |d| (first one on
+    ties, like ``np.argmax`` and the kernel), ``kx``, ``ky`` follow cyclically and are
+    swapped when ``d[kz] < 0`` to keep the triangles' winding.
+    """
+    o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+    d = np.array(directions, dtype=np.float64, copy=True).reshape(-1, 3)
+    if o.shape != d.shape:
+        raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
+    d[np.abs(d) < _FLT_MIN] = 0.0
+    rays = np.arange(o.shape[0])
+    valid = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (d != 0).any(axis=1)
+
+    kz = np.argmax(np.abs(d), axis=1)
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    flip = d[rays, kz] < 0
+    kx, ky = np.where(flip, ky, kx), np.where(flip, kx, ky)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dz = d[rays, kz]
+        sx = d[rays, kx] / dz
+        sy = d[rays, ky] / dz
+        sz = 1.0 / dz
+        inv_d = 1.0 / d
+    return {
+        "o": o, "d": d, "valid": valid, "inv_d": inv_d, "zero": d == 0,
+        "perm": np.stack([kx, ky, kz], axis=1), "sx": sx, "sy": sy, "sz": sz,
+    }
+
+
+# --------------------------------------------------------------------------- the two tests
+
+
+def _slab_test(o: np.ndarray, inv_d: np.ndarray, zero: np.ndarray, lo: np.ndarray,
+               hi: np.ndarray, t_far: np.ndarray, gamma3: float = GAMMA3_F64
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Conservative ray-box test of K rays against K boxes: (hit, entry distance).
+
+    All arguments are (K, 3) except ``t_far`` (K,), the end of the ray segment (the closest
+    hit so far). The entry distance is clamped at 0 (origin inside the box: 0).
+    """
+    with np.errstate(invalid="ignore", over="ignore"):
+        t0 = (lo - o) * inv_d
+        t1 = (hi - o) * inv_d
+    t_near_axis = np.minimum(t0, t1)
+    t_far_axis = np.maximum(t0, t1) * (1.0 + 2.0 * gamma3)
+    # A zero direction component: the ray stays in the slab for all t or never enters it.
+    inside = (lo <= o) & (o <= hi)
+    t_near_axis = np.where(zero, np.where(inside, -np.inf, np.inf), t_near_axis)
+    t_far_axis = np.where(zero, np.where(inside, np.inf, -np.inf), t_far_axis)
+    t_near = np.maximum(t_near_axis.max(axis=1), 0.0)
+    t_far_box = np.minimum(t_far_axis.min(axis=1), t_far)
+    return t_near <= t_far_box, t_near
+
+
+def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray
+                ) -> np.ndarray:
+    """Woop-Benthin-Wald watertight test; ``t`` of the plane hit, ``inf`` for a miss.
+
+    ``rel`` is (..., 3, 3): the triangle's vertices minus the ray origin, coordinates already
+    permuted into the ray's (kx, ky, kz) frame; ``sx``, ``sy``, ``sz`` broadcast against
+    ``rel[..., 0, 0]``. No t-range check here: callers keep ``0 < t < t_far``.
+    """
+    ax, ay, az = rel[..., 0, 0], rel[..., 0, 1], rel[..., 0, 2]
+    bx, by, bz = rel[..., 1, 0], rel[..., 1, 1], rel[..., 1, 2]
+    cx, cy, cz = rel[..., 2, 0], rel[..., 2, 1], rel[..., 2, 2]
+    # Step 1: shear the vertices so that the ray runs along +z through the 2D origin.
+    ax = ax - sx * az
+    ay = ay - sy * az
+    bx = bx - sx * bz
+    by = by - sy * bz
+    cx = cx - sx * cz
+    cy = cy - sy * cz
+    # Step 2: the scaled barycentric coordinates are the 2D edge functions at the origin.
+    u = cx * by - cy * bx
+    v = ax * cy - ay * cx
+    w = bx * ay - by * ax
+    # Step 3: inside iff all three share a sign (zero counts as either: edges are closed).
+    outside = ((u < 0) | (v < 0) | (w < 0)) & ((u > 0) | (v > 0) | (w > 0))
+    det = u + v + w
+    # Step 4: the hit distance, interpolating the scaled z of the vertices.
+    t_scaled = u * (sz * az) + v * (sz * bz) + w * (sz * cz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = t_scaled / det
+    return np.where(outside | (det == 0) | ~np.isfinite(t), np.inf, t)
+
+
+def _relative_vertices(triangles: np.ndarray, o: np.ndarray, perm: np.ndarray) -> np.ndarray:
+    """``triangles - o`` with the coordinate axis permuted into each ray's frame.
+
+    ``triangles`` (..., 3, 3) float64, ``o`` and ``perm`` broadcast as (..., 1, 3).
+    """
+    rel = triangles - o
+    return np.take_along_axis(rel, np.broadcast_to(perm, rel.shape), axis=-1)
+
+
+# --------------------------------------------------------------------------- brute force
+
+
+def brute_force_closest_hit(triangles: np.ndarray, origins: np.ndarray,
+                            directions: np.ndarray, t_max: float | np.ndarray = np.inf,
+                            chunk_elements: int = 1 << 19) -> dict[str, np.ndarray]:
+    """Every ray against every triangle, float64, with the same watertight test.
+
+    The reference for the traversal: no BVH, no box test. Ties in ``t`` go to the lowest
+    triangle index. Returns ``t`` (inf for a miss) and ``prim`` (-1 for a miss). Work is
+    chunked over triangles so that a chunk holds about ``chunk_elements`` ray-triangle pairs.
+    """
+    tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    rays = _prepare_rays(origins, directions)
+    n_rays = rays["o"].shape[0]
+    best_t = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n_rays,)).copy()
+    best_prim = np.full(n_rays, -1, dtype=np.int32)
+    live = np.flatnonzero(rays["valid"])
+    if live.size == 0 or tris.shape[0] == 0:
+        return {"t": np.full(n_rays, np.inf), "prim": best_prim}
+
+    o = rays["o"][live][:, None, None, :]
+    perm = rays["perm"][live][:, None, None, :]
+    sx, sy, sz = (rays[k][live][:, None] for k in ("sx", "sy", "sz"))
+    step = max(1, chunk_elements // live.size)
+    for start in range(0, tris.shape[0], step):
+        rel = _relative_vertices(tris[None, start:start + step], o, perm)
+        t = _watertight(rel, sx, sy, sz)
+        t = np.where(t > 0, t, np.inf)
+        # argmin returns the first minimum: the lowest index wins ties within the chunk,
+        # and the strict < below keeps the earlier chunk on ties across chunks.
+        j = np.argmin(t, axis=1)
+        t_j = t[np.arange(live.size), j]
+        better = t_j < best_t[live]
+        best_t[live[better]] = t_j[better]
+        best_prim[live[better]] = (start + j[better]).astype(np.int32)
+    return {"t": np.where(best_prim >= 0, best_t, np.inf), "prim": best_prim}
+
+
+# --------------------------------------------------------------------------- traversal
+
+
+def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
+                right: np.ndarray, first: np.ndarray, count: np.ndarray,
+                prim_index: np.ndarray, triangles: np.ndarray, origins: np.ndarray,
+                directions: np.ndarray, t_max: float | np.ndarray = np.inf
+                ) -> dict[str, np.ndarray]:
+    """Closest hit of each ray, traversing the BVH for all rays at once (float64).
+
+    The rays advance in lock step: every iteration moves each live ray by one node (an
+    interior node's two child boxes, or a leaf's triangles), with an explicit stack per ray
+    (a row of an (R, S) array). Returns ``t`` float64 (inf for a miss), ``prim`` int32
+    (triangle index, -1 for a miss), ``node_visits`` (nodes whose box was tested) and
+    ``tri_tests`` (triangle tests), both int64.
+    """
+    lo_all = np.asarray(node_min, dtype=np.float64).reshape(-1, 3)
+    hi_all = np.asarray(node_max, dtype=np.float64).reshape(-1, 3)
+    left = np.asarray(left, dtype=np.int64)
+    right = np.asarray(right, dtype=np.int64)
+    first = np.asarray(first, dtype=np.int64)
+    count = np.asarray(count, dtype=np.int64)
+    prim_index = np.asarray(prim_index, dtype=np.int64)
+    tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+
+    rays = _prepare_rays(origins, directions)
+    o, inv_d, zero, perm = rays["o"], rays["inv_d"], rays["zero"], rays["perm"]
+    sx, sy, sz = rays["sx"], rays["sy"], rays["sz"]
+    n_rays = o.shape[0]
+    best_t = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n_rays,)).copy()
+    best_prim = np.full(n_rays, -1, dtype=np.int32)
+    visits = np.zeros(n_rays, dtype=np.int64)
+    tests = np.zeros(n_rays, dtype=np.int64)
+    node = np.full(n_rays, -1, dtype=np.int64)
+
+    def boxes(ray: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return _slab_test(o[ray], inv_d[ray], zero[ray], lo_all[nodes], hi_all[nodes],
+                          best_t[ray])
+
+    # Step 1: the root box. A ray that misses it is finished with one visit.
+    live = np.flatnonzero(rays["valid"]) if left.size else np.empty(0, dtype=np.int64)
+    visits[live] = 1
+    hit, _ = boxes(live, np.zeros(live.size, dtype=np.int64))
+    live = live[hit]
+    node[live] = 0
+
+    # The per-ray stacks: far children and their entry distances. A tree of depth D never
+    # holds more than D entries; the arrays grow if a deeper tree comes along.
+    stack_node = np.zeros((n_rays, 64), dtype=np.int64)
+    stack_t = np.zeros((n_rays, 64), dtype=np.float64)
+    sp = np.zeros(n_rays, dtype=np.int64)
+
+    while live.size:
+        current = node[live]
+        leaf = left[current] < 0
+
+        # Step 2: interior nodes test both children and descend into the nearer hit one.
+        ray_i, node_i = live[~leaf], current[~leaf]
+        if ray_i.size:
+            c0, c1 = left[node_i], right[node_i]
+            visits[ray_i] += 2
+            hit0, t0 = boxes(ray_i, c0)
+            hit1, t1 = boxes(ray_i, c1)
+            first_is_near = t0 <= t1
+            near = np.where(first_is_near, c0, c1)
+            far = np.where(first_is_near, c1, c0)
+            far_t = np.where(first_is_near, t1, t0)
+            both = hit0 & hit1
+            push = ray_i[both]
+            if push.size and sp[push].max() >= stack_node.shape[1]:
+                grow = stack_node.shape[1]
+                stack_node = np.concatenate([stack_node, np.zeros_like(stack_node)], axis=1)
+                stack_t = np.concatenate([stack_t, np.zeros((n_rays, grow))], axis=1)
+            stack_node[push, sp[push]] = far[both]
+            stack_t[push, sp[push]] = far_t[both]
+            sp[push] += 1
+            node[ray_i] = np.where(both, near, np.where(hit0, c0, np.where(hit1, c1, -1)))
+
+        # Step 3: leaves test all their triangles; the nearest new hit in slot order wins.
+        ray_l, node_l = live[leaf], current[leaf]
+        if ray_l.size:
+            n_tri = count[node_l]
+            tests[ray_l] += n_tri
+            pair_ray = np.repeat(ray_l, n_tri)
+            seg_start = np.cumsum(n_tri) - n_tri
+            slot = np.repeat(first[node_l] - seg_start, n_tri) + np.arange(pair_ray.size)
+            prim = prim_index[slot]
+            rel = _relative_vertices(tris[prim], o[pair_ray][:, None, :],
+                                     perm[pair_ray][:, None, :])
+            t = _watertight(rel, sx[pair_ray], sy[pair_ray], sz[pair_ray])
+            t = np.where((t > 0) & (t < best_t[pair_ray]), t, np.inf)
+            seg_min = np.minimum.reduceat(t, seg_start) if t.size else t
+            winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
+            # The first winning pair of each ray: np.unique keeps first occurrences.
+            winner_ray, first_at = np.unique(pair_ray[winner], return_index=True)
+            best_t[winner_ray] = t[winner[first_at]]
+            best_prim[winner_ray] = prim[winner[first_at]].astype(np.int32)
+            node[ray_l] = -1
+
+        # Step 4: rays without a next node pop until an entry nearer than their best hit.
+        need = live[node[live] < 0]
+        while need.size:
+            need = need[sp[need] > 0]
+            sp[need] -= 1
+            cand, cand_t = stack_node[need, sp[need]], stack_t[need, sp[need]]
+            ok = cand_t <= best_t[need]
+            node[need[ok]] = cand[ok]
+            need = need[~ok]
+        live = live[node[live] >= 0]
+
+    return {
+        "t": np.where(best_prim >= 0, best_t, np.inf),
+        "prim": best_prim,
+        "node_visits": visits,
+        "tri_tests": tests,
+    }
