@@ -13,9 +13,14 @@ from .errors import OptionError
 
 Method = Literal["binned", "sweep"]
 
-#: Hard cap on tree depth. The builder never exceeds it: a node at this depth whose
-#: primitives still exceed ``max_leaf_size`` is split by index (median) instead of by SAH.
-MAX_DEPTH = 64
+#: Hard cap on tree depth (root = depth 0). The builder never exceeds it: nodes at
+#: SAH_DEPTH_LIMIT or deeper are split by index, which ends every branch in time.
+MAX_DEPTH = 128
+
+#: Depth from which nodes are split by index (median of the current order) instead of by
+#: SAH. Median splits halve a node, so any mesh under 2^31 triangles finishes before
+#: MAX_DEPTH; SAH trees of real meshes are far shallower than this (see README).
+SAH_DEPTH_LIMIT = 96
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,84 @@
+/* Private bin arrays shared by bin_chunks, evaluate_splits and the subtree kernel.
+ * Bins of axis a are entries [a*BINS, (a+1)*BINS). */
+
+inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n) {
+    for (int k = 0; k < 3 * BINS; ++k) {
+        bin_lo[k] = empty_lo(); bin_hi[k] = empty_hi(); bin_n[k] = 0;
+    }
+}
+
+/* Add the primitives idx[begin..end) to the bins. Axes with zero centroid extent are skipped:
+ * every centroid would land in bin 0, and no plane there can separate anything. */
+inline void accumulate_bins(__global const int *idx, int begin, int end,
+                            __global const float4 *prim_lo, __global const float4 *prim_hi,
+                            float4 c_lo, float4 c_hi, float4 *bin_lo, float4 *bin_hi,
+                            int *bin_n) {
+    float4 extent = c_hi - c_lo;
+    for (int j = begin; j < end; ++j) {
+        int p = idx[j];
+        float4 lo = prim_lo[p], hi = prim_hi[p];
+        float4 c = box_centroid(lo, hi);
+        for (int axis = 0; axis < 3; ++axis) {
+            float ext = axis_of(extent, axis);
+            if (!(ext > 0.0f)) continue;
+            int k = axis * BINS + bin_of(axis_of(c, axis), axis_of(c_lo, axis), ext);
+            bin_lo[k] = fmin(bin_lo[k], lo);
+            bin_hi[k] = fmax(bin_hi[k], hi);
+            bin_n[k] += 1;
+        }
+    }
+}
+
+/* Split heuristic over the bins. For each axis with centroid extent: a forward scan
+ * accumulates the left side's (count, box) for every plane, a backward scan the right
+ * side's; the SAH metric of plane p is SA(L_p)·N(L_p) + SA(R_p)·N(R_p). Returns the cheapest
+ * metric (ties: lowest axis, then lowest plane), or INFINITY with axis -1 when no plane
+ * has primitives on both sides. */
+inline float best_bin_plane(const float4 *bin_lo, const float4 *bin_hi, const int *bin_n,
+                            float4 extent, float area_scale, int *best_axis, int *best_plane) {
+    float best = INFINITY;
+    *best_axis = -1;
+    *best_plane = -1;
+    for (int axis = 0; axis < 3; ++axis) {
+        if (!(axis_of(extent, axis) > 0.0f)) continue;
+        int base = axis * BINS;
+        // Forward scan: the left side of plane p holds bins 0..p.
+        float left_area[BINS];
+        int left_n[BINS];
+        float4 lo = empty_lo(), hi = empty_hi();
+        int n = 0;
+        for (int p = 0; p < BINS - 1; ++p) {
+            lo = fmin(lo, bin_lo[base + p]); hi = fmax(hi, bin_hi[base + p]);
+            n += bin_n[base + p];
+            left_area[p] = half_area(lo, hi, area_scale);
+            left_n[p] = n;
+        }
+        // Backward scan: the right side of plane p holds bins p+1..BINS-1.
+        lo = empty_lo(); hi = empty_hi(); n = 0;
+        float axis_best = INFINITY;
+        int axis_plane = -1;
+        for (int p = BINS - 2; p >= 0; --p) {
+            lo = fmin(lo, bin_lo[base + p + 1]); hi = fmax(hi, bin_hi[base + p + 1]);
+            n += bin_n[base + p + 1];
+            if (n == 0 || left_n[p] == 0) continue;
+            float metric = left_area[p] * (float)left_n[p] + half_area(lo, hi, area_scale) * (float)n;
+            if (metric <= axis_best) { axis_best = metric; axis_plane = p; }  // <=: lowest plane
+        }
+        if (axis_plane >= 0 && axis_best < best) {
+            best = axis_best; *best_axis = axis; *best_plane = axis_plane;
+        }
+    }
+    return best;
+}
+
+/* Leaf or split: a node may be a leaf when n <= max_leaf, and is one when no plane beats
+ * intersecting all its primitives: c_isect·n·SA <= c_trav·SA + c_isect·metric (both sides
+ * times SA(node), so a zero-area node needs no division). No plane and too many primitives:
+ * split by index. */
+inline int split_decision(int n, int best_axis, float best_metric, float node_area,
+                          float c_trav, float c_isect, int max_leaf) {
+    if (best_axis < 0) return n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
+    if (n <= max_leaf && c_isect * (float)n * node_area <= c_trav * node_area + c_isect * best_metric)
+        return MODE_LEAF;
+    return MODE_SPLIT_BIN;
+}

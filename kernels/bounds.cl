@@ -1,0 +1,43 @@
+/* Primitive bounds and centroids (step 1 of a build), and the root's boxes.
+ *
+ * primitive_bounds: one work-item per chunk of CHUNK triangles; writes each triangle's box
+ * and the chunk's union of boxes and of centroids. root_bounds (one work-item) folds the
+ * chunk partials into node 0.
+ */
+#include "common.h"
+
+__kernel void primitive_bounds(__global const float *tri, int n_tri,
+                               __global float4 *prim_lo, __global float4 *prim_hi,
+                               __global float4 *part /* 4 per chunk: lo, hi, clo, chi */) {
+    int chunk = get_global_id(0);
+    int begin = chunk * CHUNK, end = min(begin + CHUNK, n_tri);
+    float4 lo = empty_lo(), hi = empty_hi(), clo = empty_lo(), chi = empty_hi();
+    for (int t = begin; t < end; ++t) {
+        __global const float *v = tri + 9 * t;
+        float4 a = (float4)(v[0], v[1], v[2], 0.0f);
+        float4 b = (float4)(v[3], v[4], v[5], 0.0f);
+        float4 c = (float4)(v[6], v[7], v[8], 0.0f);
+        float4 plo = fmin(fmin(a, b), c), phi = fmax(fmax(a, b), c);
+        prim_lo[t] = plo;
+        prim_hi[t] = phi;
+        float4 cen = box_centroid(plo, phi);
+        lo = fmin(lo, plo); hi = fmax(hi, phi);
+        clo = fmin(clo, cen); chi = fmax(chi, cen);
+    }
+    part[4 * chunk + 0] = lo; part[4 * chunk + 1] = hi;
+    part[4 * chunk + 2] = clo; part[4 * chunk + 3] = chi;
+}
+
+__kernel void root_bounds(__global const float4 *part, int n_chunks, int n_tri,
+                          __global float4 *node_lo, __global float4 *node_hi,
+                          __global float4 *node_clo, __global float4 *node_chi,
+                          __global int *node_first, __global int *node_count,
+                          __global int *node_left) {
+    float4 lo = empty_lo(), hi = empty_hi(), clo = empty_lo(), chi = empty_hi();
+    for (int c = 0; c < n_chunks; ++c) {
+        lo = fmin(lo, part[4 * c]); hi = fmax(hi, part[4 * c + 1]);
+        clo = fmin(clo, part[4 * c + 2]); chi = fmax(chi, part[4 * c + 3]);
+    }
+    node_lo[0] = lo; node_hi[0] = hi; node_clo[0] = clo; node_chi[0] = chi;
+    node_first[0] = 0; node_count[0] = n_tri; node_left[0] = -1;
+}

@@ -1,0 +1,41 @@
+/* Shared definitions of the clbvh build kernels.
+ *
+ * Build options (-D), fixed per compiled program: BINS (bins per axis, sizes private
+ * arrays), CHUNK (primitives per chunk work-item), SAH_DEPTH_LIMIT, MAX_DEPTH. The SAH
+ * constants and the leaf size are kernel arguments, so changing them compiles nothing.
+ *
+ * Arithmetic contract: FP_CONTRACT is off and divisions are correctly rounded (the host
+ * passes -cl-fp32-correctly-rounded-divide-sqrt), so a float32 numpy port can reproduce
+ * every decision bit for bit. Boxes are only ever combined with min/max, which is exact:
+ * a node's box is the exact union of its triangles' vertices, so bounds are conservative
+ * without any outward rounding.
+ */
+#pragma OPENCL FP_CONTRACT OFF
+
+/* Node decisions, written by the plan and split kernels. */
+#define MODE_LEAF 0      /* finished: a leaf */
+#define MODE_BIN 1       /* binned SAH split (decided by evaluate_splits) */
+#define MODE_MEDIAN 2    /* split by index: first n/2 of the current order go left */
+#define MODE_SMALL 3     /* finished later by the subtree kernel */
+#define MODE_SPLIT_BIN 4 /* evaluate_splits chose a bin plane */
+
+/* Centroid of a primitive box: the box centre, halves first so 1e38 never overflows. */
+inline float4 box_centroid(float4 lo, float4 hi) { return 0.5f * lo + 0.5f * hi; }
+
+/* Half surface area of a box after scaling by the power of two `scale`; empty boxes give 0. */
+inline float half_area(float4 lo, float4 hi, float scale) {
+    float4 d = fmax((hi - lo) * scale, (float4)(0.0f));
+    return d.x * d.y + d.y * d.z + d.z * d.x;
+}
+
+inline float axis_of(float4 v, int axis) { return axis == 0 ? v.x : (axis == 1 ? v.y : v.z); }
+
+/* Bin of a centroid coordinate. c >= c_lo holds exactly (c_lo is the min of the same
+ * values), so the index is never negative; clamp: a centroid on the upper bound gives BINS. */
+inline int bin_of(float c, float c_lo, float extent) {
+    int b = (int)((c - c_lo) / extent * (float)BINS);
+    return min(b, BINS - 1);
+}
+
+inline float4 empty_lo(void) { return (float4)(INFINITY); }
+inline float4 empty_hi(void) { return (float4)(-INFINITY); }

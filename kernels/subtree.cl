@@ -1,0 +1,134 @@
+/* Small subtrees in one launch: every node the plan deferred (MODE_SMALL: at most
+ * subtree_threshold primitives) is finished by one work-item, all of them in a single launch,
+ * instead of one level-by-level round trip per remaining depth. The rules are those of the
+ * level kernels (bins.h), applied depth first with an explicit stack.
+ *
+ * Nodes are written to scratch at slots [2*first, 2*first + 2n - 1) (local numbering, root =
+ * local 0): the ranges of different small nodes never overlap, so no allocation is shared.
+ * relocate_subtrees then moves them after the level nodes, in small-list order.
+ */
+#include "common.h"
+#include "bins.h"
+
+#define STACK_SIZE (MAX_DEPTH + 2)
+
+__kernel void build_subtrees(__global const int *small_nodes, __global const int *small_depth,
+                             int n_small, float area_scale,
+                             float c_trav, float c_isect, int max_leaf,
+                             __global const int *node_first, __global const int *node_count,
+                             __global const float4 *node_lo, __global const float4 *node_hi,
+                             __global int *idx, __global int *idx_tmp,
+                             __global const float4 *prim_lo, __global const float4 *prim_hi,
+                             __global float4 *t_lo, __global float4 *t_hi,
+                             __global int *t_first, __global int *t_count, __global int *t_left,
+                             __global int *subtree_size) {
+    int k = get_global_id(0);
+    if (k >= n_small) return;
+    int root = small_nodes[k];
+    int root_first = node_first[root];
+    int base = 2 * root_first;  // scratch slots of this subtree
+    t_lo[base] = node_lo[root]; t_hi[base] = node_hi[root];
+    t_first[base] = root_first; t_count[base] = node_count[root];
+    int stack_node[STACK_SIZE], stack_depth[STACK_SIZE];
+    int top = 0, used = 1;
+    stack_node[top] = 0; stack_depth[top++] = small_depth[k];
+    float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
+    int bin_n[3 * BINS];
+    while (top > 0) {
+        --top;
+        int here = stack_node[top], depth = stack_depth[top];
+        int slot = base + here;
+        int first = t_first[slot], n = t_count[slot];
+        t_left[slot] = -1;
+        if (n == 1) continue;
+        // Centroid bounds of the node.
+        float4 c_lo = empty_lo(), c_hi = empty_hi();
+        for (int j = first; j < first + n; ++j) {
+            float4 c = box_centroid(prim_lo[idx[j]], prim_hi[idx[j]]);
+            c_lo = fmin(c_lo, c); c_hi = fmax(c_hi, c);
+        }
+        float4 extent = c_hi - c_lo;
+        int mode, axis = -1, plane = -1;
+        if (depth >= SAH_DEPTH_LIMIT || !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
+            mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
+        } else {
+            clear_bins(bin_lo, bin_hi, bin_n);
+            accumulate_bins(idx, first, first + n, prim_lo, prim_hi, c_lo, c_hi, bin_lo, bin_hi, bin_n);
+            float best = best_bin_plane(bin_lo, bin_hi, bin_n, extent, area_scale, &axis, &plane);
+            mode = split_decision(n, axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
+                                  c_trav, c_isect, max_leaf);
+        }
+        if (mode == MODE_LEAF) continue;
+        // Stable partition through idx_tmp: left side in order, then right side in order.
+        float4 llo = empty_lo(), lhi = empty_hi(), rlo = empty_lo(), rhi = empty_hi();
+        int n_left = 0;
+        float lo_c = axis >= 0 ? axis_of(c_lo, axis) : 0.0f;
+        float ext_c = axis >= 0 ? axis_of(extent, axis) : 0.0f;
+        for (int pass = 0; pass < 2; ++pass) {
+            int out = pass == 0 ? first : first + n_left;
+            for (int j = first; j < first + n; ++j) {
+                int p = idx[j];
+                float4 lo = prim_lo[p], hi = prim_hi[p];
+                int left = mode == MODE_MEDIAN
+                    ? (j - first < n / 2)
+                    : bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, ext_c) <= plane;
+                if (left != (pass == 0)) continue;
+                idx_tmp[out++] = p;
+                if (pass == 0) { llo = fmin(llo, lo); lhi = fmax(lhi, hi); }
+                else { rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); }
+            }
+            if (pass == 0) n_left = out - first;
+        }
+        for (int j = first; j < first + n; ++j) idx[j] = idx_tmp[j];
+        // Children: adjacent local slots; push the right one first so the left is next.
+        int child = used;
+        used += 2;
+        t_left[slot] = child;
+        t_count[slot] = 0;
+        int ls = base + child, rs = ls + 1;
+        t_lo[ls] = llo; t_hi[ls] = lhi; t_first[ls] = first; t_count[ls] = n_left;
+        t_lo[rs] = rlo; t_hi[rs] = rhi; t_first[rs] = first + n_left; t_count[rs] = n - n_left;
+        stack_node[top] = child + 1; stack_depth[top++] = depth + 1;
+        stack_node[top] = child; stack_depth[top++] = depth + 1;
+    }
+    subtree_size[k] = used - 1;  // descendants of the small node
+}
+
+/* Exclusive scan of the subtree sizes (one work-item, in small-list order): the subtrees
+ * follow the level nodes. level[5] gets the final node count. */
+__kernel void place_subtrees(__global int *level, int n_small, int n_level_nodes,
+                             __global const int *subtree_size, __global int *subtree_offset) {
+    int offset = n_level_nodes;
+    for (int k = 0; k < n_small; ++k) {
+        subtree_offset[k] = offset;
+        offset += subtree_size[k];
+    }
+    level[5] = offset;
+}
+
+/* Move each subtree's descendants from scratch to their final slots (local l >= 1 goes to
+ * offset + l - 1); the small node itself keeps its index and gets its child link and count. */
+__kernel void relocate_subtrees(__global const int *small_nodes, int n_small,
+                                __global const int *subtree_size,
+                                __global const int *subtree_offset,
+                                __global const float4 *t_lo, __global const float4 *t_hi,
+                                __global const int *t_first, __global const int *t_count,
+                                __global const int *t_left,
+                                __global float4 *node_lo, __global float4 *node_hi,
+                                __global int *node_first, __global int *node_count,
+                                __global int *node_left) {
+    int k = get_global_id(0);
+    if (k >= n_small) return;
+    int root = small_nodes[k];
+    int base = 2 * node_first[root];
+    int shift = subtree_offset[k] - 1;
+    int root_left = t_left[base];
+    node_left[root] = root_left >= 0 ? shift + root_left : -1;
+    node_count[root] = t_count[base];
+    for (int l = 1; l <= subtree_size[k]; ++l) {
+        int slot = base + l, dst = shift + l;
+        node_lo[dst] = t_lo[slot]; node_hi[dst] = t_hi[slot];
+        node_first[dst] = t_first[slot]; node_count[dst] = t_count[slot];
+        node_left[dst] = t_left[slot] >= 0 ? shift + t_left[slot] : -1;
+    }
+}

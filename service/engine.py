@@ -1,0 +1,59 @@
+"""The engine's one entry point: validated triangles in, a finished BVH with statistics out.
+
+``build`` runs the device builder (``builder.py``), then recomputes the statistics in
+float64 on the host (``stats.py``) and reports how far the device's float32 sums are from
+them. It takes the device as an argument; ``None`` means the process default device.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from .device import Device, default_device
+from .errors import EmptyMesh, MeshError
+from .options import BuildOptions
+from .result import BuildResult
+from .stats import tree_statistics
+
+
+def as_triangle_array(triangles: object) -> np.ndarray:
+    """(T,3,3) C-contiguous float32 view or copy of ``triangles`` (or its ``.array``)."""
+    array = getattr(triangles, "array", triangles)
+    array = np.ascontiguousarray(array, dtype=np.float32)
+    if array.ndim != 3 or array.shape[1:] != (3, 3):
+        raise MeshError(f"triangles must have shape (T, 3, 3), got {array.shape}")
+    if array.shape[0] == 0:
+        raise EmptyMesh("the mesh has no triangles")
+    return array
+
+
+def build(triangles: object, options: BuildOptions | None = None, device: Device | None = None,
+          cancel: threading.Event | None = None) -> BuildResult:
+    """Build the SAH BVH of ``triangles`` on ``device`` (see README, "Options")."""
+    from .builder import build_on_device
+
+    options = options or BuildOptions()
+    array = as_triangle_array(triangles)
+    device = device or default_device()
+    result = build_on_device(array, options, device, cancel)
+    finish_statistics(result, options)
+    dropped = getattr(triangles, "dropped", 0)
+    result.stats["dropped_triangles"] = int(dropped)
+    return result
+
+
+def finish_statistics(result: BuildResult, options: BuildOptions) -> None:
+    """Add the float64 statistics and the device-vs-host relative error to ``result.stats``."""
+    device_part = result.stats
+    host = tree_statistics(result, options)
+    sums = device_part.pop("device_sums", None)
+    stats = {**host, **device_part}
+    if sums is not None:
+        device_cost = (options.c_trav * sums["interior_area_sum"]
+                       + options.c_isect * sums["leaf_area_count_sum"])
+        stats["sah_cost_device"] = device_cost
+        stats["sah_cost_relative_error"] = (abs(device_cost - host["sah_cost"]) / host["sah_cost"]
+                                            if host["sah_cost"] > 0 else 0.0)
+    result.stats = stats

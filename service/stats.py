@@ -1,0 +1,67 @@
+"""Statistics of a finished tree, recomputed in float64 from the node arrays.
+
+Areas are half surface areas of boxes scaled by ``twin.area_scale`` (a power of two), and
+every sum is divided by the root's, so the figures are scale free. A root of zero area (all
+triangles on one line or point) makes every area zero; the cost then counts nodes instead
+(each area taken as 1), which keeps it finite and still ranks trees.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .options import BuildOptions
+    from .result import BuildResult
+
+
+def node_depths(left: np.ndarray) -> np.ndarray:
+    """Depth of every node (root 0), level by level; children always follow parents."""
+    depth = np.zeros(left.shape[0], dtype=np.int32)
+    frontier = np.array([0], dtype=np.int64)
+    level = 0
+    while frontier.size:
+        kids = left[frontier]
+        kids = kids[kids >= 0].astype(np.int64)
+        frontier = np.concatenate([kids, kids + 1])
+        level += 1
+        depth[frontier] = level
+    return depth
+
+
+def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, object]:
+    """The float64 statistics (README, "Statistics") of a tree."""
+    from .twin import area_scale, half_area
+
+    lo = result.node_min.astype(np.float64)
+    hi = result.node_max.astype(np.float64)
+    is_leaf = result.left < 0
+    scale = area_scale(lo[0], hi[0])
+    area = half_area(lo, hi, scale)
+    root_area = float(area[0])
+    if root_area == 0.0:
+        area = np.ones_like(area)
+        root_area = 1.0
+    leaf_sizes = result.count[is_leaf].astype(np.int64)
+    interior_area = float(area[~is_leaf].sum()) / root_area
+    leaf_area_count = float((area[is_leaf] * leaf_sizes).sum()) / root_area
+    depth = node_depths(result.left)
+    leaf_depth = depth[is_leaf]
+    return {
+        "sah_cost": options.c_trav * interior_area + options.c_isect * leaf_area_count,
+        "sah_cost_unit": interior_area + leaf_area_count,
+        "interior_area_sum": interior_area,
+        "leaf_area_count_sum": leaf_area_count,
+        "node_count": int(result.left.shape[0]),
+        "leaf_count": int(is_leaf.sum()),
+        "max_depth": int(depth.max()),
+        "mean_leaf_depth": float(leaf_depth.mean()),
+        "leaf_size_min": int(leaf_sizes.min()),
+        "leaf_size_mean": float(leaf_sizes.mean()),
+        "leaf_size_max": int(leaf_sizes.max()),
+        "leaf_size_histogram": np.bincount(leaf_sizes).tolist(),
+        "triangles": int(result.prim_index.shape[0]),
+        "options": options.to_dict(),
+    }
