@@ -16,8 +16,8 @@ rule:
 3. Leaf when ``n <= max_leaf_size`` and the leaf cost ``c_isect·n·SA(node)`` is not above
    the split cost ``c_trav·SA(node) + c_isect·metric`` (both sides times SA(node), so a
    zero-area node needs no division).
-4. No candidate plane (all centroids coincide), or depth >= SAH_DEPTH_LIMIT: split by index,
-   the first ``n // 2`` primitives of the node's current order to the left.
+4. All centroids coincide, or depth >= SAH_DEPTH_LIMIT: split by index (``median_split``),
+   or make a leaf when ``n <= max_leaf_size``.
 5. The partition is stable: each side keeps the node's current order.
 """
 
@@ -128,6 +128,17 @@ def best_sweep_split(
     return best
 
 
+def median_split(cen: np.ndarray, ids: np.ndarray, method: str) -> np.ndarray:
+    """Split by index: the first half of the node's order (binned: triangle index order;
+    sweep: the x-sorted list, ties by index) goes left."""
+    n = ids.shape[0]
+    if method == "binned":
+        return np.arange(n) < n // 2
+    goes_left = np.zeros(n, dtype=bool)
+    goes_left[np.lexsort((ids, cen[:, 0]))[: n // 2]] = True
+    return goes_left
+
+
 def build_twin(triangles: np.ndarray, options: BuildOptions | None = None) -> BuildResult:
     """Build the BVH in float64 on the host; the reference for the device builder."""
     options = options or BuildOptions()
@@ -158,7 +169,7 @@ def build_twin(triangles: np.ndarray, options: BuildOptions | None = None) -> Bu
         lo, hi, cen = prim_lo[ids], prim_hi[ids], centroids[ids]
         node_area = float(half_area(node_min[node], node_max[node], scale))
         split = None
-        if depth < SAH_DEPTH_LIMIT:
+        if depth < SAH_DEPTH_LIMIT and np.any(cen.max(axis=0) > cen.min(axis=0)):
             split = (best_binned_split(lo, hi, cen, options.bins, scale)
                      if options.method == "binned" else best_sweep_split(lo, hi, cen, ids, scale))
         if split is not None:
@@ -169,7 +180,7 @@ def build_twin(triangles: np.ndarray, options: BuildOptions | None = None) -> Bu
         elif n <= options.max_leaf_size:
             continue  # nothing to split on, and small enough to be a leaf
         else:
-            goes_left = np.arange(n) < n // 2  # split by index
+            goes_left = median_split(cen, ids, options.method)
         # Stable partition of the node's range.
         order[begin:begin + n] = np.concatenate([ids[goes_left], ids[~goes_left]])
         n_left = int(goes_left.sum())
