@@ -1,0 +1,522 @@
+"""The HTTP service: ``create_app(settings) -> FastAPI`` (API: docs/ARCHITECTURE.md).
+
+The app touches only the two ends of the data flow: request bytes → triangles with
+``meshio.load_triangles`` (in a worker thread: trimesh parsing is CPU work), and
+``BuildResult`` → bytes with ``clbvh.client.wire.encode``. Builds run on the
+:class:`~clbvh.service.scheduler.Scheduler`'s device threads, never on the event loop.
+
+Status codes (one per error class, so a new error kind needs no new ``except``):
+
+=================================  ======  =================================================
+error                              status  why
+=================================  ======  =================================================
+``MeshTooLarge``, body too large   413     the request is refused for its size alone
+``MeshError`` (any other kind)     400     the *body* is bad: unreadable, unsupported format,
+                                           empty, NaN, out of range, bad indices
+``OptionError``, bad query value   422     the body may be fine, a *parameter* is not; the
+                                           body names the ``option``
+missing / wrong API key            401     with ``WWW-Authenticate: Bearer``
+``Busy``                           503     queue full; ``Retry-After`` says when to retry
+``DeviceError``                    503     no healthy device left; ``Retry-After`` too
+anything unexpected                500     JSON body as well; bad input must never get here
+=================================  ======  =================================================
+
+Every error body is ``err.to_dict()``: ``{"error": <kind>, "message": <text>, ...details}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .device import Device
+from .errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
+from .meshio import load_triangles, normalize_format
+from .metrics import Metrics
+from .options import BuildOptions
+from .scheduler import Busy, Cancelled, Scheduler
+from .settings import Settings
+
+log = logging.getLogger("clbvh.service")
+access_log = logging.getLogger("clbvh.access")
+
+BVH_MEDIA_TYPE = "application/x-clbvh-bvh"
+TRIANGLES_MEDIA_TYPE = "application/x-clbvh-triangles"
+
+#: ``Content-Type`` → mesh format. ``application/octet-stream`` (or none) means "sniff the
+#: bytes" unless ``?format=`` says otherwise.
+CONTENT_TYPES: dict[str, str | None] = {
+    TRIANGLES_MEDIA_TYPE: "raw",
+    "application/octet-stream": None,
+    "model/ply": "ply", "application/ply": "ply", "application/x-ply": "ply",
+    "model/obj": "obj", "application/x-obj": "obj", "text/x-obj": "obj",
+    "model/stl": "stl", "application/sla": "stl", "application/vnd.ms-pki.stl": "stl",
+    "model/x.stl-binary": "stl", "model/x.stl-ascii": "stl", "application/x-stl": "stl",
+    "model/off": "off", "application/x-off": "off",
+    "model/gltf-binary": "glb", "model/gltf+json": "gltf",
+    "application/x-npy": "npy", "application/npy": "npy",
+}
+
+_OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
+                 "subtree_threshold")
+_KNOWN_QUERY = {*_OPTION_NAMES, "format", "stats_only"}
+
+
+class BodyTooLarge(ClbvhError):
+    """The request body exceeds ``max_body_bytes`` (413)."""
+
+    kind = "body_too_large"
+
+
+class Unauthorized(ClbvhError):
+    """Missing or wrong ``Authorization: Bearer`` key (401)."""
+
+    kind = "unauthorized"
+
+
+class HTTPProblem(ClbvhError):
+    """A protocol-level refusal from the router: no such route (404), method (405) …"""
+
+    kind = "http_error"
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
+        self.kind = {404: "not_found", 405: "method_not_allowed"}.get(status, "http_error")
+
+
+class InternalError(ClbvhError):
+    """A bug: something raised that is not a ``ClbvhError`` (500)."""
+
+    kind = "internal_error"
+
+
+def status_of(error: ClbvhError) -> int:
+    """The HTTP status of an error (the table in the module docstring)."""
+    if isinstance(error, MeshTooLarge | BodyTooLarge):
+        return 413
+    if isinstance(error, MeshError):
+        return 400
+    if isinstance(error, OptionError):
+        return 422
+    if isinstance(error, Unauthorized):
+        return 401
+    if isinstance(error, Busy | DeviceError):
+        return 503
+    if isinstance(error, Cancelled):
+        return 499  # nginx's "client closed request": nobody is there to read it
+    if isinstance(error, HTTPProblem):
+        return error.status
+    if isinstance(error, InternalError):
+        return 500
+    return 400
+
+
+def _jsonable(value: Any) -> Any:
+    """Statistics as plain JSON: numpy scalars/arrays to Python, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return _jsonable(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# ------------------------------------------------------------------------------ app state
+
+
+class ServiceState:
+    """What the routes share: settings, metrics, devices and the scheduler."""
+
+    def __init__(self, settings: Settings, devices: list[Device] | None) -> None:
+        self.settings = settings
+        self.metrics = Metrics()
+        self.devices: list[Device] = list(devices or [])
+        self.scheduler: Scheduler | None = None
+        #: Why the service cannot build (device discovery failed), if it cannot.
+        self.startup_error: ClbvhError | None = None
+
+    def start(self) -> None:
+        """Open the devices and start the scheduler (its workers warm up in the background:
+        ``/ready`` turns 200 once every device has compiled its programs)."""
+        try:
+            if not self.devices:
+                from .device import select_devices
+
+                self.devices = select_devices(self.settings.devices)
+            self.scheduler = Scheduler(self.devices, self.settings.queue_size,
+                                       retry_after=self.settings.retry_after_seconds,
+                                       metrics=self.metrics)
+            self.scheduler.start(warmup=warm_up)
+        except ClbvhError as exc:
+            log.error("no devices: %s", exc.message)
+            self.startup_error = exc if isinstance(exc, DeviceError) else DeviceError(
+                exc.message, **exc.details)
+
+    def stop(self) -> None:
+        if self.scheduler is not None:
+            self.scheduler.close()
+
+
+def warm_up(device: Device) -> None:
+    """Build a tiny mesh on ``device`` so its programs are compiled before ``/ready``.
+
+    The default options must succeed (else the device is not ready); the sweep method is
+    warmed up too, but its failure only logs: binned builds can still be served.
+    """
+    from .engine import build  # lazily: the engine pulls in OpenCL and the kernels
+
+    rng = np.random.default_rng(0)
+    soup = (rng.random((300, 1, 3)) + 0.05 * rng.standard_normal((300, 3, 3)))
+    soup = soup.astype(np.float32)
+    build(soup, BuildOptions(), device)
+    try:
+        build(soup, BuildOptions(method="sweep"), device)
+    except Exception as exc:
+        log.warning("warm-up of method=sweep on device %s failed: %s", device.index, exc)
+
+
+# ------------------------------------------------------------------------------ middleware
+
+
+class AccessLog:
+    """Pure ASGI middleware: one JSON log line and request metrics per HTTP request.
+
+    Pure ASGI rather than ``BaseHTTPMiddleware`` so the body still streams chunk by chunk
+    to the route (which enforces the size limit) and client disconnects reach it.
+    """
+
+    def __init__(self, app: Callable[..., Awaitable[None]], state: ServiceState) -> None:
+        self.app = app
+        self.state = state
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        info: dict[str, Any] = {"status": 500, "bytes_in": 0, "bytes_out": 0}
+
+        async def counting_receive() -> dict:
+            message = await receive()
+            if message["type"] == "http.request":
+                info["bytes_in"] += len(message.get("body", b""))
+            return message
+
+        async def counting_send(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                info["status"] = message["status"]
+            elif message["type"] == "http.response.body":
+                info["bytes_out"] += len(message.get("body", b""))
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, counting_send)
+        finally:
+            extra = scope.get("state", {})
+            route = scope.get("route")
+            path_template = getattr(route, "path", None) or "unmatched"
+            record = {
+                "method": scope["method"], "path": scope["path"], "status": info["status"],
+                "bytes_in": info["bytes_in"], "bytes_out": info["bytes_out"],
+                "triangles": extra.get("triangles"), "seconds": round(
+                    time.perf_counter() - started, 6), "error": extra.get("error_kind"),
+            }
+            access_log.info(json.dumps(record, separators=(",", ":")))
+            self.state.metrics.requests.labels(scope["method"], path_template,
+                                               str(info["status"])).inc()
+
+
+# ------------------------------------------------------------------------------ factory
+
+
+def create_app(settings: Settings | None = None, *,
+               devices: list[Device] | None = None) -> FastAPI:
+    """The FastAPI app. Devices are opened at startup (lifespan), not here, so building the
+    app (e.g. to list its routes) needs no OpenCL."""
+    settings = settings or Settings()
+    state = ServiceState(settings, devices)
+    _configure_logging(settings.log_level)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await run_in_threadpool(state.start)
+        try:
+            yield
+        finally:
+            await run_in_threadpool(state.stop)
+
+    app = FastAPI(
+        title="clbvh", version=_version(), lifespan=lifespan,
+        description="SAH bounding volume hierarchies over triangle meshes, built with "
+                    "OpenCL on PoCL CPU devices.",
+    )
+    app.state.service = state
+
+    async def require_key(request: Request) -> None:
+        keys = settings.keys
+        if not keys:
+            return
+        header = request.headers.get("authorization", "")
+        scheme, _, token = header.partition(" ")
+        token = token.strip()
+        # Compare against every key (no early exit) so timing does not tell which matched.
+        matches = [hmac.compare_digest(token.encode(), key.encode()) for key in keys]
+        if scheme.lower() != "bearer" or not token or not any(matches):
+            raise Unauthorized("a valid API key is required: Authorization: Bearer <key>")
+
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_key)])
+
+    @v1.post(
+        "/bvh",
+        summary="Build the BVH of a mesh",
+        response_class=Response,
+        responses={200: {"content": {BVH_MEDIA_TYPE: {}, "application/json": {}},
+                         "description": "The wire blob, or the statistics as JSON"}},
+        openapi_extra={"requestBody": {"required": True, "content": {
+            "application/octet-stream": {}, TRIANGLES_MEDIA_TYPE: {}, "model/ply": {},
+            "model/obj": {}, "model/stl": {}, "model/gltf-binary": {}}}},
+    )
+    async def build_bvh(
+        request: Request,
+        format: str | None = Query(None, description="ply, obj, stl, off, glb, gltf, npy or "
+                                   "raw; default from Content-Type, else sniffed"),
+        stats_only: bool = Query(False, description="Return only the statistics as JSON"),
+        bins: int | None = Query(None, description="Centroid bins per axis (2..256)"),
+        method: Literal["binned", "sweep"] | None = Query(None, description="Split search"),
+        c_trav: float | None = Query(None, description="SAH traversal cost"),
+        c_isect: float | None = Query(None, description="SAH intersection cost"),
+        max_leaf_size: int | None = Query(None, description="Largest leaf (1..255)"),
+        drop_invalid: bool | None = Query(None, description="Drop non-finite/out-of-range "
+                                          "triangles instead of refusing the mesh"),
+        subtree_threshold: int | None = Query(None, description="Finish nodes this small "
+                                              "in one launch (0..4096)"),
+    ) -> Response:
+        unknown = sorted(set(request.query_params) - _KNOWN_QUERY)
+        if unknown:
+            raise OptionError(f"unknown option {unknown[0]!r}; known: "
+                              f"{', '.join(sorted(_KNOWN_QUERY))}", option=unknown[0])
+        given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
+                 "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
+                 "subtree_threshold": subtree_threshold}
+        options = BuildOptions(**{k: v for k, v in given.items() if v is not None})
+        fmt = _request_format(request, format)
+
+        body = await _read_body(request, settings.max_body_bytes)
+        try:
+            triangles = await run_in_threadpool(
+                load_triangles, body, fmt, drop_invalid=options.drop_invalid,
+                max_triangles=settings.max_triangles)
+        except ClbvhError:
+            raise
+        except Exception as exc:  # meshio converts everything; this is a bug if reached
+            log.exception("mesh parsing raised an unexpected error")
+            raise InternalError(f"unexpected error while reading the mesh: {exc}") from exc
+        del body
+        request.state.triangles = triangles.count
+
+        result = await _schedule(request, state, triangles, options)
+        state.metrics.builds.labels("ok").inc()
+        state.metrics.triangles.observe(triangles.count)
+        seconds = result.stats.get("build_seconds")
+        if isinstance(seconds, int | float):
+            state.metrics.build_seconds.observe(float(seconds))
+
+        accept = request.headers.get("accept", "")
+        if stats_only or ("application/json" in accept and BVH_MEDIA_TYPE not in accept):
+            return JSONResponse(_jsonable(result.stats))
+        blob = await run_in_threadpool(_encode, result, triangles.count)
+        return Response(blob, media_type=BVH_MEDIA_TYPE)
+
+    @v1.get("/devices", summary="The OpenCL devices builds run on")
+    async def list_devices() -> list[dict[str, Any]]:
+        return [device.describe() for device in state.devices]
+
+    app.include_router(v1)
+
+    @app.get("/health", summary="Liveness: the process answers (always open, no device work)")
+    async def health() -> dict[str, Any]:
+        return {"status": "ok"}
+
+    @app.get("/ready", summary="Readiness: devices open and programs compiled")
+    async def ready() -> JSONResponse:
+        scheduler = state.scheduler
+        if scheduler is not None and scheduler.ready:
+            healthy = len(scheduler.healthy_devices())
+            return JSONResponse({"ready": True, "devices": healthy})
+        if state.startup_error is not None:
+            reason = state.startup_error.message
+        elif scheduler is None:
+            reason = "starting"
+        elif any(d.healthy for d in state.devices):
+            reason = "devices are warming up (compiling programs)"
+        else:
+            reason = "no healthy device"
+        return JSONResponse({"ready": False, "reason": reason}, status_code=503,
+                            headers={"Retry-After": str(settings.retry_after_seconds)})
+
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    async def metrics() -> Response:
+        return Response(state.metrics.render(), media_type=state.metrics.content_type)
+
+    _install_error_handlers(app, state)
+    app.add_middleware(AccessLog, state=state)
+    return app
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _request_format(request: Request, given: str | None) -> str | None:
+    """``?format=`` wins; else the ``Content-Type``; ``octet-stream``/none means sniff."""
+    if given:
+        return normalize_format(given)
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if not content_type:
+        return None
+    if content_type in CONTENT_TYPES:
+        return CONTENT_TYPES[content_type]
+    from .errors import UnsupportedFormat
+
+    raise UnsupportedFormat(
+        f"unsupported Content-Type {content_type!r}: send a mesh file as "
+        "application/octet-stream with ?format=, or raw triangles as "
+        f"{TRIANGLES_MEDIA_TYPE}", content_type=content_type)
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    """The body, refused with 413 as soon as it passes ``limit`` (never held whole first)."""
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            length = int(declared)
+        except ValueError:
+            length = -1
+        if length > limit:
+            raise BodyTooLarge(f"the body is {length} bytes, more than the limit of {limit}",
+                               bytes=length, max_body_bytes=limit)
+    chunks: list[bytes] = []
+    received = 0
+    async for chunk in request.stream():
+        received += len(chunk)
+        if received > limit:
+            raise BodyTooLarge(f"the body is larger than the limit of {limit} bytes",
+                               max_body_bytes=limit)
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+async def _schedule(request: Request, state: ServiceState, triangles: Any,
+                    options: BuildOptions) -> Any:
+    """Submit to the scheduler; if the client disconnects first, cancel the job."""
+    if state.scheduler is None:
+        raise state.startup_error or DeviceError("no device is available")
+    build = asyncio.ensure_future(state.scheduler.submit(triangles, options))
+    gone = asyncio.ensure_future(_disconnected(request))
+    try:
+        await asyncio.wait({build, gone}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        if not build.done():
+            build.cancel()
+            with contextlib.suppress(asyncio.CancelledError, ClbvhError):
+                await build
+        gone.cancel()
+    if build.cancelled():
+        raise Cancelled("the client disconnected before the build finished")
+    return build.result()
+
+
+async def _disconnected(request: Request) -> None:
+    """Returns when the client closes the connection (the body is consumed by then)."""
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+def _encode(result: Any, triangle_count: int) -> bytes:
+    from clbvh.client.wire import encode  # the client owns the wire format
+
+    return encode(result.arrays(), _jsonable(result.stats), triangle_count=triangle_count)
+
+
+def _install_error_handlers(app: FastAPI, state: ServiceState) -> None:
+    def respond(request: Request, error: ClbvhError) -> JSONResponse:
+        status = status_of(error)
+        request.state.error_kind = error.kind
+        state.metrics.errors.labels(error.kind).inc()
+        if request.url.path == "/v1/bvh" and request.method == "POST":
+            state.metrics.builds.labels(error.kind).inc()
+        headers = {}
+        if status == 503:
+            headers["Retry-After"] = str(state.settings.retry_after_seconds)
+        elif status == 401:
+            headers["WWW-Authenticate"] = "Bearer"
+        return JSONResponse(_jsonable(error.to_dict()), status_code=status, headers=headers)
+
+    @app.exception_handler(ClbvhError)
+    async def clbvh_error(request: Request, exc: ClbvhError) -> JSONResponse:
+        return respond(request, exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = exc.errors()
+        first = problems[0] if problems else {}
+        location = [str(p) for p in first.get("loc", ())]
+        name = location[-1] if location else "request"
+        message = f"{name}: {first.get('msg', 'invalid value')}"
+        details: dict[str, Any] = {"option": name}
+        if "input" in first:
+            details["value"] = first["input"]
+        return respond(request, OptionError(message, **details))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return respond(request, HTTPProblem(str(exc.detail), exc.status_code))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.error("unexpected error on %s %s", request.method, request.url.path,
+                  exc_info=(type(exc), exc, exc.__traceback__))
+        return respond(request, InternalError(f"internal error: {type(exc).__name__}"))
+
+
+def _configure_logging(level: str) -> None:
+    """JSON access lines go to stderr as they are (the message already is the JSON)."""
+    for logger in (access_log, log, logging.getLogger("clbvh.scheduler")):
+        if not logger.handlers:
+            handler = logging.StreamHandler(sys.stderr)
+            handler.setFormatter(logging.Formatter(
+                "%(message)s" if logger is access_log else "%(levelname)s %(name)s: %(message)s"))
+            logger.addHandler(handler)
+            logger.propagate = False
+        logger.setLevel("DEBUG" if level == "trace" else level.upper())
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("clbvh")
+    except Exception:
+        return "0"

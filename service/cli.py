@@ -1,0 +1,289 @@
+"""The ``clbvh`` command: ``build``, ``devices`` and ``serve``.
+
+Exit status: 0 on success, 2 for bad input (an unreadable mesh, a bad option or device
+spec: the user can fix it), 1 for anything else (a device failure, an unreachable server).
+Errors are one line on stderr, never a traceback for a user error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+
+#: Summary lines of ``clbvh build`` without ``--json`` (when the engine reports them).
+_SUMMARY_KEYS = ("triangles", "dropped_triangles", "nodes", "leaves", "depth", "max_depth",
+                 "sah_cost", "build_seconds", "device")
+
+
+class UserError(Exception):
+    """A problem the user can fix (exit 2), with a one-line message."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``clbvh`` (``pyproject.toml`` [project.scripts])."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or EXIT_OK)
+    except KeyboardInterrupt:
+        print("clbvh: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # every error ends as one line, classified
+        code, message = _classify(exc)
+        print(f"clbvh: error: {message}", file=sys.stderr)
+        return code
+
+
+def _classify(exc: BaseException) -> tuple[int, str]:
+    from .errors import ClbvhError, DeviceError, MeshError, OptionError
+
+    if isinstance(exc, UserError):
+        return EXIT_BAD_INPUT, str(exc)
+    if isinstance(exc, MeshError | OptionError):
+        return EXIT_BAD_INPUT, f"{exc.message} [{exc.kind}]"
+    if isinstance(exc, DeviceError | ClbvhError):
+        return EXIT_FAILURE, f"{exc.message} [{exc.kind}]"
+    try:
+        from clbvh.client.errors import (
+            ClbvhClientError,
+            MeshInputError,
+            MeshRejected,
+            OptionRejected,
+            PayloadTooLarge,
+            ServiceError,
+            Unauthorized,
+        )
+    except ImportError:  # pragma: no cover - client not installed
+        pass
+    else:
+        if isinstance(exc, MeshInputError | MeshRejected | OptionRejected | PayloadTooLarge |
+                      Unauthorized):
+            return EXIT_BAD_INPUT, str(exc)
+        if isinstance(exc, ServiceError | ClbvhClientError):
+            return EXIT_FAILURE, str(exc)
+    if isinstance(exc, OSError):
+        return EXIT_FAILURE, f"{exc.strerror or exc}" + (
+            f": {exc.filename}" if getattr(exc, "filename", None) else "")
+    # A bug, not a user error: still one line, but say what it was.
+    return EXIT_FAILURE, f"unexpected {type(exc).__name__}: {exc}"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="clbvh", description="SAH BVH builds over triangle meshes with OpenCL (PoCL).")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    build = commands.add_parser("build", help="build the BVH of a mesh file",
+                                description="Build the BVH of MESH (PLY, OBJ, STL, OFF, "
+                                "GLB/glTF, .npy (T,3,3) or .raw float32 triangles).")
+    build.add_argument("mesh", metavar="MESH", help="the mesh file")
+    build.add_argument("-o", "--output", metavar="OUT.npz",
+                       help="write the seven node arrays and the statistics to an .npz")
+    build.add_argument("--format", help="the mesh format (default: from the suffix/content)")
+    build.add_argument("--bins", type=int, help="centroid bins per axis (2..256)")
+    build.add_argument("--method", choices=("binned", "sweep"), help="split search")
+    build.add_argument("--c-trav", type=float, dest="c_trav", help="SAH traversal cost")
+    build.add_argument("--c-isect", type=float, dest="c_isect", help="SAH intersection cost")
+    build.add_argument("--max-leaf-size", type=int, dest="max_leaf_size",
+                       help="largest leaf (1..255)")
+    build.add_argument("--drop-invalid", action="store_true", default=None,
+                       help="drop triangles with non-finite/out-of-range coordinates")
+    build.add_argument("--devices", help="device spec for a local build: all, N or i,j "
+                       "(the first selected device builds)")
+    build.add_argument("--server", metavar="URL",
+                       help="build on a clbvh service instead of locally")
+    build.add_argument("--api-key", help="API key for --server (default: $CLBVH_API_KEY)")
+    build.add_argument("--json", action="store_true",
+                       help="print the statistics as one JSON object on stdout")
+    build.set_defaults(run=_cmd_build)
+
+    devices = commands.add_parser("devices", help="list the OpenCL devices")
+    devices.add_argument("--devices", help="device spec: all, N or i,j")
+    devices.add_argument("--json", action="store_true", help="print a JSON list")
+    devices.set_defaults(run=_cmd_devices)
+
+    serve = commands.add_parser("serve", help="run the HTTP service (uvicorn)",
+                                description="Run the HTTP service. Flags override the "
+                                "CLBVH_* environment (see service/settings.py).")
+    serve.add_argument("--host", help="interface to bind (default $CLBVH_HOST or 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="TCP port (default $CLBVH_PORT or 8000)")
+    serve.add_argument("--devices", help="device spec: all, N or i,j (default $CLBVH_DEVICES)")
+    serve.add_argument("--log-level", dest="log_level", help="debug, info, warning, …")
+    serve.set_defaults(run=_cmd_serve)
+    return parser
+
+
+# ------------------------------------------------------------------------------ build
+
+
+def _options(args: argparse.Namespace) -> dict[str, Any]:
+    names = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid")
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    path = Path(args.mesh)
+    if not path.is_file():
+        raise UserError(f"no such mesh file: {args.mesh}")
+    options = _options(args)
+    with _Progress(f"building {path.name}") as progress:
+        if args.server:
+            arrays, stats = _build_remote(args, path, options, progress)
+        else:
+            arrays, stats = _build_local(args, path, options, progress)
+    if args.output:
+        out = Path(args.output)
+        np.savez(out, **arrays, stats=np.array(json.dumps(_plain(stats))))
+    if args.json:
+        print(json.dumps(_plain(stats), sort_keys=True))
+    else:
+        _print_summary(path, stats, args.output)
+    return EXIT_OK
+
+
+def _build_local(args: argparse.Namespace, path: Path, options: dict[str, Any],
+                 progress: _Progress) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    from .engine import build
+    from .meshio import load_triangles
+    from .options import BuildOptions
+
+    build_options = BuildOptions(**options)  # bad options fail before the mesh is read
+    progress.update(f"reading {path.name}")
+    triangles = load_triangles(path, args.format, drop_invalid=build_options.drop_invalid)
+    device = None
+    if args.devices is not None:
+        from .device import select_devices
+
+        device = select_devices(args.devices)[0]
+    progress.update(f"building {triangles.count:,} triangles")
+    result = build(triangles, build_options, device)
+    return result.arrays(), dict(result.stats)
+
+
+def _build_remote(args: argparse.Namespace, path: Path, options: dict[str, Any],
+                  progress: _Progress) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    import os
+
+    from clbvh.client import Client
+
+    if args.format:
+        raise UserError("--format is not used with --server: the file suffix names it")
+    progress.update(f"sending {path.name} to {args.server}")
+    key = args.api_key or os.environ.get("CLBVH_API_KEY") or None
+    with Client(args.server, api_key=key) as client:
+        bvh = client.build(path, **options)
+    arrays = {name: np.asarray(getattr(bvh, name)) for name in
+              ("node_min", "node_max", "left", "right", "first", "count", "prim_index")}
+    return arrays, dict(bvh.stats)
+
+
+def _print_summary(path: Path, stats: dict[str, Any], output: str | None) -> None:
+    lines = [f"{path.name}:"]
+    for key in _SUMMARY_KEYS:
+        if key in stats:
+            value = stats[key]
+            text = f"{value:.6g}" if isinstance(value, float) else str(value)
+            lines.append(f"  {key.replace('_', ' ')}: {text}")
+    if output:
+        lines.append(f"  written to {output}")
+    print("\n".join(lines))
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready statistics: numpy scalars to Python, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return _plain(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class _Progress:
+    """A ``rich`` spinner on stderr, only when stderr is a terminal (never in pipes/CI)."""
+
+    def __init__(self, text: str) -> None:
+        self._text = text
+        self._status: Any = None
+
+    def __enter__(self) -> _Progress:
+        if sys.stderr.isatty():
+            try:
+                from rich.console import Console
+
+                self._status = Console(stderr=True).status(self._text)
+                self._status.start()
+            except Exception:  # no rich, odd terminal: no spinner, same output
+                self._status = None
+        return self
+
+    def update(self, text: str) -> None:
+        if self._status is not None:
+            self._status.update(text)
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._status is not None:
+            self._status.stop()
+
+
+# ------------------------------------------------------------------------------ devices
+
+
+def _cmd_devices(args: argparse.Namespace) -> int:
+    from .device import select_devices
+
+    devices = [d.describe() for d in select_devices(args.devices)]
+    rows = [{k: d[k] for k in ("index", "name", "compute_units", "sub_device")}
+            for d in devices]
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        for row in rows:
+            kind = "sub-device" if row["sub_device"] else "device"
+            print(f"{row['index']}: {row['name']} ({row['compute_units']} compute units, "
+                  f"{kind})")
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------ serve
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from .app import create_app
+    from .device import parse_spec
+    from .settings import Settings
+
+    overrides = {k: getattr(args, k) for k in ("host", "port", "devices", "log_level")
+                 if getattr(args, k) is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or "settings"
+        raise UserError(f"bad setting {where}: {first.get('msg')}") from None
+    parse_spec(settings.devices)  # a malformed spec fails here, before binding the port
+    app = create_app(settings)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                access_log=False, lifespan="on")
+    return EXIT_OK
+
+
+if __name__ == "__main__":  # ``python -m clbvh.service.cli``
+    sys.exit(main())

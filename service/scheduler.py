@@ -1,0 +1,381 @@
+"""Runs builds off the event loop: bounded admission, one worker thread per device.
+
+Why threads and not processes: a build spends its time in OpenCL kernels (PoCL runs them
+on its own pthreads, outside the GIL) and the triangles are already in memory; a thread
+per device keeps each device's context and queue on one thread and needs no pickling.
+
+Flow of one job::
+
+    submit() --admission (bounded: queue_size × devices, else Busy)--> least-loaded healthy
+    device's queue --its worker--> engine.build(triangles, options, device, cancel=event)
+    --> concurrent Future --> awaited by the request
+
+* **Least loaded**: a job goes to the healthy device with the fewest builds running
+  (``Device.in_flight``) plus waiting in its queue; ties go to the lowest index.
+* **Cancellation**: when the awaiting request is cancelled (the client went away), a job
+  still queued is removed at once, and a running job has its ``cancel`` event set. The
+  engine convention: ``engine.build(..., cancel: threading.Event | None = None)`` checks
+  ``cancel.is_set()`` between levels and stops by raising (any exception); the scheduler
+  passes ``cancel=`` only when ``build`` accepts it, and treats whatever a cancelled build
+  raises or returns as a cancellation, never as a device failure.
+* **Device failure**: a :class:`DeviceError` marks the device unhealthy (counted in
+  metrics), its queued jobs move to other healthy devices, and the failed job is retried
+  once on each healthy device it has not yet tried. With no device left the job fails
+  with :class:`DeviceError` (503).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import contextlib
+import inspect
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .device import Device
+from .errors import ClbvhError, DeviceError
+from .options import BuildOptions
+from .result import BuildResult
+
+log = logging.getLogger("clbvh.scheduler")
+
+BuildFn = Callable[..., BuildResult]
+
+
+class Busy(ClbvhError):
+    """The admission queue is full: retry after ``retry_after`` seconds (HTTP 503)."""
+
+    kind = "busy"
+
+
+class Cancelled(ClbvhError):
+    """The build was cancelled because its requester went away."""
+
+    kind = "cancelled"
+
+
+class ShuttingDown(Busy):
+    """The service is stopping and takes no more builds."""
+
+    kind = "shutting_down"
+
+
+@dataclass(eq=False)
+class _Job:
+    triangles: np.ndarray
+    options: BuildOptions
+    future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
+    cancel: threading.Event = field(default_factory=threading.Event)
+    tried: set[int] = field(default_factory=set)
+    submitted: float = field(default_factory=time.perf_counter)
+    #: True while the job holds an admission slot (queued, never started).
+    admitted: bool = True
+    device: int | None = None
+
+
+class Scheduler:
+    """Bounded admission queue in front of one worker thread per device."""
+
+    def __init__(self, devices: Sequence[Device], queue_size: int = 8, *,
+                 retry_after: float = 2.0, metrics: Any = None,
+                 build: BuildFn | None = None) -> None:
+        if not devices:
+            raise DeviceError("the scheduler needs at least one device")
+        self.devices = list(devices)
+        #: Jobs admitted but not started, over all devices.
+        self.capacity = queue_size * len(self.devices)
+        self.retry_after = retry_after
+        self.metrics = metrics
+        self._build = build
+        self._accepts_cancel: bool | None = None
+        self._lock = threading.Condition()
+        self._queues: dict[int, collections.deque[_Job]] = {
+            d.index: collections.deque() for d in self.devices}
+        self._pending = 0
+        self._stopping = False
+        self._threads: list[threading.Thread] = []
+        self._warm: dict[int, bool] = {}
+        self._warmup: Callable[[Device], None] | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self, warmup: Callable[[Device], None] | None = None) -> None:
+        """Start the workers. Each first runs ``warmup(device)`` (e.g. a tiny build that
+        compiles the device's programs); a warm-up :class:`DeviceError` takes the device
+        out of rotation before it sees a request."""
+        self._warmup = warmup
+        for device in self.devices:
+            self._set_health_metric(device)
+            thread = threading.Thread(target=self._worker, args=(device,),
+                                      name=f"clbvh-device-{device.index}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop taking jobs, fail the queued ones, and join the workers."""
+        with self._lock:
+            self._stopping = True
+            leftovers = [job for q in self._queues.values() for job in q]
+            for q in self._queues.values():
+                q.clear()
+            self._pending = 0
+            self._lock.notify_all()
+        for job in leftovers:
+            job.cancel.set()
+            _fail(job, ShuttingDown("the service is shutting down",
+                                    retry_after=self.retry_after))
+        deadline = time.monotonic() + timeout
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        self._update_queue_metric()
+
+    @property
+    def ready(self) -> bool:
+        """Every device has finished its warm-up and at least one is healthy."""
+        with self._lock:
+            return (len(self._warm) == len(self.devices)
+                    and any(d.healthy for d in self.devices))
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+    def healthy_devices(self) -> list[Device]:
+        return [d for d in self.devices if d.healthy]
+
+    # ------------------------------------------------------------------ submission
+
+    async def submit(self, triangles: np.ndarray, options: BuildOptions | None = None
+                     ) -> BuildResult:
+        """Build on the least-loaded healthy device without blocking the event loop.
+
+        Raises :class:`Busy` when the queue is full, :class:`DeviceError` when no device is
+        healthy, and whatever the engine raises for the job itself. Cancelling the awaiting
+        task cancels the job (see the module docstring).
+        """
+        job = self.enqueue(triangles, options or BuildOptions())
+        try:
+            return await asyncio.wrap_future(job.future)
+        except asyncio.CancelledError:
+            self.cancel(job)
+            raise
+
+    def enqueue(self, triangles: np.ndarray, options: BuildOptions) -> _Job:
+        """Admit a job (or raise :class:`Busy`) and queue it on a device."""
+        job = _Job(triangles, options)
+        with self._lock:
+            if self._stopping:
+                raise ShuttingDown("the service is shutting down",
+                                   retry_after=self.retry_after)
+            if self._pending >= self.capacity:
+                raise Busy(f"all {self.capacity} build slots are taken; retry in "
+                           f"{self.retry_after:g} s", retry_after=self.retry_after,
+                           queue_size=self.capacity)
+            device = self._pick(job)
+            if device is None:
+                raise DeviceError("no healthy OpenCL device is left to build on",
+                                  retry_after=self.retry_after)
+            self._pending += 1
+            self._push(job, device)
+        self._update_queue_metric()
+        return job
+
+    def cancel(self, job: _Job) -> None:
+        """Cancel a job: drop it if still queued, else ask the running build to stop."""
+        job.cancel.set()
+        removed = False
+        with self._lock:
+            if job.device is not None and job in self._queues[job.device]:
+                self._queues[job.device].remove(job)
+                removed = True
+                if job.admitted:
+                    job.admitted = False
+                    self._pending -= 1
+        if removed:
+            _fail(job, Cancelled("the build was cancelled before it started"))
+        self._update_queue_metric()
+
+    # ------------------------------------------------------------------ internals
+
+    def _pick(self, job: _Job) -> Device | None:
+        """The least-loaded healthy device the job has not tried (lock held)."""
+        candidates = [d for d in self.devices if d.healthy and d.index not in job.tried]
+        if not candidates:
+            return None
+        return min(candidates, key=lambda d: (d.in_flight + len(self._queues[d.index]),
+                                              d.index))
+
+    def _push(self, job: _Job, device: Device, front: bool = False) -> None:
+        job.device = device.index
+        queue = self._queues[device.index]
+        if front:
+            queue.appendleft(job)
+        else:
+            queue.append(job)
+        self._lock.notify_all()
+
+    def _reroute(self, job: _Job) -> bool:
+        """Move a job to another healthy device it has not tried (lock held)."""
+        device = self._pick(job)
+        if device is None:
+            return False
+        self._push(job, device, front=True)
+        return True
+
+    def _worker(self, device: Device) -> None:
+        self._warm_up(device)
+        queue = self._queues[device.index]
+        while True:
+            with self._lock:
+                while not queue and not self._stopping:
+                    self._lock.wait()
+                if self._stopping:
+                    return
+                job = queue.popleft()
+                self._release(job)
+                if not device.healthy:
+                    # Taken out of rotation while the job waited: hand it on.
+                    if not self._reroute(job):
+                        _fail(job, DeviceError("no healthy OpenCL device is left"))
+                    continue
+                if job.cancel.is_set():
+                    _fail(job, Cancelled("the build was cancelled before it started"))
+                    continue
+                # A retried job's future is already running; a fresh one may have been
+                # cancelled while it waited.
+                if not (job.future.running() or job.future.set_running_or_notify_cancel()):
+                    continue
+                device.in_flight += 1
+            self._update_queue_metric()
+            self._run(job, device)
+
+    def _release(self, job: _Job) -> None:
+        """Give back the job's admission slot once it leaves the queue (lock held)."""
+        if job.admitted:
+            job.admitted = False
+            self._pending -= 1
+
+    def _run(self, job: _Job, device: Device) -> None:
+        self._set_in_flight_metric(device)
+        job.tried.add(device.index)
+        try:
+            result = self._call_build(job, device)
+        except DeviceError as exc:
+            if job.cancel.is_set():
+                self._finish(job, device, error=Cancelled("the build was cancelled"))
+                return
+            self._mark_unhealthy(device, exc)
+            with self._lock:
+                device.in_flight -= 1
+                retried = self._reroute(job)
+            self._set_in_flight_metric(device)
+            if retried:
+                log.warning("retrying a build on another device after %s", exc)
+            else:
+                _fail(job, exc)
+            return
+        except BaseException as exc:  # the job's own error (bad mesh, options, …)
+            cancelled = job.cancel.is_set()
+            self._finish(job, device,
+                         error=Cancelled("the build was cancelled") if cancelled else exc)
+            return
+        if job.cancel.is_set():
+            self._finish(job, device, error=Cancelled("the build was cancelled"))
+            return
+        self._finish(job, device, result=result)
+
+    def _finish(self, job: _Job, device: Device, *, result: BuildResult | None = None,
+                error: BaseException | None = None) -> None:
+        with self._lock:
+            device.in_flight -= 1
+        self._set_in_flight_metric(device)
+        if error is not None:
+            _fail(job, error)
+        else:
+            with contextlib.suppress(concurrent.futures.InvalidStateError):
+                job.future.set_result(result)
+
+    def _call_build(self, job: _Job, device: Device) -> BuildResult:
+        build = self._build_fn()
+        if self._accepts_cancel:
+            return build(job.triangles, job.options, device, cancel=job.cancel)
+        return build(job.triangles, job.options, device)
+
+    def _build_fn(self) -> BuildFn:
+        if self._build is None:
+            # Imported here, not at module import: the app and CLI import the scheduler
+            # long before a build, and the engine pulls in OpenCL and the kernels.
+            from .engine import build
+
+            self._build = build
+        if self._accepts_cancel is None:
+            try:
+                params = inspect.signature(self._build).parameters
+                self._accepts_cancel = "cancel" in params or any(
+                    p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+            except (TypeError, ValueError):
+                self._accepts_cancel = False
+        return self._build
+
+    def _warm_up(self, device: Device) -> None:
+        try:
+            if self._warmup is not None:
+                self._warmup(device)
+        except DeviceError as exc:
+            self._mark_unhealthy(device, exc)
+        except Exception:  # a broken engine must not kill the worker: not ready, logged
+            log.exception("warm-up of device %s failed", device.index)
+            self._mark_unhealthy(device, None)
+        finally:
+            with self._lock:
+                self._warm[device.index] = True
+
+    def _mark_unhealthy(self, device: Device, exc: BaseException | None) -> None:
+        log.error("device %s (%s) taken out of rotation: %s", device.index, device.name, exc)
+        with self._lock:
+            device.healthy = False
+            # Whatever waits here goes to the devices still healthy.
+            stranded = list(self._queues[device.index])
+            self._queues[device.index].clear()
+            orphans = [job for job in stranded if not self._reroute(job)]
+            for job in orphans:
+                self._release(job)
+        for job in orphans:
+            _fail(job, DeviceError("no healthy OpenCL device is left"))
+        if self.metrics is not None:
+            self.metrics.device_failures.labels(str(device.index)).inc()
+        self._set_health_metric(device)
+        self._update_queue_metric()
+
+    # ------------------------------------------------------------------ metrics
+
+    def _update_queue_metric(self) -> None:
+        if self.metrics is not None:
+            self.metrics.queue_depth.set(self._pending)
+
+    def _set_in_flight_metric(self, device: Device) -> None:
+        if self.metrics is not None:
+            self.metrics.in_flight.labels(str(device.index)).set(device.in_flight)
+
+    def _set_health_metric(self, device: Device) -> None:
+        if self.metrics is not None:
+            self.metrics.device_healthy.labels(str(device.index)).set(int(device.healthy))
+
+
+def _fail(job: _Job, error: BaseException) -> None:
+    """Resolve a job's future with an error (no-op if the future is already done)."""
+    if job.future.done():
+        return
+    try:
+        if job.future.running() or job.future.set_running_or_notify_cancel():
+            job.future.set_exception(error)
+    except (concurrent.futures.InvalidStateError, RuntimeError):  # pragma: no cover
+        pass

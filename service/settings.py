@@ -1,0 +1,61 @@
+"""Service settings: every knob of ``clbvh serve``, from ``CLBVH_*`` environment variables.
+
+``clbvh serve --host/--port/--devices`` override the environment (see ``service/cli.py``);
+``create_app(Settings(...))`` takes them directly in tests.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MiB = 1 << 20
+
+
+class Settings(BaseSettings):
+    """Configuration of the HTTP service (environment prefix ``CLBVH_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="CLBVH_", extra="ignore")
+
+    #: Interface to bind. Loopback by default so that a developer's ``clbvh serve`` is not
+    #: reachable from the network by accident; the container passes ``--host 0.0.0.0``.
+    host: str = "127.0.0.1"
+    #: TCP port (the Dockerfile's ``EXPOSE`` and ``CMD`` use the same default).
+    port: int = Field(8000, ge=0, le=65535)
+    #: Which OpenCL devices to build on: ``all``, a count ``N`` (one device split into N
+    #: sub-devices when there is only one) or a list ``0,2``; parsed by
+    #: ``service.device.select_devices``.
+    devices: str = "all"
+    #: Largest request body accepted, in bytes. Enforced while the body streams in (and
+    #: from ``Content-Length`` up front), so an oversized upload is refused with 413 before
+    #: it is held in memory. 512 MiB holds ~15 M raw triangles or a large binary PLY.
+    max_body_bytes: int = Field(512 * MiB, ge=1)
+    #: Largest mesh accepted, in triangles (413 beyond it). Checked from declared header
+    #: sizes before parsing where the format declares them. A build needs roughly
+    #: 200 bytes of device memory per triangle, so 20 M keeps one build within ~4 GiB.
+    max_triangles: int = Field(20_000_000, ge=1)
+    #: Builds admitted but not yet started, per device. A full queue answers 503 with
+    #: ``Retry-After`` instead of letting latency grow without bound.
+    queue_size: int = Field(8, ge=1)
+    #: Comma-separated API keys. Empty: no authentication. Set: every ``/v1`` request needs
+    #: ``Authorization: Bearer <key>``; ``/health``, ``/ready`` and ``/metrics`` stay open so
+    #: orchestrators and scrapers need no secret.
+    api_keys: str = ""
+    #: Seconds a client is told to wait (``Retry-After``) when the queue is full or no
+    #: device is available.
+    retry_after_seconds: int = Field(2, ge=0)
+    #: Log level of the ``clbvh`` loggers and uvicorn (``debug``, ``info``, ``warning``…).
+    log_level: str = "info"
+
+    @field_validator("log_level")
+    @classmethod
+    def _known_level(cls, value: str) -> str:
+        level = value.strip().lower()
+        if level not in ("critical", "error", "warning", "info", "debug", "trace"):
+            raise ValueError(f"unknown log level {value!r}")
+        return level
+
+    @property
+    def keys(self) -> list[str]:
+        """The configured API keys (blank entries ignored)."""
+        return [key.strip() for key in self.api_keys.split(",") if key.strip()]
