@@ -1,0 +1,498 @@
+"""The clbvh wire format: one self-checking binary blob per BVH (docs/FORMAT.md).
+
+Why a custom format rather than ``.npz``: the service streams it, the client decodes it with
+``np.frombuffer`` views (no copy of the node records or the primitive index, so a 2M-node
+tree decodes in milliseconds), and every field is little-endian and fixed so that non-Python
+readers can map it directly. Version 1 layout, all integers little-endian::
+
+    offset  size  field
+    0       8     magic            b"\\x89BVH\\r\\n\\x1a\\n" (PNG-style: catches 7-bit and
+                                   text-mode line-ending corruption)
+    8       2     version          u16, 1
+    10      2     byte_order       u16 0xFEFF, i.e. bytes FF FE (little-endian; the only one)
+    12      4     reserved         u32, 0
+    16      8     layout           b"bvh2\\0\\0\\0\\0" (node record layout, below)
+    24      4     node_count       u32, N (odd: a bvh2 tree has I interior nodes, I + 1 leaves)
+    28      4     interior_count   u32, I = (N - 1) / 2
+    32      4     prim_count       u32, M (length of the primitive index)
+    36      4     triangle_count   u32, T (input triangles; every prim index is < T)
+    40      8     stats_length     u64, S (bytes of UTF-8 JSON)
+    48      8     total_length     u64, L (the whole blob, checksum included)
+    56      8     reserved         u64, 0
+    64      S     statistics       a JSON object, UTF-8; zero padding to 16 bytes
+    ...     32·N  nodes            ``NODE_DTYPE`` records (16-byte aligned)
+    ...     4·I   interior_first   i32, ``first`` of each interior node in node order; zero
+                                   padding to 16 bytes
+    ...     4·M   prim_index       i32 (16-byte aligned)
+    L - 4   4     checksum         u32, CRC-32 (zlib.crc32) of bytes [0, L - 4)
+
+Padding bytes are zero and readers check it, so every tree has exactly one encoding.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FormatError
+
+#: First 8 bytes of every blob. Same design as PNG's signature: a high-bit byte (7-bit
+#: channels), CR LF (CRLF -> LF conversion), ^Z (DOS ``type``), LF (LF -> CRLF conversion).
+MAGIC = b"\x89BVH\r\n\x1a\n"
+FORMAT_VERSION = 1
+#: u16 0xFEFF written little-endian. Read as FE FF it means a big-endian writer.
+BYTE_ORDER_MARK = b"\xff\xfe"
+#: The node layout tag of version 1 (32-byte records, see ``NODE_DTYPE``).
+LAYOUT_BVH2 = b"bvh2\0\0\0\0"
+#: Media type of a blob (HTTP ``Content-Type``/``Accept``).
+BVH_MEDIA_TYPE = "application/x-clbvh-bvh"
+#: Media type of raw triangles: little-endian float32, T×3×3, 36 bytes per triangle.
+TRIANGLES_MEDIA_TYPE = "application/x-clbvh-triangles"
+
+ALIGNMENT = 16
+CHECKSUM_SIZE = 4
+_HEADER = struct.Struct("<8sH2sI8sIIIIQQQ")
+HEADER_SIZE = _HEADER.size  # 64
+_UINT32_MAX = 2**32 - 1
+_INT32_MAX = 2**31 - 1
+
+NODE_DTYPE = np.dtype(
+    [
+        ("min", "<f4", (3,)),
+        ("max", "<f4", (3,)),
+        ("right_or_first", "<i4"),
+        ("count", "<i4"),
+    ]
+)
+"""One "bvh2" node record, 32 bytes, little-endian:
+
+======  ====  ================  =======  ===============================================
+offset  size  field             type     meaning
+======  ====  ================  =======  ===============================================
+0       12    min               3×f32    lower corner of the node's box (x, y, z)
+12      12    max               3×f32    upper corner
+24      4     right_or_first    i32      interior: index of the second child (the first
+                                         child is always ``right_or_first - 1``);
+                                         leaf: first slot in ``prim_index``
+28      4     count             i32      interior: 0; leaf: number of primitives (≥ 1)
+======  ====  ================  =======  ===============================================
+
+``count`` is exactly the engine's ``count`` array, so it decodes as a view. The engine's
+``first`` of an interior node (its subtree's first slot) does not fit the record; it travels
+in the ``interior_first`` section.
+"""
+assert NODE_DTYPE.itemsize == 32
+
+#: The engine's seven arrays (``service/result.py``), in wire order.
+ARRAY_NAMES = ("node_min", "node_max", "left", "right", "first", "count", "prim_index")
+
+
+def _align(offset: int) -> int:
+    return (offset + ALIGNMENT - 1) // ALIGNMENT * ALIGNMENT
+
+
+@dataclass(frozen=True)
+class SectionLayout:
+    """Byte offsets of every section, derived from the header's counts (none are stored)."""
+
+    stats_offset: int
+    stats_length: int
+    nodes_offset: int
+    interior_first_offset: int
+    prim_index_offset: int
+    checksum_offset: int
+    total_length: int
+
+
+def section_layout(
+    node_count: int, interior_count: int, prim_count: int, stats_length: int
+) -> SectionLayout:
+    """Where each section starts for these counts (the single source of the layout)."""
+    stats_offset = HEADER_SIZE
+    nodes_offset = _align(stats_offset + stats_length)
+    interior_first_offset = nodes_offset + NODE_DTYPE.itemsize * node_count
+    prim_index_offset = _align(interior_first_offset + 4 * interior_count)
+    checksum_offset = prim_index_offset + 4 * prim_count
+    return SectionLayout(
+        stats_offset=stats_offset,
+        stats_length=stats_length,
+        nodes_offset=nodes_offset,
+        interior_first_offset=interior_first_offset,
+        prim_index_offset=prim_index_offset,
+        checksum_offset=checksum_offset,
+        total_length=checksum_offset + CHECKSUM_SIZE,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# encode
+
+
+def _json_default(value: object) -> object:
+    """Let numpy scalars and arrays in the statistics serialise as plain JSON."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"statistics value of type {type(value).__name__} is not JSON")
+
+
+def encode_stats(stats: Mapping[str, object] | None) -> bytes:
+    """Statistics as strict (RFC 8259) UTF-8 JSON: NaN/inf are refused, not written."""
+    try:
+        text = json.dumps(
+            dict(stats or {}), ensure_ascii=False, allow_nan=False,
+            separators=(",", ":"), default=_json_default,
+        )
+    except (TypeError, ValueError) as exc:
+        raise FormatError(f"statistics are not strict JSON: {exc}") from exc
+    return text.encode("utf-8")
+
+
+def _wire_array(
+    arrays: Mapping[str, np.ndarray], name: str, dtype: type, shape: tuple[int, ...]
+) -> np.ndarray:
+    """``arrays[name]`` as ``dtype`` of ``shape`` (-1 = any), refusing lossy conversion."""
+    if name not in arrays:
+        raise FormatError(f"missing array {name!r}")
+    value = np.asarray(arrays[name])
+    if value.ndim != len(shape) or any(
+        want not in (-1, got) for want, got in zip(shape, value.shape, strict=True)
+    ):
+        raise FormatError(f"{name} has shape {value.shape}, expected {shape} (-1 = any)")
+    if value.dtype == dtype:
+        return value
+    kind = np.dtype(dtype).kind
+    if value.dtype.kind not in ("iu" if kind == "i" else "iuf"):
+        raise FormatError(f"{name} has dtype {value.dtype}, expected {np.dtype(dtype)}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        converted = value.astype(dtype)
+    if not np.array_equal(converted, value, equal_nan=kind == "f"):
+        raise FormatError(f"{name} does not convert to {np.dtype(dtype)} without loss")
+    return converted
+
+
+def encode(
+    arrays: Mapping[str, np.ndarray],
+    stats: Mapping[str, object] | None = None,
+    *,
+    triangle_count: int | None = None,
+) -> bytes:
+    """Serialise the engine's seven arrays and statistics as one wire blob.
+
+    ``triangle_count`` is the number of input triangles that ``prim_index`` refers to
+    (default: ``len(prim_index)``, true whenever every triangle sits in one leaf; pass it
+    when triangles were dropped). Arrays that do not describe a valid "bvh2" tree (siblings
+    not adjacent, children before parents, leaf ranges outside ``prim_index`` …) raise
+    :class:`FormatError`, because their decoding would not give them back.
+    """
+    left = _wire_array(arrays, "left", np.int32, (-1,))
+    node_count = left.shape[0]
+    node_min = _wire_array(arrays, "node_min", np.float32, (node_count, 3))
+    node_max = _wire_array(arrays, "node_max", np.float32, (node_count, 3))
+    right = _wire_array(arrays, "right", np.int32, (node_count,))
+    first = _wire_array(arrays, "first", np.int32, (node_count,))
+    count = _wire_array(arrays, "count", np.int32, (node_count,))
+    prim_index = _wire_array(arrays, "prim_index", np.int32, (-1,))
+    prim_count = prim_index.shape[0]
+    if triangle_count is None:
+        triangle_count = prim_count
+    if node_count == 0:
+        raise FormatError("a BVH needs at least one node (the root)")
+    for label, value in (("nodes", node_count), ("prims", prim_count),
+                         ("triangles", triangle_count)):
+        if not 0 <= value <= _INT32_MAX:
+            raise FormatError(f"{label} count {value} does not fit the format (int32)")
+
+    leaf = left == -1
+    interior = ~leaf
+    _fail_at(leaf & (right != -1), "is a leaf (left = -1) but right != -1")
+    _fail_at(leaf & (count < 1), "is a leaf but its count is < 1")
+    _fail_at(interior & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
+    _fail_at(interior & (count != 0), "is interior but its count is not 0")
+
+    link = np.where(leaf, first, right)
+    interior_first = np.ascontiguousarray(first[interior])
+    _check_tree(link, count, interior_first, prim_index, triangle_count)
+
+    stats_bytes = encode_stats(stats)
+    interior_count = interior_first.shape[0]
+    layout = section_layout(node_count, interior_count, prim_count, len(stats_bytes))
+    header = _HEADER.pack(
+        MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count, interior_count,
+        prim_count, triangle_count, len(stats_bytes), layout.total_length, 0,
+    )
+    records = np.empty(node_count, NODE_DTYPE)
+    records["min"] = node_min
+    records["max"] = node_max
+    records["right_or_first"] = link
+    records["count"] = count
+    end_of_interior_first = layout.interior_first_offset + 4 * interior_count
+    parts = [
+        header,
+        stats_bytes,
+        bytes(layout.nodes_offset - layout.stats_offset - len(stats_bytes)),
+        records,
+        np.ascontiguousarray(interior_first, dtype="<i4"),
+        bytes(layout.prim_index_offset - end_of_interior_first),
+        np.ascontiguousarray(prim_index, dtype="<i4"),
+    ]
+    checksum = 0
+    for part in parts:  # CRC-32 over the parts in order = over bytes [0, L - 4)
+        checksum = zlib.crc32(part, checksum)
+    blob = b"".join([*parts, struct.pack("<I", checksum)])
+    if len(blob) != layout.total_length:  # pragma: no cover - guards section_layout
+        raise AssertionError("section_layout disagrees with the encoder")
+    return blob
+
+
+def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: int) -> np.ndarray:
+    """A view of ``length`` items at ``offset`` (empty sections may sit at the very end)."""
+    if length == 0:
+        return np.empty(0, dtype)
+    return np.frombuffer(buffer, dtype, length, offset)
+
+
+# ---------------------------------------------------------------------------------------
+# validation shared by encode and decode
+
+
+def _fail_at(bad: np.ndarray, what: str) -> None:
+    """Raise naming the first node where ``bad`` holds (vectorised check, scalar message)."""
+    if bad.any():
+        node = int(np.flatnonzero(bad)[0])
+        raise FormatError(f"node {node} {what}")
+
+
+def _check_tree(
+    link: np.ndarray,
+    count: np.ndarray,
+    interior_first: np.ndarray,
+    prim_index: np.ndarray,
+    triangle_count: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every invariant a traversal relies on: a rooted binary tree whose indices are in range.
+
+    ``link``/``count`` are the records' two int32 fields (contiguous). Children come after
+    their parent and every node but the root has exactly one parent, so a traversal from
+    node 0 terminates and visits each node once; leaf ranges lie inside ``prim_index`` and
+    their counts add up to its length; prim indices are < ``triangle_count``. Returns the
+    interior nodes' indices and the leaf mask, which the caller reuses.
+    """
+    node_count = link.shape[0]
+    prim_count = prim_index.shape[0]
+    _fail_at(count < 0, "has a negative count")
+    leaf = count != 0
+    interior_nodes = np.flatnonzero(~leaf)
+    if node_count != 2 * interior_nodes.shape[0] + 1:
+        raise FormatError(
+            f"{node_count} nodes with {interior_nodes.shape[0]} interior nodes is not a "
+            "binary tree (N must be 2·I + 1)"
+        )
+    if interior_first.shape[0] != interior_nodes.shape[0]:
+        raise FormatError(
+            f"inconsistent counts: {interior_first.shape[0]} interior firsts for "
+            f"{interior_nodes.shape[0]} interior nodes"
+        )
+    second = link[interior_nodes]
+    bad = (second <= interior_nodes + 1) | (second >= node_count)
+    if bad.any():
+        node = int(interior_nodes[np.flatnonzero(bad)[0]])
+        raise FormatError(f"node {node} has children outside ({node}, {node_count - 1}]")
+    # N - 1 child slots all land in [1, N - 1]; if every such node is hit, each is hit once.
+    has_parent = np.zeros(node_count, dtype=bool)
+    has_parent[second] = True
+    has_parent[second - 1] = True
+    if not has_parent[1:].all():
+        node = int(np.flatnonzero(~has_parent[1:])[0]) + 1
+        raise FormatError(f"node {node} has no parent (another node has two)")
+    leaf_first = link[leaf]
+    leaf_count = count[leaf]
+    if ((leaf_first < 0) | (leaf_first > prim_count - leaf_count)).any():
+        raise FormatError(f"a leaf's primitive range lies outside prim_index [0, {prim_count})")
+    held = int(leaf_count.sum(dtype=np.int64))
+    if held != prim_count:
+        raise FormatError(f"leaves hold {held} primitives, prim_index has {prim_count}")
+    if interior_first.shape[0] and (
+        interior_first.min() < 0 or interior_first.max() > prim_count
+    ):
+        raise FormatError(f"an interior node's first lies outside [0, {prim_count}]")
+    if prim_count and (prim_index.min() < 0 or prim_index.max() >= triangle_count):
+        raise FormatError(f"prim_index has values outside [0, {triangle_count})")
+    return interior_nodes, leaf
+
+
+# ---------------------------------------------------------------------------------------
+# decode
+
+
+@dataclass(frozen=True)
+class Header:
+    """The fixed 64-byte header, after its magic, byte order, version and tag were checked."""
+
+    version: int
+    layout: bytes
+    node_count: int
+    interior_count: int
+    prim_count: int
+    triangle_count: int
+    stats_length: int
+    total_length: int
+
+
+def _explain_bad_magic(head: bytes) -> str:
+    if head.lstrip()[:1] in (b"{", b"["):
+        return "this is JSON, not a BVH blob (statistics or an error body?)"
+    if head[1:4] == b"BVH":
+        return (f"the magic is damaged ({head[:8]!r}): line endings or the high bit were "
+                "rewritten (text-mode transfer?)")
+    return f"not a clbvh BVH blob (magic {head[:8]!r}, expected {MAGIC!r})"
+
+
+def read_header(data: bytes | bytearray | memoryview) -> Header:
+    """Parse and check the header alone (magic, byte order, version, layout, reserved)."""
+    view = _byte_view(data)
+    if len(view) < HEADER_SIZE:
+        if bytes(view[: len(MAGIC)]) != MAGIC[: len(view)]:
+            raise FormatError(_explain_bad_magic(bytes(view[:8])))
+        raise FormatError(f"truncated: {len(view)} bytes, the header alone is {HEADER_SIZE}")
+    (magic, version, byte_order, reserved0, layout, node_count, interior_count, prim_count,
+     triangle_count, stats_length, total_length, reserved1) = _HEADER.unpack_from(view, 0)
+    if magic != MAGIC:
+        raise FormatError(_explain_bad_magic(bytes(view[:16])))
+    if byte_order != BYTE_ORDER_MARK:
+        if byte_order == BYTE_ORDER_MARK[::-1]:
+            raise FormatError("big-endian blob: the format is little-endian only")
+        raise FormatError(f"bad byte-order mark {byte_order!r}, expected {BYTE_ORDER_MARK!r}")
+    if version != FORMAT_VERSION:
+        raise FormatError(
+            f"format version {version} is not supported (this reader knows {FORMAT_VERSION})"
+        )
+    if layout != LAYOUT_BVH2:
+        raise FormatError(f"unknown node layout {layout!r}, expected {LAYOUT_BVH2!r}")
+    if reserved0 or reserved1:
+        raise FormatError("reserved header fields are not zero")
+    for label, value in (("node", node_count), ("prim", prim_count),
+                         ("triangle", triangle_count)):
+        if value > _INT32_MAX:
+            raise FormatError(f"{label} count {value} exceeds the int32 indices of the format")
+    return Header(version, layout, node_count, interior_count, prim_count, triangle_count,
+                  stats_length, total_length)
+
+
+def _byte_view(data: bytes | bytearray | memoryview) -> memoryview:
+    try:
+        return memoryview(data).cast("B")
+    except TypeError as exc:
+        raise FormatError(f"a blob must be contiguous bytes, not {type(data).__name__}") from exc
+
+
+def decode(
+    data: bytes | bytearray | memoryview, *, verify_checksum: bool = True
+) -> tuple[dict[str, np.ndarray], dict[str, object]]:
+    """The seven arrays and the statistics of a blob; raises :class:`FormatError` if invalid.
+
+    ``node_min``, ``node_max``, ``count`` and ``prim_index`` are views on ``data`` (read-only
+    when ``data`` is ``bytes``; ``node_min``/``node_max``/``count`` are strided, stride 32);
+    ``left``, ``right`` and ``first`` are new arrays. The structure is always checked (it is
+    what keeps a traversal in bounds); ``verify_checksum=False`` skips only the CRC-32, the
+    largest cost, for blobs that were verified once already.
+    """
+    view = _byte_view(data)
+    header = read_header(view)
+    if len(view) != header.total_length:
+        problem = "truncated" if len(view) < header.total_length else "trailing bytes"
+        raise FormatError(f"{problem}: {len(view)} bytes, the header says {header.total_length}")
+    layout = section_layout(header.node_count, header.interior_count, header.prim_count,
+                            header.stats_length)
+    if layout.total_length != header.total_length:
+        raise FormatError(
+            f"inconsistent counts: nodes={header.node_count}, interior={header.interior_count}, "
+            f"prims={header.prim_count}, stats={header.stats_length} bytes need "
+            f"{layout.total_length} bytes, the header says {header.total_length}"
+        )
+    if verify_checksum:
+        stored = int.from_bytes(bytes(view[layout.checksum_offset :]), "little")
+        actual = zlib.crc32(view[: layout.checksum_offset])
+        if stored != actual:
+            raise FormatError(
+                f"checksum mismatch (stored {stored:08x}, computed {actual:08x}): corrupted"
+            )
+    if header.node_count == 0:
+        raise FormatError("a BVH needs at least one node (the root)")
+    _check_padding(view, layout.stats_offset + layout.stats_length, layout.nodes_offset)
+    _check_padding(view, layout.interior_first_offset + 4 * header.interior_count,
+                   layout.prim_index_offset)
+    stats = _decode_stats(view[layout.stats_offset : layout.stats_offset + layout.stats_length])
+
+    records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
+    # Contiguous copies of the two int fields: the checks below read them several times,
+    # and ``first`` is built in place from ``link``.
+    link = np.array(records["right_or_first"], dtype=np.int32)
+    count = np.array(records["count"], dtype=np.int32)
+    interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
+    prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
+    interior_nodes, leaf = _check_tree(link, count, interior_first, prim_index,
+                                       header.triangle_count)
+
+    right = link.copy()
+    right[leaf] = -1
+    left = right - 1
+    left[leaf] = -1
+    first = link  # the leaves' firsts are already in place
+    first[interior_nodes] = interior_first
+    arrays = {
+        "node_min": records["min"],
+        "node_max": records["max"],
+        "left": left,
+        "right": right,
+        "first": first,
+        "count": records["count"],
+        "prim_index": prim_index,
+    }
+    return arrays, stats
+
+
+def decode_triangle_count(data: bytes | bytearray | memoryview) -> int:
+    """The number of input triangles a blob's ``prim_index`` refers to (header only)."""
+    return read_header(data).triangle_count
+
+
+def _check_padding(view: memoryview, start: int, end: int) -> None:
+    if any(view[start:end]):
+        raise FormatError(f"padding bytes [{start}, {end}) are not zero")
+
+
+def _decode_stats(raw: memoryview) -> dict[str, object]:
+    try:
+        stats = json.loads(bytes(raw).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise FormatError(f"statistics are not UTF-8 JSON: {exc}") from exc
+    if not isinstance(stats, dict):
+        raise FormatError(f"statistics must be a JSON object, not {type(stats).__name__}")
+    return stats
+
+
+# ---------------------------------------------------------------------------------------
+# raw triangles (request bodies)
+
+
+def triangles_to_bytes(triangles: np.ndarray) -> bytes:
+    """(T,3,3) triangles as the raw request body: little-endian float32, 36 bytes each."""
+    array = np.asarray(triangles)
+    if array.ndim != 3 or array.shape[1:] != (3, 3):
+        raise FormatError(f"triangles must have shape (T, 3, 3), not {array.shape}")
+    return np.ascontiguousarray(array, dtype="<f4").tobytes()
+
+
+def triangles_from_bytes(data: bytes | bytearray | memoryview) -> np.ndarray:
+    """The inverse of :func:`triangles_to_bytes` (a read-only view when given ``bytes``)."""
+    view = _byte_view(data)
+    if len(view) % 36:
+        raise FormatError(f"raw triangles are 36 bytes each; {len(view)} is not a multiple")
+    return np.frombuffer(view, "<f4").reshape(-1, 3, 3)
