@@ -88,6 +88,8 @@ _SOURCES = {
     "partition.cl": ("partition_count", "emit_children", "partition_scatter", "copy_back"),
     "subtree.cl": ("build_subtrees", "place_subtrees", "relocate_subtrees"),
     "stats.cl": ("node_sums", "fold_sums"),
+    "sweep.cl": ("sweep_chunk_boxes", "sweep_node_scan", "sweep_chunk_eval", "sweep_decide",
+                 "sweep_mark", "sweep_count", "sweep_emit", "sweep_scatter", "sweep_copy_back"),
 }
 
 _kernel_cache: dict[tuple[int, int], _Kernels] = {}
@@ -104,6 +106,24 @@ def kernels_for(device: Device, bins: int) -> _Kernels:
         return kernels
 
 
+#: Work-group size of every parallel launch. PoCL compiles a kernel once per local size, so
+#: a fixed size (with the global size rounded up; kernels check their bounds) compiles each
+#: kernel once instead of once per level shape.
+LOCAL_SIZE = 8
+
+
+def launch(kernel: cl.Kernel, queue: cl.CommandQueue, n: int, *args: object) -> cl.Event:
+    """Run ``kernel`` over ``n`` work-items (n == 1: a single serial work-item)."""
+    if n == 1:
+        return kernel(queue, (1,), (1,), *args)
+    rounded = (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
+    return kernel(queue, (rounded,), (LOCAL_SIZE,), *args)
+
+
+def rounded_count(n: int) -> int:
+    return (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
+
+
 def _area_scale(lo: np.ndarray, hi: np.ndarray) -> float:
     from .twin import area_scale
 
@@ -113,195 +133,251 @@ def _area_scale(lo: np.ndarray, hi: np.ndarray) -> float:
 def build_on_device(triangles: np.ndarray, options: BuildOptions, device: Device,
                     cancel: threading.Event | None = None) -> BuildResult:
     """Build the BVH of validated (T,3,3) float32 triangles on ``device``."""
-    if options.method != "binned":
-        from .sweep import build_sweep_on_device
-
-        return build_sweep_on_device(triangles, options, device, cancel)
     try:
-        return _build_binned(triangles, options, device, cancel)
+        build = DeviceBuild(triangles, options, device)
+        if options.method == "sweep":
+            from .sweep import SweepLevels
+
+            build.run_levels(SweepLevels(build, triangles), cancel)
+        else:
+            build.run_levels(BinnedLevels(build), cancel)
+        return build.finish()
     except cl.Error as exc:
         raise DeviceError(f"OpenCL error during the build: {exc}", device=device.name) from exc
 
 
-def _build_binned(triangles: np.ndarray, options: BuildOptions, device: Device,
-                  cancel: threading.Event | None) -> BuildResult:
-    kern = kernels_for(device, options.bins)
-    ctx, queue = device.context, device.queue
-    mf = cl.mem_flags
-    n_tri = int(triangles.shape[0])
-    capacity = 2 * n_tri - 1 if n_tri > 1 else 1
-    phases: dict[str, object] = {}
+class DeviceBuild:
+    """The buffers of one build and the steps every method shares: upload, primitive bounds,
+    the level loop with its plan, the deferred subtrees, the cost sums and the download."""
 
-    def buf(nbytes: int) -> cl.Buffer:
-        return cl.Buffer(ctx, mf.READ_WRITE, max(int(nbytes), 16))
+    def __init__(self, triangles: np.ndarray, options: BuildOptions, device: Device) -> None:
+        self.options, self.device = options, device
+        self.kern = kern = kernels_for(device, options.bins)
+        self.queue = queue = device.queue
+        self.n_tri = n_tri = int(triangles.shape[0])
+        capacity = 2 * n_tri - 1 if n_tri > 1 else 1
+        self.phases: dict[str, object] = {}
+        ints, float4s = self.ints, self.float4s
 
-    def ints(n: int) -> cl.Buffer:
-        return buf(4 * n)
+        self.t_start = time.perf_counter()
+        # Upload, and the buffers that live for the whole build.
+        tri = np.ascontiguousarray(triangles, dtype=_F32)
+        mf = cl.mem_flags
+        tri_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tri)
+        self.prim_lo, self.prim_hi = float4s(n_tri), float4s(n_tri)
+        self.idx = self.upload(np.arange(n_tri, dtype=_I32))
+        self.idx_tmp = ints(n_tri)
+        #: Whose first n_tri ints are the final primitive order (the sweep uses its x list).
+        self.index_buffer = self.idx
+        self.node_lo, self.node_hi = float4s(capacity), float4s(capacity)
+        self.node_clo, self.node_chi = float4s(capacity), float4s(capacity)
+        self.node_first, self.node_count = ints(capacity), ints(capacity)
+        self.node_left, self.node_mode = ints(capacity), ints(capacity)
+        self.node_axis, self.node_plane = ints(capacity), ints(capacity)
+        self.node_chunk_begin, self.node_chunk_end = ints(capacity), ints(capacity)
+        self.node_n_left = ints(capacity)
+        self.small_nodes, self.small_depth = ints(n_tri), ints(n_tri)
+        self.level_host = np.array([0, 0, 0, 0, 1, 0, 0, 0], dtype=_I32)
+        self.level = self.upload(self.level_host)
+        queue.finish()
+        t_uploaded = time.perf_counter()
+        self.phases["upload"] = t_uploaded - self.t_start
 
-    def float4s(n: int) -> cl.Buffer:
-        return buf(16 * n)
+        # Step 1: primitive bounds and the root.
+        self.n_bound_chunks = n_bound = (n_tri + CHUNK - 1) // CHUNK
+        part = float4s(4 * rounded_count(n_bound))
+        launch(kern.primitive_bounds, queue, n_bound, tri_buf, _I32(n_tri), self.prim_lo,
+                              self.prim_hi, part)
+        launch(kern.root_bounds, queue, 1, part, _I32(n_bound), _I32(n_tri), self.node_lo,
+                         self.node_hi, self.node_clo, self.node_chi, self.node_first,
+                         self.node_count, self.node_left)
+        root_lo, root_hi = np.empty(4, dtype=_F32), np.empty(4, dtype=_F32)
+        cl.enqueue_copy(queue, root_lo, self.node_lo, is_blocking=False)
+        cl.enqueue_copy(queue, root_hi, self.node_hi, is_blocking=True)
+        self.scale = _F32(_area_scale(root_lo[:3], root_hi[:3]))
+        self.phases["bounds"] = time.perf_counter() - t_uploaded
+        self.chunk_capacity = 0
+        self.chunks: cl.Buffer | None = None
 
-    t_start = time.perf_counter()
-    # Upload, and the buffers that live for the whole build.
-    tri = np.ascontiguousarray(triangles, dtype=_F32)
-    tri_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tri)
-    prim_lo, prim_hi = float4s(n_tri), float4s(n_tri)
-    idx = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.arange(n_tri, dtype=_I32))
-    idx_tmp = ints(n_tri)
-    node_lo, node_hi = float4s(capacity), float4s(capacity)
-    node_clo, node_chi = float4s(capacity), float4s(capacity)
-    node_first, node_count, node_left = ints(capacity), ints(capacity), ints(capacity)
-    node_mode, node_axis, node_plane = ints(capacity), ints(capacity), ints(capacity)
-    node_chunk_begin, node_chunk_end, node_n_left = ints(capacity), ints(capacity), ints(capacity)
-    small_nodes, small_depth = ints(n_tri), ints(n_tri)
-    level_host = np.array([0, 0, 0, 0, 1, 0, 0, 0], dtype=_I32)
-    level = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=level_host)
-    queue.finish()
-    t_uploaded = time.perf_counter()
-    phases["upload"] = t_uploaded - t_start
+    # Buffer helpers.
+    def buffer(self, nbytes: int) -> cl.Buffer:
+        return cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, max(int(nbytes), 16))
 
-    # Step 1: primitive bounds and the root.
-    n_bound_chunks = (n_tri + CHUNK - 1) // CHUNK
-    part = float4s(4 * n_bound_chunks)
-    kern.primitive_bounds(queue, (n_bound_chunks,), None, tri_buf, _I32(n_tri), prim_lo, prim_hi,
-                          part)
-    kern.root_bounds(queue, (1,), None, part, _I32(n_bound_chunks), _I32(n_tri), node_lo,
-                     node_hi, node_clo, node_chi, node_first, node_count, node_left)
-    root_lo = np.empty(4, dtype=_F32)
-    root_hi = np.empty(4, dtype=_F32)
-    cl.enqueue_copy(queue, root_lo, node_lo, is_blocking=False)
-    cl.enqueue_copy(queue, root_hi, node_hi, is_blocking=True)
-    scale = _F32(_area_scale(root_lo[:3], root_hi[:3]))
-    phases["bounds"] = time.perf_counter() - t_uploaded
+    def ints(self, n: int) -> cl.Buffer:
+        return self.buffer(4 * n)
 
-    # Per-level chunk buffers, grown on demand (their contents never outlive a level).
-    slot_capacity = 2 * n_bound_chunks + 1
-    chunk_bins = float4s(slot_capacity * 6 * options.bins)
-    chunk_capacity = 0
-    chunks = chunk_left = chunk_boxes = None
-    max_next_chunks = n_bound_chunks + 1
-    threshold = _I32(options.subtree_threshold)
-    max_leaf = _I32(options.max_leaf_size)
-    c_trav, c_isect = _F32(options.c_trav), _F32(options.c_isect)
+    def float4s(self, n: int) -> cl.Buffer:
+        return self.buffer(16 * n)
 
-    level_seconds: list[float] = []
-    depth = 0
-    while True:
-        t_level = time.perf_counter()
-        if cancel is not None and cancel.is_set():
-            raise BuildCancelled()
-        if max_next_chunks > chunk_capacity:
-            chunk_capacity = max(max_next_chunks, 2 * chunk_capacity)
-            chunks = buf(16 * chunk_capacity)
-            chunk_left = ints(chunk_capacity)
-            chunk_boxes = float4s(8 * chunk_capacity)
-        # 1. Plan: what each node of the level needs.
-        kern.plan_level(queue, (1,), None, level, _I32(depth), threshold, max_leaf, node_first,
-                        node_count, node_clo, node_chi, node_mode, node_chunk_begin,
-                        node_chunk_end, chunks, small_nodes, small_depth)
-        cl.enqueue_copy(queue, level_host, level, is_blocking=True)
-        begin, end, n_chunks = int(level_host[0]), int(level_host[1]), int(level_host[2])
-        n_level = end - begin
-        if n_level == 0:
-            break
-        if depth >= MAX_DEPTH:  # cannot happen: index splits end every branch before this
-            raise DeviceError("tree depth limit exceeded", device=device.name)
+    def upload(self, array: np.ndarray) -> cl.Buffer:
+        mf = cl.mem_flags
+        return cl.Buffer(self.device.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=array)
+
+    def run_levels(self, method: LevelMethod, cancel: threading.Event | None) -> None:
+        """The breadth-first loop: plan a level, let ``method`` split its nodes, repeat."""
+        kern, queue, options = self.kern, self.queue, self.options
+        threshold = _I32(method.subtree_threshold)
+        max_leaf = _I32(options.max_leaf_size)
+        level_seconds: list[float] = []
+        max_next_chunks = self.n_bound_chunks + 1
+        depth = 0
+        while True:
+            t_level = time.perf_counter()
+            if cancel is not None and cancel.is_set():
+                raise BuildCancelled()
+            if max_next_chunks > self.chunk_capacity:
+                # Per-level chunk buffers, grown on demand (contents never outlive a level).
+                self.chunk_capacity = max(max_next_chunks, 2 * self.chunk_capacity)
+                self.chunks = self.buffer(16 * self.chunk_capacity)
+                method.grow(self.chunk_capacity)
+            launch(kern.plan_level, queue, 1, self.level, _I32(depth), threshold, max_leaf,
+                            self.node_first, self.node_count, self.node_clo, self.node_chi,
+                            self.node_mode, self.node_chunk_begin, self.node_chunk_end,
+                            self.chunks, self.small_nodes, self.small_depth)
+            cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
+            begin, end = int(self.level_host[0]), int(self.level_host[1])
+            n_chunks = int(self.level_host[2])
+            if end == begin:
+                break
+            if depth >= MAX_DEPTH:  # cannot happen: index splits end every branch before this
+                raise DeviceError("tree depth limit exceeded", device=self.device.name)
+            method.split_level(end - begin, n_chunks)
+            # Next level: two children per splitting node, each at most its parent's chunks + 1.
+            max_next_chunks = self.n_bound_chunks + 2 * n_chunks + 1
+            depth += 1
+            level_seconds.append(time.perf_counter() - t_level)
+        self.phases["levels"] = level_seconds
+
+    def finish(self) -> BuildResult:
+        """Deferred subtrees, cost sums on the device, and the one download."""
+        kern, queue, n_tri = self.kern, self.queue, self.n_tri
+        options, scale = self.options, self.scale
+        n_level_nodes = int(self.level_host[1])  # the last (empty) level starts at the count
+        n_small = int(self.level_host[3])
+        t_sub = time.perf_counter()
+        n_nodes = n_level_nodes
+        if n_small:
+            # Small subtrees: all deferred nodes in one launch, appended after the level nodes.
+            ints, float4s = self.ints, self.float4s
+            t_lo, t_hi = float4s(2 * n_tri), float4s(2 * n_tri)
+            t_first, t_count, t_left = ints(2 * n_tri), ints(2 * n_tri), ints(2 * n_tri)
+            subtree_size, subtree_offset = ints(n_small), ints(n_small)
+            ns = _I32(n_small)
+            launch(kern.build_subtrees, queue, n_small, self.small_nodes, self.small_depth, ns,
+                                scale, _F32(options.c_trav), _F32(options.c_isect),
+                                _I32(options.max_leaf_size), self.node_first, self.node_count,
+                                self.node_lo, self.node_hi, self.idx, self.idx_tmp,
+                                self.prim_lo, self.prim_hi, t_lo, t_hi, t_first, t_count,
+                                t_left, subtree_size)
+            launch(kern.place_subtrees, queue, 1, self.level, ns, _I32(n_level_nodes),
+                                subtree_size, subtree_offset)
+            launch(kern.relocate_subtrees, queue, n_small, self.small_nodes, ns, subtree_size,
+                                   subtree_offset, t_lo, t_hi, t_first, t_count, t_left,
+                                   self.node_lo, self.node_hi, self.node_first,
+                                   self.node_count, self.node_left)
+            cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
+            n_nodes = int(self.level_host[5])
+        self.phases["subtrees"] = time.perf_counter() - t_sub
+
+        # Statistics on the device.
+        n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
+        partial = self.buffer(8 * rounded_count(n_sum_chunks))
+        launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, self.node_lo,
+                       self.node_hi, self.node_left, self.node_count, partial)
+        launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
+
+        # The one download.
+        t_down = time.perf_counter()
+        lo4 = np.empty((n_nodes, 4), dtype=_F32)
+        hi4 = np.empty((n_nodes, 4), dtype=_F32)
+        left = np.empty(n_nodes, dtype=_I32)
+        first = np.empty(n_nodes, dtype=_I32)
+        count = np.empty(n_nodes, dtype=_I32)
+        prim_index = np.empty(n_tri, dtype=_I32)
+        sums = np.empty(2, dtype=_F32)
+        for host, dev in ((lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
+                          (first, self.node_first), (count, self.node_count),
+                          (prim_index, self.index_buffer), (sums, partial)):
+            cl.enqueue_copy(queue, host, dev, is_blocking=False)
+        queue.finish()
+        t_end = time.perf_counter()
+        self.phases["download"] = t_end - t_down
+
+        right = np.where(left >= 0, left + 1, -1).astype(_I32)
+        result = BuildResult(node_min=np.ascontiguousarray(lo4[:, :3]),
+                             node_max=np.ascontiguousarray(hi4[:, :3]), left=left, right=right,
+                             first=first, count=count, prim_index=prim_index)
+        root_area = float(_half_area32(lo4[0], hi4[0], scale))
+        result.stats = {
+            "build_seconds": t_end - self.t_start,
+            "phase_seconds": self.phases,
+            "levels": len(self.phases["levels"]),
+            "small_subtrees": n_small,
+            "device": self.device.name,
+            "device_sums": {
+                "interior_area_sum": float(sums[0]) / root_area if root_area > 0 else math.nan,
+                "leaf_area_count_sum": float(sums[1]) / root_area if root_area > 0 else math.nan,
+            },
+        }
+        return result
+
+class LevelMethod:
+    """How the nodes of one planned level are split (binned or sweep)."""
+
+    subtree_threshold = 0
+
+    def grow(self, chunk_capacity: int) -> None:
+        """Reallocate per-chunk buffers for ``chunk_capacity`` chunks."""
+
+    def split_level(self, n_level: int, n_chunks: int) -> None:
+        raise NotImplementedError
+
+
+class BinnedLevels(LevelMethod):
+    """Binned SAH: bin counting, prefix-scan split evaluation, stable partition."""
+
+    def __init__(self, build: DeviceBuild) -> None:
+        self.b = build
+        self.subtree_threshold = build.options.subtree_threshold
+        # Bin slots go only to chunks of multi-chunk nodes: at most 2 per CHUNK primitives.
+        slots = 2 * build.n_bound_chunks + 1
+        self.chunk_bins = build.float4s(slots * 6 * build.options.bins)
+
+    def grow(self, chunk_capacity: int) -> None:
+        self.chunk_left = self.b.ints(chunk_capacity)
+        self.chunk_boxes = self.b.float4s(8 * chunk_capacity)
+
+    def split_level(self, n_level: int, n_chunks: int) -> None:
+        b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
         if n_chunks:
             nc = _I32(n_chunks)
             # 2. Bin counting of nodes spread over several chunks.
-            kern.bin_chunks(queue, (n_chunks,), None, chunks, node_clo, node_chi, idx, prim_lo,
-                            prim_hi, chunk_bins, nc)
+            launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_clo, b.node_chi, b.idx,
+                            b.prim_lo, b.prim_hi, self.chunk_bins, nc)
             # 3. Split evaluation: prefix scans, arg-min, leaf decision.
-            kern.evaluate_splits(queue, (n_level,), None, level, scale, c_trav, c_isect,
-                                 max_leaf, node_mode, node_axis, node_plane, node_chunk_begin,
-                                 node_chunk_end, node_first, node_count, node_lo, node_hi,
-                                 node_clo, node_chi, idx, prim_lo, prim_hi, chunks, chunk_bins)
+            launch(kern.evaluate_splits, queue, n_level, b.level, b.scale, _F32(o.c_trav),
+                                 _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode,
+                                 b.node_axis, b.node_plane, b.node_chunk_begin,
+                                 b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
+                                 b.node_hi, b.node_clo, b.node_chi, b.idx, b.prim_lo, b.prim_hi,
+                                 b.chunks, self.chunk_bins)
         # 4. Children numbered in level order.
-        kern.allocate_children(queue, (1,), None, level, node_mode, node_left)
+        launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
         if n_chunks:
             # 5.-7. Stable partition and child records.
-            kern.partition_count(queue, (n_chunks,), None, chunks, nc, node_mode, node_axis,
-                                 node_plane, node_first, node_count, node_clo, node_chi, idx,
-                                 prim_lo, prim_hi, chunk_left, chunk_boxes)
-            kern.emit_children(queue, (n_level,), None, level, node_mode, node_left,
-                               node_chunk_begin, node_chunk_end, node_first, node_count,
-                               node_lo, node_hi, node_clo, node_chi, node_n_left, chunk_left,
-                               chunk_boxes)
-            kern.partition_scatter(queue, (n_chunks,), None, chunks, nc, node_mode, node_axis,
-                                   node_plane, node_first, node_left, node_count, node_n_left,
-                                   node_clo, node_chi, idx, prim_lo, prim_hi, chunk_left, idx_tmp)
-            kern.copy_back(queue, (n_chunks,), None, chunks, nc, node_mode, idx_tmp, idx)
-        # Next level: at most two children per splitting node, each at most its parent's
-        # chunks plus one.
-        max_next_chunks = n_bound_chunks + 2 * n_chunks + 1
-        depth += 1
-        level_seconds.append(time.perf_counter() - t_level)
-    n_level_nodes = int(level_host[1])  # the last (empty) level starts at the node count
-    n_small = int(level_host[3])
-
-    # Small subtrees: all deferred nodes in one launch, then appended after the level nodes.
-    t_sub = time.perf_counter()
-    n_nodes = n_level_nodes
-    if n_small:
-        t_lo, t_hi = float4s(2 * n_tri), float4s(2 * n_tri)
-        t_first, t_count, t_left = ints(2 * n_tri), ints(2 * n_tri), ints(2 * n_tri)
-        subtree_size, subtree_offset = ints(n_small), ints(n_small)
-        ns = _I32(n_small)
-        kern.build_subtrees(queue, (n_small,), None, small_nodes, small_depth, ns, scale, c_trav,
-                            c_isect, max_leaf, node_first, node_count, node_lo, node_hi, idx,
-                            idx_tmp, prim_lo, prim_hi, t_lo, t_hi, t_first, t_count, t_left,
-                            subtree_size)
-        kern.place_subtrees(queue, (1,), None, level, ns, _I32(n_level_nodes), subtree_size,
-                            subtree_offset)
-        kern.relocate_subtrees(queue, (n_small,), None, small_nodes, ns, subtree_size,
-                               subtree_offset, t_lo, t_hi, t_first, t_count, t_left, node_lo,
-                               node_hi, node_first, node_count, node_left)
-        cl.enqueue_copy(queue, level_host, level, is_blocking=True)
-        n_nodes = int(level_host[5])
-    phases["subtrees"] = time.perf_counter() - t_sub
-
-    # Statistics on the device.
-    n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
-    partial = buf(8 * n_sum_chunks)
-    kern.node_sums(queue, (n_sum_chunks,), None, _I32(n_nodes), scale, node_lo, node_hi,
-                   node_left, node_count, partial)
-    kern.fold_sums(queue, (1,), None, _I32(n_sum_chunks), partial)
-
-    # The one download.
-    t_down = time.perf_counter()
-    lo4 = np.empty((n_nodes, 4), dtype=_F32)
-    hi4 = np.empty((n_nodes, 4), dtype=_F32)
-    left = np.empty(n_nodes, dtype=_I32)
-    first = np.empty(n_nodes, dtype=_I32)
-    count = np.empty(n_nodes, dtype=_I32)
-    prim_index = np.empty(n_tri, dtype=_I32)
-    sums = np.empty(2, dtype=_F32)
-    for host, dev in ((lo4, node_lo), (hi4, node_hi), (left, node_left), (first, node_first),
-                      (count, node_count), (prim_index, idx), (sums, partial)):
-        cl.enqueue_copy(queue, host, dev, is_blocking=False)
-    queue.finish()
-    t_end = time.perf_counter()
-    phases["download"] = t_end - t_down
-    phases["levels"] = level_seconds
-
-    right = np.where(left >= 0, left + 1, -1).astype(_I32)
-    result = BuildResult(node_min=np.ascontiguousarray(lo4[:, :3]),
-                         node_max=np.ascontiguousarray(hi4[:, :3]), left=left, right=right,
-                         first=first, count=count, prim_index=prim_index)
-    root_area = float(_half_area32(lo4[0], hi4[0], scale))
-    device_stats = {
-        "interior_area_sum": float(sums[0]) / root_area if root_area > 0 else math.nan,
-        "leaf_area_count_sum": float(sums[1]) / root_area if root_area > 0 else math.nan,
-    }
-    result.stats = {
-        "build_seconds": t_end - t_start,
-        "phase_seconds": phases,
-        "levels": len(level_seconds),
-        "small_subtrees": n_small,
-        "device": device.name,
-        "device_sums": device_stats,
-    }
-    return result
+            launch(kern.partition_count, queue, n_chunks, b.chunks, nc, b.node_mode, b.node_axis,
+                                 b.node_plane, b.node_first, b.node_count, b.node_clo,
+                                 b.node_chi, b.idx, b.prim_lo, b.prim_hi, self.chunk_left,
+                                 self.chunk_boxes)
+            launch(kern.emit_children, queue, n_level, b.level, b.node_mode, b.node_left,
+                               b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
+                               b.node_lo, b.node_hi, b.node_clo, b.node_chi, b.node_n_left,
+                               self.chunk_left, self.chunk_boxes)
+            launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, b.node_mode,
+                                   b.node_axis, b.node_plane, b.node_first, b.node_left,
+                                   b.node_count, b.node_n_left, b.node_clo, b.node_chi, b.idx,
+                                   b.prim_lo, b.prim_hi, self.chunk_left, b.idx_tmp)
+            launch(kern.copy_back, queue, n_chunks, b.chunks, nc, b.node_mode, b.idx_tmp, b.idx)
 
 
 def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:

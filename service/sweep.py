@@ -1,0 +1,81 @@
+"""The exact sweep on the device: every plane between primitives sorted by centroid.
+
+Three index lists, one per axis, are sorted once by (centroid, triangle index) and kept
+sorted within every node by stable partitions, so each level costs O(n) like the binned
+build: no per-node sort (see kernels/sweep.cl for the scans).
+
+The initial sort runs on the host (numpy's stable argsort of the float32 centroids, computed
+with the device's own formula so the order is the device's): measured at ~0.1 s per axis for
+1M triangles; a device radix sort is the next step (see README, "Not yet").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .builder import _F32, _I32, DeviceBuild, LevelMethod, launch
+
+
+def sorted_lists(triangles: np.ndarray) -> np.ndarray:
+    """(3, T) int32: triangle indices sorted by centroid on x, y, z; ties by index."""
+    lo, hi = triangles.min(axis=1), triangles.max(axis=1)
+    centroids = _F32(0.5) * lo + _F32(0.5) * hi  # float32, as box_centroid on the device
+    return np.stack([np.argsort(centroids[:, a], kind="stable") for a in range(3)]).astype(_I32)
+
+
+class SweepLevels(LevelMethod):
+    """Exact-sweep SAH over presorted lists; level by level down to the leaves."""
+
+    subtree_threshold = 0  # the subtree kernel bins; the sweep stays exact to the leaves
+
+    def __init__(self, build: DeviceBuild, triangles: np.ndarray) -> None:
+        self.b = build
+        n = build.n_tri
+        self.lists = build.upload(np.ascontiguousarray(sorted_lists(triangles)))
+        self.lists_tmp = build.ints(3 * n)
+        self.side = build.buffer(n)
+        self.left_area = build.buffer(4 * n)
+        build.index_buffer = self.lists  # list 0 holds the leaves' primitives in order
+
+    def grow(self, chunk_capacity: int) -> None:
+        b = self.b
+        self.chunk_box = b.float4s(6 * chunk_capacity)
+        self.chunk_before = b.float4s(6 * chunk_capacity)
+        self.chunk_after = b.float4s(6 * chunk_capacity)
+        self.chunk_best = b.buffer(8 * 3 * chunk_capacity)
+        self.chunk_left = b.ints(3 * chunk_capacity)
+        self.chunk_boxes = b.float4s(8 * chunk_capacity)
+
+    def split_level(self, n_level: int, n_chunks: int) -> None:
+        b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
+        nt = _I32(b.n_tri)
+        if n_chunks:
+            nc = _I32(n_chunks)
+            launch(kern.sweep_chunk_boxes, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
+                                   self.lists, b.prim_lo, b.prim_hi, self.chunk_box)
+            launch(kern.sweep_node_scan, queue, n_level, b.level, b.node_mode,
+                                 b.node_chunk_begin, b.node_chunk_end, self.chunk_box,
+                                 self.chunk_before, self.chunk_after)
+            launch(kern.sweep_chunk_eval, queue, n_chunks, b.chunks, nc, nt, b.scale,
+                                  b.node_mode, b.node_first, b.node_count, self.lists,
+                                  b.prim_lo, b.prim_hi, self.chunk_before, self.chunk_after,
+                                  self.left_area, self.chunk_best)
+            launch(kern.sweep_decide, queue, n_level, b.level, b.scale, _F32(o.c_trav),
+                              _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode, b.node_axis,
+                              b.node_plane, b.node_chunk_begin, b.node_chunk_end, b.node_count,
+                              b.node_lo, b.node_hi, self.chunk_best)
+        launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
+        if n_chunks:
+            launch(kern.sweep_mark, queue, n_chunks, b.chunks, nc, nt, b.node_mode, b.node_axis,
+                            b.node_plane, b.node_first, b.node_count, self.lists, self.side)
+            launch(kern.sweep_count, queue, n_chunks, b.chunks, nc, nt, b.node_mode, self.lists,
+                             self.side, b.prim_lo, b.prim_hi, self.chunk_left, self.chunk_boxes)
+            launch(kern.sweep_emit, queue, n_level, b.level, b.node_mode, b.node_left,
+                            b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
+                            b.node_lo, b.node_hi, b.node_clo, b.node_chi, b.node_n_left,
+                            self.chunk_left, self.chunk_boxes)
+            launch(kern.sweep_scatter, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
+                               b.node_first, b.node_n_left, self.lists, self.side,
+                               self.chunk_left, self.lists_tmp)
+            launch(kern.sweep_copy_back, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
+                                 self.lists_tmp, self.lists)
