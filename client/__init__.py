@@ -1,10 +1,49 @@
-"""clbvh client library: httpx + numpy only; never imports clbvh.service.
+"""clbvh client library: build BVHs on a clbvh service and use them locally.
 
-This first stage holds the wire format and ``BVH``; the HTTP clients follow.
+Needs httpx and numpy only; it never imports ``clbvh.service``, pyopencl or trimesh (trimesh
+meshes are accepted by duck typing: anything with ``.vertices`` and ``.faces``).
+
+>>> from clbvh.client import Client  # doctest: +SKIP
+>>> with Client("http://127.0.0.1:8000") as client:  # doctest: +SKIP
+...     bvh = client.build("bunny.ply", max_leaf_size=4)
+...     bvh.save("bunny.clbvh")
 """
 
+from ._base import RetryPolicy
+from .aio import AsyncClient
 from .bvh import BVH
-from .errors import ClbvhClientError, FormatError
+from .errors import (
+    ClbvhClientError,
+    FormatError,
+    MeshInputError,
+    MeshRejected,
+    OptionRejected,
+    PayloadTooLarge,
+    RequestTimeout,
+    ServiceBusy,
+    ServiceError,
+    TransportError,
+    Unauthorized,
+)
+from .sync import Client
 from .wire import decode, encode
 
-__all__ = ["BVH", "ClbvhClientError", "FormatError", "decode", "encode"]
+__all__ = [
+    "BVH",
+    "AsyncClient",
+    "ClbvhClientError",
+    "Client",
+    "FormatError",
+    "MeshInputError",
+    "MeshRejected",
+    "OptionRejected",
+    "PayloadTooLarge",
+    "RequestTimeout",
+    "RetryPolicy",
+    "ServiceBusy",
+    "ServiceError",
+    "TransportError",
+    "Unauthorized",
+    "decode",
+    "encode",
+]

@@ -97,13 +97,19 @@ class BVH:
         return int(np.count_nonzero(self.left == -1))
 
     def intersect(
-        self, origins: np.ndarray, directions: np.ndarray, triangles: object
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        triangles: object,
+        *,
+        t_max: float | np.ndarray = np.inf,
     ) -> dict[str, np.ndarray]:
         """Closest hits of rays against the tree's triangles (numpy, ``client/intersect.py``).
 
         ``triangles`` are the input the tree was built from, as any in-memory mesh the
         client accepts ((T,3,3) array, ``(vertices, faces)``, an object with ``.vertices``
-        and ``.faces``). Returns ``t`` (inf for a miss), ``prim`` (-1 for a miss),
+        and ``.faces``); with ``drop_invalid`` builds, only the kept triangles. Hits beyond
+        ``t_max`` are ignored. Returns ``t`` (inf for a miss), ``prim`` (-1 for a miss),
         ``node_visits`` and ``tri_tests`` per ray.
         """
         from ._base import mesh_triangles  # lazy: _base imports this module
@@ -118,7 +124,7 @@ class BVH:
         return closest_hit(
             self.node_min, self.node_max, self.left, self.right, self.first, self.count,
             self.prim_index, triangle_array,
-            np.asarray(origins), np.asarray(directions),
+            np.asarray(origins), np.asarray(directions), t_max=t_max,
         )
 
     def __repr__(self) -> str:

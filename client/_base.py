@@ -1,0 +1,378 @@
+"""What the sync and async clients share: request building, response parsing, retry policy.
+
+Everything here is free of I/O (no sockets, no sleeping), so ``Client`` and ``AsyncClient``
+are thin loops around it and behave identically by construction.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import os
+import random
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from . import wire
+from .bvh import BVH
+from .errors import (
+    MESH_ERROR_KINDS,
+    OPTION_ERROR_KIND,
+    FormatError,
+    MeshInputError,
+    MeshRejected,
+    OptionRejected,
+    PayloadTooLarge,
+    RequestTimeout,
+    ServiceBusy,
+    ServiceError,
+    TransportError,
+    Unauthorized,
+)
+
+DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+#: Builds of large meshes take a while on CPU devices: generous read, short connect.
+DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=10.0)
+#: ``Content-Type`` of a mesh file (its format travels as ``?format=<suffix>``).
+FILE_MEDIA_TYPE = "application/octet-stream"
+#: Status codes worth retrying: the service says "busy, come back later".
+RETRY_STATUSES = frozenset({503})
+
+
+def _user_agent() -> str:
+    try:
+        from importlib.metadata import version
+
+        return f"clbvh-client/{version('clbvh')}"
+    except Exception:  # not installed as a distribution (e.g. a source checkout)
+        return "clbvh-client"
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """How long to keep asking a busy (503) service before raising ``ServiceBusy``.
+
+    The wait before retry *k* (0-based) is the service's ``Retry-After`` when given,
+    otherwise ``backoff · 2^k`` capped at ``max_backoff``; plus up to ``jitter`` of it at
+    random, so that many clients told the same ``Retry-After`` do not return in lockstep.
+    The client gives up after ``retries`` retries, or as soon as the next wait would end
+    more than ``total`` seconds after the first attempt started.
+    """
+
+    retries: int = 4
+    backoff: float = 0.5
+    max_backoff: float = 30.0
+    total: float = 120.0
+    jitter: float = 0.1
+
+    def delay(self, attempt: int, retry_after: float | None, elapsed: float,
+              rand: float | None = None) -> float | None:
+        """Seconds to wait before retry number ``attempt`` (0-based), or None to give up."""
+        if attempt >= self.retries:
+            return None
+        if retry_after is not None:
+            wait = max(0.0, retry_after)
+        else:
+            wait = min(self.max_backoff, self.backoff * 2.0**attempt)
+        wait *= 1.0 + self.jitter * (random.random() if rand is None else rand)
+        if elapsed + wait > self.total:
+            return None
+        return wait
+
+
+DEFAULT_RETRY_POLICY = RetryPolicy()
+
+
+# ---------------------------------------------------------------------------------------
+# meshes -> request bodies
+
+
+def mesh_triangles(mesh: object) -> np.ndarray:
+    """An in-memory mesh as contiguous little-endian float32 (T,3,3) triangles.
+
+    Accepts an object with ``.vertices`` (V,3) and ``.faces`` (F,3) (e.g. ``trimesh.Trimesh``,
+    duck-typed so trimesh is never imported), a ``(vertices, faces)`` tuple, or anything
+    array-like of shape (T,3,3). Raises :class:`MeshInputError` before anything is sent.
+    """
+    if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):
+        return _indexed_triangles(mesh.vertices, mesh.faces)
+    if isinstance(mesh, tuple) and len(mesh) == 2:
+        return _indexed_triangles(*mesh)
+    try:
+        array = np.asarray(mesh)
+    except (TypeError, ValueError) as exc:
+        raise MeshInputError(f"cannot read {type(mesh).__name__} as triangles: {exc}") from exc
+    if array.dtype.kind not in "iuf" or array.ndim != 3 or array.shape[1:] != (3, 3):
+        raise MeshInputError(
+            f"triangles must be a numeric (T, 3, 3) array, got shape {array.shape} of "
+            f"{array.dtype}; pass indexed meshes as a (vertices, faces) tuple"
+        )
+    return np.ascontiguousarray(array, dtype="<f4")
+
+
+def _indexed_triangles(vertices: object, faces: object) -> np.ndarray:
+    vertex_array = np.asarray(vertices)
+    face_array = np.asarray(faces)
+    if vertex_array.dtype.kind not in "iuf" or vertex_array.ndim != 2 or (
+        vertex_array.shape[1] != 3
+    ):
+        raise MeshInputError(f"vertices must be numeric (V, 3), got {vertex_array.shape} of "
+                             f"{vertex_array.dtype}")
+    if face_array.dtype.kind not in "iu" or face_array.ndim != 2 or face_array.shape[1] != 3:
+        raise MeshInputError(f"faces must be integer (F, 3), got {face_array.shape} of "
+                             f"{face_array.dtype}")
+    if face_array.size and (face_array.min() < 0 or face_array.max() >= len(vertex_array)):
+        # Checked here because numpy would wrap negative indices around silently.
+        raise MeshInputError(
+            f"face indices must lie in [0, {len(vertex_array)}), got "
+            f"[{face_array.min()}, {face_array.max()}]"
+        )
+    return np.ascontiguousarray(vertex_array[face_array], dtype="<f4")
+
+
+@dataclass(frozen=True)
+class MeshBody:
+    """A mesh ready to send: the body, its content type and query parameters."""
+
+    content: bytes
+    content_type: str
+    params: dict[str, str] = field(default_factory=dict)
+
+
+def mesh_body(mesh: object) -> MeshBody:
+    """The request body for ``mesh``: a file's bytes with ``?format=``, or raw triangles.
+
+    Paths (``str`` or ``os.PathLike``) are sent verbatim with their suffix as the format,
+    except ``.npy`` files, which hold (T,3,3) triangles and are sent as raw triangles.
+    """
+    if isinstance(mesh, str | os.PathLike):
+        path = Path(mesh)
+        suffix = path.suffix.lower().lstrip(".")
+        if suffix == "npy":
+            return _triangle_body(np.load(path, allow_pickle=False))
+        params = {"format": suffix} if suffix else {}
+        return MeshBody(path.read_bytes(), FILE_MEDIA_TYPE, params)
+    if isinstance(mesh, bytes | bytearray | memoryview):
+        raise MeshInputError(
+            "raw bytes are ambiguous: pass a path, a (T, 3, 3) array or (vertices, faces)"
+        )
+    return _triangle_body(mesh)
+
+
+def _triangle_body(mesh: object) -> MeshBody:
+    triangles = mesh_triangles(mesh)
+    return MeshBody(wire.triangles_to_bytes(triangles), wire.TRIANGLES_MEDIA_TYPE)
+
+
+def option_params(options: Mapping[str, object]) -> dict[str, str]:
+    """Build options as query parameters; ``None`` means "the service's default"."""
+    params: dict[str, str] = {}
+    for name, value in options.items():
+        if value is None:
+            continue
+        if isinstance(value, bool):
+            params[name] = "true" if value else "false"
+        elif isinstance(value, np.generic):
+            params[name] = str(value.item())
+        else:
+            params[name] = str(value)
+    return params
+
+
+# ---------------------------------------------------------------------------------------
+# requests and responses
+
+
+@dataclass(frozen=True)
+class RequestSpec:
+    """One logical request; the clients send it, re-sending it on 503 if ``retry``."""
+
+    method: str
+    path: str
+    params: dict[str, str] = field(default_factory=dict)
+    headers: dict[str, str] = field(default_factory=dict)
+    content: bytes | None = None
+    retry: bool = True
+
+
+def parse_retry_after(value: str | None, now: float | None = None) -> float | None:
+    """``Retry-After`` in seconds: delta-seconds or an HTTP-date; None if absent or invalid."""
+    if value is None:
+        return None
+    value = value.strip()
+    try:
+        seconds = float(value)
+    except ValueError:
+        try:
+            when = email.utils.parsedate_to_datetime(value)
+        except (TypeError, ValueError):
+            return None
+        seconds = when.timestamp() - (time.time() if now is None else now)
+    if seconds != seconds:  # NaN
+        return None
+    return max(0.0, seconds)
+
+
+def _validation_message(detail: object) -> tuple[str, bool]:
+    """FastAPI's default error ``detail``: its text, and whether it is about query params."""
+    if isinstance(detail, list):
+        parts, all_query = [], bool(detail)
+        for item in detail:
+            if isinstance(item, Mapping):
+                location = [str(p) for p in item.get("loc", [])]
+                all_query &= bool(location) and location[0] == "query"
+                parts.append(f"{'.'.join(location[1:]) or 'request'}: {item.get('msg', item)}")
+            else:
+                all_query = False
+                parts.append(str(item))
+        return "; ".join(parts), all_query
+    return str(detail), False
+
+
+def error_from_response(response: httpx.Response) -> ServiceError:
+    """The typed exception for a non-2xx response (mapping: ``client/errors.py``)."""
+    status = response.status_code
+    try:
+        parsed = response.json()
+    except ValueError:
+        parsed = None
+    about_query = False
+    body: Mapping[str, object] | str
+    if isinstance(parsed, dict) and isinstance(parsed.get("error"), str):
+        body, kind = parsed, parsed["error"]
+        message = str(parsed.get("message") or response.reason_phrase)
+    elif isinstance(parsed, dict) and "detail" in parsed:  # FastAPI's own errors
+        body, kind = parsed, "request_validation" if status == 422 else "http_error"
+        message, about_query = _validation_message(parsed["detail"])
+    else:
+        body, kind = response.text, "unknown"
+        message = response.text.strip()[:300] or response.reason_phrase
+
+    if status == 401 or kind == "unauthorized":
+        return Unauthorized(status, kind, message, body)
+    if status == 413:
+        return PayloadTooLarge(status, kind, message, body)
+    if status == 503 or kind == "busy":
+        retry_after = parse_retry_after(response.headers.get("Retry-After"))
+        if retry_after is None and isinstance(body, Mapping):
+            candidate = body.get("retry_after")
+            if isinstance(candidate, int | float) and not isinstance(candidate, bool):
+                retry_after = max(0.0, float(candidate))
+        return ServiceBusy(status, kind, message, body, retry_after=retry_after)
+    if 400 <= status < 500:
+        if kind == OPTION_ERROR_KIND or (kind == "request_validation" and about_query):
+            return OptionRejected(status, kind, message, body)
+        if kind in MESH_ERROR_KINDS:
+            return MeshRejected(status, kind, message, body)
+    return ServiceError(status, kind, message, body)
+
+
+def _media_type(response: httpx.Response) -> str:
+    return response.headers.get("Content-Type", "").split(";")[0].strip().lower()
+
+
+class ClientCore:
+    """Configuration plus the request/response halves of every endpoint (no I/O)."""
+
+    def __init__(self, base_url: str, *, api_key: str | None,
+                 retries: int | RetryPolicy) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        self.retry_policy = retries if isinstance(retries, RetryPolicy) else RetryPolicy(
+            retries=int(retries)
+        )
+
+    def http_options(self, timeout: float | httpx.Timeout | None,
+                     headers: Mapping[str, str] | None) -> dict[str, object]:
+        """Keyword arguments for ``httpx.Client``/``httpx.AsyncClient``."""
+        merged = {"User-Agent": _user_agent()}
+        if self.api_key:
+            merged["Authorization"] = f"Bearer {self.api_key}"
+        merged.update(headers or {})
+        return {"base_url": self.base_url, "timeout": timeout, "headers": merged}
+
+    # -- requests ------------------------------------------------------------------------
+
+    def build_request(self, mesh: object, options: Mapping[str, object],
+                      *, stats_only: bool = False) -> RequestSpec:
+        body = mesh_body(mesh)
+        params = {**body.params, **option_params(options)}
+        accept = "application/json" if stats_only else wire.BVH_MEDIA_TYPE
+        return RequestSpec(
+            "POST", "/v1/bvh", params=params,
+            headers={"Content-Type": body.content_type, "Accept": accept},
+            content=body.content,
+        )
+
+    def devices_request(self) -> RequestSpec:
+        return RequestSpec("GET", "/v1/devices", headers={"Accept": "application/json"})
+
+    def health_request(self) -> RequestSpec:
+        # A health probe reports the state now: no retrying a 503.
+        return RequestSpec("GET", "/health", headers={"Accept": "application/json"},
+                           retry=False)
+
+    def describe(self, spec: RequestSpec) -> str:
+        return f"{spec.method} {self.base_url}{spec.path}"
+
+    # -- responses -----------------------------------------------------------------------
+
+    def retry_delay(self, spec: RequestSpec, response: httpx.Response, attempt: int,
+                    elapsed: float) -> float | None:
+        """Seconds to wait before re-sending ``spec``, or None to stop and handle ``response``."""
+        if not spec.retry or response.status_code not in RETRY_STATUSES:
+            return None
+        retry_after = parse_retry_after(response.headers.get("Retry-After"))
+        return self.retry_policy.delay(attempt, retry_after, elapsed)
+
+    @staticmethod
+    def check(response: httpx.Response) -> httpx.Response:
+        if not response.is_success:
+            raise error_from_response(response)
+        return response
+
+    @staticmethod
+    def parse_build(response: httpx.Response) -> BVH:
+        media_type = _media_type(response)
+        if media_type not in (wire.BVH_MEDIA_TYPE, FILE_MEDIA_TYPE, ""):
+            raise FormatError(
+                f"expected {wire.BVH_MEDIA_TYPE} from the service, got {media_type!r}"
+            )
+        return BVH.from_bytes(response.content)
+
+    @staticmethod
+    def parse_json(response: httpx.Response) -> object:
+        try:
+            return response.json()
+        except ValueError as exc:
+            raise FormatError(
+                f"expected JSON from {response.request.url.path}, got {_media_type(response)!r}"
+            ) from exc
+
+    def parse_stats(self, response: httpx.Response) -> dict[str, object]:
+        stats = self.parse_json(response)
+        if not isinstance(stats, dict):
+            raise FormatError(f"statistics must be a JSON object, got {type(stats).__name__}")
+        return stats
+
+    def parse_devices(self, response: httpx.Response) -> list[dict[str, object]]:
+        devices = self.parse_json(response)
+        if isinstance(devices, dict) and isinstance(devices.get("devices"), list):
+            devices = devices["devices"]  # tolerate an enveloped list
+        if not isinstance(devices, list):
+            raise FormatError(f"expected a list of devices, got {type(devices).__name__}")
+        return devices
+
+    def parse_health(self, response: httpx.Response) -> dict[str, object]:
+        health = self.parse_json(response)
+        return health if isinstance(health, dict) else {"status": health}
+
+
+def transport_error(description: str, exc: httpx.RequestError) -> TransportError:
+    """Our exception for an httpx request failure (the original stays as ``__cause__``)."""
+    kind = RequestTimeout if isinstance(exc, httpx.TimeoutException) else TransportError
+    return kind(f"{description}: {type(exc).__name__}: {exc}")

@@ -1,0 +1,104 @@
+"""``Client``: the blocking HTTP client (all protocol logic lives in ``_base``)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from types import TracebackType
+
+import httpx
+
+from ._base import (
+    DEFAULT_BASE_URL,
+    DEFAULT_RETRY_POLICY,
+    DEFAULT_TIMEOUT,
+    ClientCore,
+    RequestSpec,
+    RetryPolicy,
+    transport_error,
+)
+from .bvh import BVH
+
+
+class Client:
+    """Build BVHs on a clbvh service.
+
+    >>> with Client("http://127.0.0.1:8000") as client:  # doctest: +SKIP
+    ...     bvh = client.build("bunny.ply", max_leaf_size=4)
+
+    ``retries`` is a retry count or a :class:`RetryPolicy` (503 only: other errors are not
+    transient). ``transport`` is any ``httpx.BaseTransport``, e.g. ``httpx.MockTransport``
+    in tests. Not thread-safe to reconfigure, safe to share for requests (like httpx).
+    """
+
+    def __init__(
+        self,
+        base_url: str = DEFAULT_BASE_URL,
+        *,
+        timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT,
+        api_key: str | None = None,
+        retries: int | RetryPolicy = DEFAULT_RETRY_POLICY,
+        transport: httpx.BaseTransport | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        self._core = ClientCore(base_url, api_key=api_key, retries=retries)
+        self._http = httpx.Client(transport=transport, **self._core.http_options(timeout, headers))
+        #: Injectable for tests: how to wait between retries, and the clock that bounds them.
+        self._sleep: Callable[[float], None] = time.sleep
+        self._clock: Callable[[], float] = time.monotonic
+
+    @property
+    def base_url(self) -> str:
+        return self._core.base_url
+
+    def build(self, mesh: object, /, **options: object) -> BVH:
+        """Build a BVH over ``mesh`` (path, (T,3,3) array, ``(vertices, faces)`` or trimesh).
+
+        Options (``bins``, ``method``, ``c_trav``, ``c_isect``, ``max_leaf_size``,
+        ``drop_invalid``, …) are sent as query parameters and validated by the service.
+        """
+        response = self._send(self._core.build_request(mesh, options))
+        return self._core.parse_build(response)
+
+    def stats(self, mesh: object, /, **options: object) -> dict[str, object]:
+        """Only the statistics of the build (the tree itself is not transferred)."""
+        response = self._send(self._core.build_request(mesh, options, stats_only=True))
+        return self._core.parse_stats(response)
+
+    def devices(self) -> list[dict[str, object]]:
+        """The service's OpenCL devices as it reports them."""
+        return self._core.parse_devices(self._send(self._core.devices_request()))
+
+    def health(self) -> dict[str, object]:
+        """The liveness document of ``GET /health`` (raises if the service is unhealthy)."""
+        return self._core.parse_health(self._send(self._core.health_request()))
+
+    def _send(self, spec: RequestSpec) -> httpx.Response:
+        started = self._clock()
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(
+                    spec.method, spec.path, params=spec.params, headers=spec.headers,
+                    content=spec.content,
+                )
+            except httpx.RequestError as exc:
+                raise transport_error(self._core.describe(spec), exc) from exc
+            delay = self._core.retry_delay(spec, response, attempt, self._clock() - started)
+            if delay is None:
+                return self._core.check(response)
+            self._sleep(delay)
+            attempt += 1
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 traceback: TracebackType | None) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Client({self.base_url!r})"
