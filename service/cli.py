@@ -20,7 +20,7 @@ import numpy as np
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 #: Summary lines of ``clbvh build`` without ``--json`` (when the engine reports them).
-_SUMMARY_KEYS = ("triangles", "dropped_triangles", "nodes", "leaves", "depth", "max_depth",
+_SUMMARY_KEYS = ("triangles", "dropped_triangles", "node_count", "leaf_count", "max_depth",
                  "sah_cost", "build_seconds", "device")
 
 
