@@ -7,6 +7,7 @@ are thin loops around it and behave identically by construction.
 from __future__ import annotations
 
 import email.utils
+import functools
 import os
 import random
 import time
@@ -43,6 +44,7 @@ FILE_MEDIA_TYPE = "application/octet-stream"
 RETRY_STATUSES = frozenset({503})
 
 
+@functools.cache
 def _user_agent() -> str:
     try:
         from importlib.metadata import version
