@@ -11,8 +11,8 @@
 #include "bins.h"
 
 __kernel void bin_chunks(__global const int4 *chunks, __global const float4 *node_clo, __global const float4 *node_chi,
-                         __global const int *idx, __global const float4 *prim_lo,
-                         __global const float4 *prim_hi, __global float4 *chunk_bins,
+                         __global const float4 *pos_lo, __global const float4 *pos_hi,
+                         __global float4 *chunk_bins,
                          int n_chunks) {
     int c = get_global_id(0);
     if (c >= n_chunks) return;
@@ -22,7 +22,7 @@ __kernel void bin_chunks(__global const int4 *chunks, __global const float4 *nod
     float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
     int bin_n[3 * BINS];
     clear_bins(bin_lo, bin_hi, bin_n);
-    accumulate_bins(idx, chunk.y, chunk.z, prim_lo, prim_hi, node_clo[node], node_chi[node],
+    accumulate_bins(chunk.y, chunk.z, pos_lo, pos_hi, node_clo[node], node_chi[node],
                     bin_lo, bin_hi, bin_n);
     __global float4 *out = chunk_bins + (size_t)chunk.w * 6 * BINS;
     for (int k = 0; k < 3 * BINS; ++k) {

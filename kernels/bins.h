@@ -7,16 +7,16 @@ inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n) {
     }
 }
 
-/* Add the primitives idx[begin..end) to the bins. Axes with zero centroid extent are skipped:
- * every centroid would land in bin 0, and no plane there can separate anything. */
-inline void accumulate_bins(__global const int *idx, int begin, int end,
-                            __global const float4 *prim_lo, __global const float4 *prim_hi,
+/* Add the primitives at positions [begin, end) to the bins (box arrays in position order:
+ * they move with the partition, so every read here is sequential). Axes with zero centroid
+ * extent are skipped: every centroid would land in bin 0, and no plane there separates. */
+inline void accumulate_bins(int begin, int end,
+                            __global const float4 *pos_lo, __global const float4 *pos_hi,
                             float4 c_lo, float4 c_hi, float4 *bin_lo, float4 *bin_hi,
                             int *bin_n) {
     float4 extent = c_hi - c_lo;
     for (int j = begin; j < end; ++j) {
-        int p = idx[j];
-        float4 lo = prim_lo[p], hi = prim_hi[p];
+        float4 lo = pos_lo[j], hi = pos_hi[j];
         float4 c = box_centroid(lo, hi);
         for (int axis = 0; axis < 3; ++axis) {
             float ext = axis_of(extent, axis);

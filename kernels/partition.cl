@@ -5,8 +5,10 @@
  *                     centroid boxes of both sides;
  *   emit_children     per node: exclusive scan of its chunks' left counts, fold of the
  *                     chunk boxes, the two child records;
- *   partition_scatter per chunk: each primitive to its side, in order, into idx_tmp;
- *   copy_back         per chunk: idx_tmp back into idx for the next level.
+ *   partition_scatter per chunk: each primitive (index and box) to its side, in order,
+ *                     into the tmp arrays;
+ *   copy_back         per chunk: the tmp arrays back, for the next level.
+ * The boxes travel with the indices so that every later pass reads them sequentially.
  */
 #include "common.h"
 
@@ -25,8 +27,7 @@ __kernel void partition_count(__global const int4 *chunks, int n_chunks,
                               __global const int *node_plane, __global const int *node_first,
                               __global const int *node_count,
                               __global const float4 *node_clo, __global const float4 *node_chi,
-                              __global const int *idx, __global const float4 *prim_lo,
-                              __global const float4 *prim_hi,
+                              __global const float4 *pos_lo, __global const float4 *pos_hi,
                               __global int *chunk_left, __global float4 *chunk_boxes) {
     int c = get_global_id(0);
     if (c >= n_chunks) return;
@@ -40,8 +41,7 @@ __kernel void partition_count(__global const int4 *chunks, int n_chunks,
     float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
     int n_left = 0;
     for (int j = chunk.y; j < chunk.z; ++j) {
-        int p = idx[j];
-        float4 lo = prim_lo[p], hi = prim_hi[p];
+        float4 lo = pos_lo[j], hi = pos_hi[j];
         float4 cen = box_centroid(lo, hi);
         if (goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi)) {
             ++n_left;
@@ -91,9 +91,10 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks,
                                 __global const int *node_left, __global const int *node_count,
                                 __global const int *node_n_left,
                                 __global const float4 *node_clo, __global const float4 *node_chi,
-                                __global const int *idx, __global const float4 *prim_lo,
-                                __global const float4 *prim_hi, __global const int *chunk_left,
-                                __global int *idx_tmp) {
+                                __global const int *idx, __global const float4 *pos_lo,
+                                __global const float4 *pos_hi, __global const int *chunk_left,
+                                __global int *idx_tmp, __global float4 *tmp_lo,
+                                __global float4 *tmp_hi) {
     int c = get_global_id(0);
     if (c >= n_chunks) return;
     int4 chunk = chunks[c];
@@ -109,19 +110,24 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks,
     int to_left = first + chunk_left[c];
     int to_right = first + n_left + (chunk.y - first - chunk_left[c]);
     for (int j = chunk.y; j < chunk.z; ++j) {
-        int p = idx[j];
-        if (goes_left(mode, axis, plane, j, first, n, prim_lo[p], prim_hi[p], c_lo, c_hi))
-            idx_tmp[to_left++] = p;
-        else
-            idx_tmp[to_right++] = p;
+        float4 lo = pos_lo[j], hi = pos_hi[j];
+        int to = goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi) ? to_left++
+                                                                               : to_right++;
+        idx_tmp[to] = idx[j];
+        tmp_lo[to] = lo;
+        tmp_hi[to] = hi;
     }
 }
 
 __kernel void copy_back(__global const int4 *chunks, int n_chunks, __global const int *node_mode,
-                        __global const int *idx_tmp, __global int *idx) {
+                        __global const int *idx_tmp, __global const float4 *tmp_lo,
+                        __global const float4 *tmp_hi, __global int *idx,
+                        __global float4 *pos_lo, __global float4 *pos_hi) {
     int c = get_global_id(0);
     if (c >= n_chunks) return;
     int4 chunk = chunks[c];
     if (!is_split(node_mode[chunk.x])) return;
-    for (int j = chunk.y; j < chunk.z; ++j) idx[j] = idx_tmp[j];
+    for (int j = chunk.y; j < chunk.z; ++j) {
+        idx[j] = idx_tmp[j]; pos_lo[j] = tmp_lo[j]; pos_hi[j] = tmp_hi[j];
+    }
 }

@@ -14,8 +14,8 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
                               __global const int *node_first, __global const int *node_count,
                               __global const float4 *node_lo, __global const float4 *node_hi,
                               __global const float4 *node_clo, __global const float4 *node_chi,
-                              __global const int *idx, __global const float4 *prim_lo,
-                              __global const float4 *prim_hi, __global const int4 *chunks,
+                              __global const float4 *pos_lo, __global const float4 *pos_hi,
+                              __global const int4 *chunks,
                               __global const float4 *chunk_bins) {
     int i = level[0] + get_global_id(0);
     if (i >= level[1] || node_mode[i] != MODE_BIN) return;
@@ -26,7 +26,7 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
     float4 c_lo = node_clo[i], c_hi = node_chi[i];
     if (c_end - c_begin == 1) {
         int first = node_first[i];
-        accumulate_bins(idx, first, first + node_count[i], prim_lo, prim_hi, c_lo, c_hi,
+        accumulate_bins(first, first + node_count[i], pos_lo, pos_hi, c_lo, c_hi,
                         bin_lo, bin_hi, bin_n);
     } else {
         // Merge the per-chunk histograms of bin_chunks, in chunk order.

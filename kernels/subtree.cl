@@ -18,7 +18,8 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                              __global const int *node_first, __global const int *node_count,
                              __global const float4 *node_lo, __global const float4 *node_hi,
                              __global int *idx, __global int *idx_tmp,
-                             __global const float4 *prim_lo, __global const float4 *prim_hi,
+                             __global float4 *pos_lo, __global float4 *pos_hi,
+                             __global float4 *tmp_lo, __global float4 *tmp_hi,
                              __global float4 *t_lo, __global float4 *t_hi,
                              __global int *t_first, __global int *t_count, __global int *t_left,
                              __global int *subtree_size) {
@@ -44,7 +45,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         // Centroid bounds of the node.
         float4 c_lo = empty_lo(), c_hi = empty_hi();
         for (int j = first; j < first + n; ++j) {
-            float4 c = box_centroid(prim_lo[idx[j]], prim_hi[idx[j]]);
+            float4 c = box_centroid(pos_lo[j], pos_hi[j]);
             c_lo = fmin(c_lo, c); c_hi = fmax(c_hi, c);
         }
         float4 extent = c_hi - c_lo;
@@ -53,7 +54,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
             mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
         } else {
             clear_bins(bin_lo, bin_hi, bin_n);
-            accumulate_bins(idx, first, first + n, prim_lo, prim_hi, c_lo, c_hi, bin_lo, bin_hi, bin_n);
+            accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, c_hi, bin_lo, bin_hi, bin_n);
             float best = best_bin_plane(bin_lo, bin_hi, bin_n, extent, area_scale, &axis, &plane);
             mode = split_decision(n, axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
                                   c_trav, c_isect, max_leaf);
@@ -67,19 +68,21 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         for (int pass = 0; pass < 2; ++pass) {
             int out = pass == 0 ? first : first + n_left;
             for (int j = first; j < first + n; ++j) {
-                int p = idx[j];
-                float4 lo = prim_lo[p], hi = prim_hi[p];
+                float4 lo = pos_lo[j], hi = pos_hi[j];
                 int left = mode == MODE_MEDIAN
                     ? (j - first < n / 2)
                     : bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, ext_c) <= plane;
                 if (left != (pass == 0)) continue;
-                idx_tmp[out++] = p;
+                idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
+                ++out;
                 if (pass == 0) { llo = fmin(llo, lo); lhi = fmax(lhi, hi); }
                 else { rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); }
             }
             if (pass == 0) n_left = out - first;
         }
-        for (int j = first; j < first + n; ++j) idx[j] = idx_tmp[j];
+        for (int j = first; j < first + n; ++j) {
+            idx[j] = idx_tmp[j]; pos_lo[j] = tmp_lo[j]; pos_hi[j] = tmp_hi[j];
+        }
         // Children: adjacent local slots; push the right one first so the left is next.
         int child = used;
         used += 2;

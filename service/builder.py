@@ -109,7 +109,7 @@ def kernels_for(device: Device, bins: int) -> _Kernels:
 #: Work-group size of every parallel launch. PoCL compiles a kernel once per local size, so
 #: a fixed size (with the global size rounded up; kernels check their bounds) compiles each
 #: kernel once instead of once per level shape.
-LOCAL_SIZE = 8
+LOCAL_SIZE = 1
 
 
 def launch(kernel: cl.Kernel, queue: cl.CommandQueue, n: int, *args: object) -> cl.Event:
@@ -164,7 +164,10 @@ class DeviceBuild:
         tri = np.ascontiguousarray(triangles, dtype=_F32)
         mf = cl.mem_flags
         tri_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tri)
+        # Primitive boxes. The binned method keeps them in position order (they move with
+        # idx through the partitions); the sweep keeps them in triangle order.
         self.prim_lo, self.prim_hi = float4s(n_tri), float4s(n_tri)
+        self.tmp_lo, self.tmp_hi = float4s(n_tri), float4s(n_tri)
         self.idx = self.upload(np.arange(n_tri, dtype=_I32))
         self.idx_tmp = ints(n_tri)
         #: Whose first n_tri ints are the final primitive order (the sweep uses its x list).
@@ -267,7 +270,8 @@ class DeviceBuild:
                                 scale, _F32(options.c_trav), _F32(options.c_isect),
                                 _I32(options.max_leaf_size), self.node_first, self.node_count,
                                 self.node_lo, self.node_hi, self.idx, self.idx_tmp,
-                                self.prim_lo, self.prim_hi, t_lo, t_hi, t_first, t_count,
+                                self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi, t_lo,
+                                t_hi, t_first, t_count,
                                 t_left, subtree_size)
             launch(kern.place_subtrees, queue, 1, self.level, ns, _I32(n_level_nodes),
                                 subtree_size, subtree_offset)
@@ -352,14 +356,14 @@ class BinnedLevels(LevelMethod):
         if n_chunks:
             nc = _I32(n_chunks)
             # 2. Bin counting of nodes spread over several chunks.
-            launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_clo, b.node_chi, b.idx,
-                            b.prim_lo, b.prim_hi, self.chunk_bins, nc)
+            launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_clo, b.node_chi,
+                   b.prim_lo, b.prim_hi, self.chunk_bins, nc)
             # 3. Split evaluation: prefix scans, arg-min, leaf decision.
             launch(kern.evaluate_splits, queue, n_level, b.level, b.scale, _F32(o.c_trav),
                                  _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode,
                                  b.node_axis, b.node_plane, b.node_chunk_begin,
                                  b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
-                                 b.node_hi, b.node_clo, b.node_chi, b.idx, b.prim_lo, b.prim_hi,
+                                 b.node_hi, b.node_clo, b.node_chi, b.prim_lo, b.prim_hi,
                                  b.chunks, self.chunk_bins)
         # 4. Children numbered in level order.
         launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
@@ -367,7 +371,7 @@ class BinnedLevels(LevelMethod):
             # 5.-7. Stable partition and child records.
             launch(kern.partition_count, queue, n_chunks, b.chunks, nc, b.node_mode, b.node_axis,
                                  b.node_plane, b.node_first, b.node_count, b.node_clo,
-                                 b.node_chi, b.idx, b.prim_lo, b.prim_hi, self.chunk_left,
+                                 b.node_chi, b.prim_lo, b.prim_hi, self.chunk_left,
                                  self.chunk_boxes)
             launch(kern.emit_children, queue, n_level, b.level, b.node_mode, b.node_left,
                                b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
@@ -376,8 +380,10 @@ class BinnedLevels(LevelMethod):
             launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, b.node_mode,
                                    b.node_axis, b.node_plane, b.node_first, b.node_left,
                                    b.node_count, b.node_n_left, b.node_clo, b.node_chi, b.idx,
-                                   b.prim_lo, b.prim_hi, self.chunk_left, b.idx_tmp)
-            launch(kern.copy_back, queue, n_chunks, b.chunks, nc, b.node_mode, b.idx_tmp, b.idx)
+                                   b.prim_lo, b.prim_hi, self.chunk_left, b.idx_tmp, b.tmp_lo,
+                                   b.tmp_hi)
+            launch(kern.copy_back, queue, n_chunks, b.chunks, nc, b.node_mode, b.idx_tmp,
+                   b.tmp_lo, b.tmp_hi, b.idx, b.prim_lo, b.prim_hi)
 
 
 def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:
