@@ -1,0 +1,258 @@
+"""Small shared helpers for the benchmarks in ``bench/`` (no clbvh imports, no side effects).
+
+* Corpus: :func:`corpus_dir` (``$CLBVH_MESHES`` or ``<repo>/../shared/meshes``, the same rule
+  as ``tests/conftest.py``), :func:`corpus_files`, :func:`resolve_meshes` (the ``--meshes``
+  option), :func:`ply_triangle_count` (from the header, without loading) and
+  :func:`load_mesh` (vertices, faces and the (T,3,3) float32 triangle soup, exactly as
+  stored: ``process=False``, no vertex merging). Meshes are read by path, never copied.
+* Timing: :func:`best_of` (warm-up runs, then the best of N) and :class:`Timing`, which also
+  collects samples taken elsewhere (e.g. interleaved rounds) with :meth:`Timing.add`.
+* Output: :func:`markdown_table`, :func:`write_report` (a Markdown file of sections),
+  :func:`write_json` (numpy-safe), :func:`machine_load`, :func:`git_state`.
+
+Run a benchmark from the repository root, e.g. ``python bench/bench_build.py``; scripts
+import this module as ``from common import ...`` (``bench/`` is on ``sys.path`` then).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+T = TypeVar("T")
+
+
+# --------------------------------------------------------------------------- corpus
+
+
+def corpus_dir() -> Path:
+    """``$CLBVH_MESHES`` or ``<repo>/../shared/meshes`` (as ``tests/conftest.py``)."""
+    return Path(os.environ.get("CLBVH_MESHES", REPO.parent / "shared" / "meshes")).resolve()
+
+
+def corpus_files() -> list[Path]:
+    """Every ``*.ply`` of the corpus, sorted by name (empty if the folder is missing)."""
+    folder = corpus_dir()
+    return sorted(folder.glob("*.ply")) if folder.is_dir() else []
+
+
+def resolve_meshes(spec: str | None) -> list[Path]:
+    """The meshes a comma-separated ``--meshes`` value names: corpus file names (``bunny.ply``
+    or ``bunny``) or paths. ``None`` or ``""``: the whole corpus."""
+    if not spec:
+        files = corpus_files()
+        if not files:
+            raise FileNotFoundError(f"no *.ply in {corpus_dir()} (set CLBVH_MESHES)")
+        return files
+    found: list[Path] = []
+    for item in (part.strip() for part in spec.split(",")):
+        if not item:
+            continue
+        candidates = [Path(item), corpus_dir() / item, corpus_dir() / f"{item}.ply"]
+        path = next((c for c in candidates if c.is_file()), None)
+        if path is None:
+            raise FileNotFoundError(f"mesh {item!r} not found (looked in {corpus_dir()})")
+        found.append(path.resolve())
+    return found
+
+
+def ply_triangle_count(path: Path) -> int | None:
+    """Face count from a PLY header (``element face N``), or None if it is not a PLY."""
+    with open(path, "rb") as handle:
+        if handle.readline().strip() != b"ply":
+            return None
+        for _ in range(200):
+            line = handle.readline()
+            if not line or line.strip() == b"end_header":
+                break
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"face":
+                return int(parts[2])
+    return None
+
+
+@dataclass
+class Mesh:
+    """A mesh as stored: float32 vertices (V,3), uint32 faces (F,3)."""
+
+    name: str
+    path: Path
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    @property
+    def triangle_count(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """(T,3,3) C-contiguous float32 triangle soup (what ``clbvh`` builds over)."""
+        return np.ascontiguousarray(self.vertices[self.faces], dtype=np.float32)
+
+
+def load_mesh(path: Path) -> Mesh:
+    """Load any trimesh format without processing (no merging, no reordering)."""
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh", process=False)
+    return Mesh(name=Path(path).name, path=Path(path),
+                vertices=np.ascontiguousarray(mesh.vertices, dtype=np.float32),
+                faces=np.ascontiguousarray(mesh.faces, dtype=np.uint32))
+
+
+# --------------------------------------------------------------------------- timing
+
+
+@dataclass
+class Timing(Generic[T]):
+    """Samples in seconds; ``best`` is the minimum, ``result`` the value of the best run."""
+
+    samples: list[float] = field(default_factory=list)
+    result: T | None = None
+
+    def add(self, seconds: float, result: T | None = None) -> None:
+        if not self.samples or seconds < min(self.samples):
+            self.result = result
+        self.samples.append(float(seconds))
+
+    @property
+    def best(self) -> float:
+        return min(self.samples) if self.samples else math.nan
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.samples)) if self.samples else math.nan
+
+    def to_dict(self) -> dict[str, object]:
+        return {"best": self.best, "median": self.median, "samples": list(self.samples)}
+
+
+def best_of(run: Callable[[], T], repeats: int = 3, warmup: int = 1,
+            seconds: Callable[[T], float] | None = None) -> Timing[T]:
+    """Call ``run`` ``warmup`` times untimed, then ``repeats`` times.
+
+    Each sample is ``seconds(value)`` when given (e.g. a device time the callee reports),
+    else the wall time of the call (``time.perf_counter``).
+    """
+    for _ in range(warmup):
+        run()
+    timing: Timing[T] = Timing()
+    for _ in range(repeats):
+        start = time.perf_counter()
+        value = run()
+        wall = time.perf_counter() - start
+        timing.add(seconds(value) if seconds is not None else wall, value)
+    return timing
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _cell(value: object) -> str:
+    text = "" if value is None else str(value)
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[object]],
+                   align: str | None = None) -> str:
+    """A GitHub Markdown table. ``align``: one letter per column, ``l``/``r``/``c``
+    (default: first column left, the others right)."""
+    header = list(header)
+    align = align or ("l" + "r" * (len(header) - 1))
+    marks = {"l": ":---", "r": "---:", "c": ":---:"}
+    lines = ["| " + " | ".join(_cell(h) for h in header) + " |",
+             "|" + "|".join(marks[a] for a in align) + "|"]
+    for row in rows:
+        cells = [_cell(c) for c in row]
+        if len(cells) != len(header):
+            raise ValueError(f"row has {len(cells)} cells, header {len(header)}: {row!r}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(path: Path | str, title: str, sections: Sequence[tuple[str, str]],
+                 preamble: str = "") -> Path:
+    """Write a Markdown report: ``# title``, ``preamble``, then ``## heading`` + body for
+    each section. Creates the parent folder; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    parts = [f"# {title}\n"]
+    if preamble:
+        parts.append(preamble.rstrip() + "\n")
+    for heading, body in sections:
+        parts.append(f"## {heading}\n\n{body.rstrip()}\n")
+    path.write_text("\n".join(parts), encoding="utf-8")
+    return path
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def write_json(path: Path | str, data: object) -> Path:
+    """Write ``data`` as indented JSON (numpy scalars/arrays and paths allowed; NaN as null)."""
+
+    def clean(value: Any) -> Any:
+        if isinstance(value, float | np.floating) and not math.isfinite(float(value)):
+            return None
+        if isinstance(value, dict):
+            return {str(k): clean(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [clean(v) for v in value]
+        return value
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(clean(data), indent=1, default=_json_default) + "\n",
+                    encoding="utf-8")
+    return path
+
+
+def machine_load() -> dict[str, object]:
+    """Load averages (1, 5, 15 min), the CPU count and the ``uptime`` line."""
+    one, five, fifteen = os.getloadavg()
+    try:
+        uptime = subprocess.run(["uptime"], capture_output=True, text=True,
+                                check=False).stdout.strip()
+    except OSError:
+        uptime = ""
+    return {"load1": one, "load5": five, "load15": fifteen, "cpus": os.cpu_count(),
+            "uptime": uptime, "time": time.strftime("%Y-%m-%d %H:%M:%S %z")}
+
+
+def git_state(paths: Sequence[str] = ()) -> dict[str, object]:
+    """The repository's HEAD commit, the uncommitted changes (``git status --porcelain``
+    lines, under ``paths`` if given) and the sha1 of ``git diff HEAD`` over them."""
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True,
+                                  text=True, check=False).stdout.strip()
+        except OSError:
+            return ""
+
+    changed = git("status", "--porcelain", "--", *paths)
+    diff = git("diff", "HEAD", "--", *paths)
+    return {"commit": git("rev-parse", "HEAD"),
+            "changed": [line for line in changed.splitlines() if line],
+            "diff_sha1": hashlib.sha1(diff.encode()).hexdigest()}
