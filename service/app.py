@@ -63,6 +63,8 @@ TRIANGLES_MEDIA_TYPE = "application/x-clbvh-triangles"
 CONTENT_TYPES: dict[str, str | None] = {
     TRIANGLES_MEDIA_TYPE: "raw",
     "application/octet-stream": None,
+    # curl's default for --data-binary, and plain text (ASCII PLY/OBJ/OFF): sniff those too.
+    "application/x-www-form-urlencoded": None, "text/plain": None,
     "model/ply": "ply", "application/ply": "ply", "application/x-ply": "ply",
     "model/obj": "obj", "application/x-obj": "obj", "text/x-obj": "obj",
     "model/stl": "stl", "application/sla": "stl", "application/vnd.ms-pki.stl": "stl",

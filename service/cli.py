@@ -267,7 +267,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from .app import create_app
-    from .device import parse_spec
+    from .device import select_devices
     from .settings import Settings
 
     overrides = {k: getattr(args, k) for k in ("host", "port", "devices", "log_level")
@@ -278,8 +278,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "settings"
         raise UserError(f"bad setting {where}: {first.get('msg')}") from None
-    parse_spec(settings.devices)  # a malformed spec fails here, before binding the port
-    app = create_app(settings)
+    # Open the devices before binding the port: a bad spec or a machine without OpenCL
+    # is a one-line error and a non-zero exit, not a server that never becomes ready.
+    devices = select_devices(settings.devices)
+    app = create_app(settings, devices=devices)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                 access_log=False, lifespan="on")
     return EXIT_OK
