@@ -54,18 +54,20 @@ _FLT_MIN = float(np.finfo(np.float32).tiny)
 # --------------------------------------------------------------------------- ray setup
 
 
-def _prepare_rays(origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+def _prepare_rays(origins: np.ndarray, directions: np.ndarray,
+                  dtype: type = np.float64) -> dict[str, np.ndarray]:
     """Per-ray constants of both tests: flushed direction, slab reciprocals, shear.
 
     The watertight test's permutation: ``kz`` is the axis of the largest |d| (first one on
     ties, like ``np.argmax`` and the kernel), ``kx``, ``ky`` follow cyclically and are
     swapped when ``d[kz] < 0`` to keep the triangles' winding.
     """
-    o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
-    d = np.array(directions, dtype=np.float64, copy=True).reshape(-1, 3)
+    o = np.ascontiguousarray(origins, dtype=dtype).reshape(-1, 3)
+    d = np.array(directions, dtype=dtype, copy=True).reshape(-1, 3)
     if o.shape != d.shape:
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
-    d[np.abs(d) < _FLT_MIN] = 0.0
+    d[np.abs(d) < _FLT_MIN] = 0
+    one = d.dtype.type(1)
     rays = np.arange(o.shape[0])
     valid = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (d != 0).any(axis=1)
 
@@ -78,8 +80,8 @@ def _prepare_rays(origins: np.ndarray, directions: np.ndarray) -> dict[str, np.n
         dz = d[rays, kz]
         sx = d[rays, kx] / dz
         sy = d[rays, ky] / dz
-        sz = 1.0 / dz
-        inv_d = 1.0 / d
+        sz = one / dz
+        inv_d = one / d
     return {
         "o": o, "d": d, "valid": valid, "inv_d": inv_d, "zero": d == 0,
         "perm": np.stack([kx, ky, kz], axis=1), "sx": sx, "sy": sy, "sz": sz,
@@ -101,12 +103,12 @@ def _slab_test(o: np.ndarray, inv_d: np.ndarray, zero: np.ndarray, lo: np.ndarra
         t0 = (lo - o) * inv_d
         t1 = (hi - o) * inv_d
     t_near_axis = np.minimum(t0, t1)
-    t_far_axis = np.maximum(t0, t1) * (1.0 + 2.0 * gamma3)
+    t_far_axis = np.maximum(t0, t1) * o.dtype.type(1.0 + 2.0 * gamma3)
     # A zero direction component: the ray stays in the slab for all t or never enters it.
     inside = (lo <= o) & (o <= hi)
     t_near_axis = np.where(zero, np.where(inside, -np.inf, np.inf), t_near_axis)
     t_far_axis = np.where(zero, np.where(inside, np.inf, -np.inf), t_far_axis)
-    t_near = np.maximum(t_near_axis.max(axis=1), 0.0)
+    t_near = np.maximum(t_near_axis.max(axis=1), o.dtype.type(0))
     t_far_box = np.minimum(t_far_axis.min(axis=1), t_far)
     return t_near <= t_far_box, t_near
 
@@ -133,6 +135,16 @@ def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray
     u = cx * by - cy * bx
     v = ax * cy - ay * cx
     w = bx * ay - by * ax
+    if u.dtype == np.float32:
+        # The kernel's fallback: an edge function that rounds to 0 in float is recomputed
+        # from the exact float*float products in double (its sign is then exact).
+        redo = (u == 0) | (v == 0) | (w == 0)
+        if redo.any():
+            f = [np.asarray(x, dtype=np.float64)[redo] for x in (ax, ay, bx, by, cx, cy)]
+            u, v, w = u.copy(), v.copy(), w.copy()
+            u[redo] = (f[4] * f[3] - f[5] * f[2]).astype(np.float32)
+            v[redo] = (f[0] * f[5] - f[1] * f[4]).astype(np.float32)
+            w[redo] = (f[2] * f[1] - f[3] * f[0]).astype(np.float32)
     # Step 3: inside iff all three share a sign (zero counts as either: edges are closed).
     outside = ((u < 0) | (v < 0) | (w < 0)) & ((u > 0) | (v > 0) | (w > 0))
     det = u + v + w
@@ -197,8 +209,8 @@ def brute_force_closest_hit(triangles: np.ndarray, origins: np.ndarray,
 def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
                 right: np.ndarray, first: np.ndarray, count: np.ndarray,
                 prim_index: np.ndarray, triangles: np.ndarray, origins: np.ndarray,
-                directions: np.ndarray, t_max: float | np.ndarray = np.inf
-                ) -> dict[str, np.ndarray]:
+                directions: np.ndarray, t_max: float | np.ndarray = np.inf, *,
+                dtype: type = np.float64) -> dict[str, np.ndarray]:
     """Closest hit of each ray, traversing the BVH for all rays at once (float64).
 
     The rays advance in lock step: every iteration moves each live ray by one node (an
@@ -206,21 +218,29 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
     (a row of an (R, S) array). Returns ``t`` float64 (inf for a miss), ``prim`` int32
     (triangle index, -1 for a miss), ``node_visits`` (nodes whose box was tested) and
     ``tri_tests`` (triangle tests), both int64.
+
+    ``dtype=np.float32`` runs every operation in float32 in the kernel's order (with its
+    double fallback for zero edge functions): the result is then the device's bit for bit,
+    which separates precision effects from traversal bugs in tests.
     """
-    lo_all = np.asarray(node_min, dtype=np.float64).reshape(-1, 3)
-    hi_all = np.asarray(node_max, dtype=np.float64).reshape(-1, 3)
+    dtype = np.dtype(dtype).type
+    if dtype not in (np.float32, np.float64):
+        raise ValueError("dtype must be float32 or float64")
+    gamma3 = GAMMA3_F32 if dtype is np.float32 else GAMMA3_F64
+    lo_all = np.asarray(node_min, dtype=dtype).reshape(-1, 3)
+    hi_all = np.asarray(node_max, dtype=dtype).reshape(-1, 3)
     left = np.asarray(left, dtype=np.int64)
     right = np.asarray(right, dtype=np.int64)
     first = np.asarray(first, dtype=np.int64)
     count = np.asarray(count, dtype=np.int64)
     prim_index = np.asarray(prim_index, dtype=np.int64)
-    tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    tris = np.asarray(triangles, dtype=dtype).reshape(-1, 3, 3)
 
-    rays = _prepare_rays(origins, directions)
+    rays = _prepare_rays(origins, directions, dtype)
     o, inv_d, zero, perm = rays["o"], rays["inv_d"], rays["zero"], rays["perm"]
     sx, sy, sz = rays["sx"], rays["sy"], rays["sz"]
     n_rays = o.shape[0]
-    best_t = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n_rays,)).copy()
+    best_t = np.broadcast_to(np.asarray(t_max, dtype=dtype), (n_rays,)).copy()
     best_prim = np.full(n_rays, -1, dtype=np.int32)
     visits = np.zeros(n_rays, dtype=np.int64)
     tests = np.zeros(n_rays, dtype=np.int64)
@@ -228,7 +248,7 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
 
     def boxes(ray: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return _slab_test(o[ray], inv_d[ray], zero[ray], lo_all[nodes], hi_all[nodes],
-                          best_t[ray])
+                          best_t[ray], gamma3)
 
     # Step 1: the root box. A ray that misses it is finished with one visit.
     live = np.flatnonzero(rays["valid"]) if left.size else np.empty(0, dtype=np.int64)
@@ -240,7 +260,7 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
     # The per-ray stacks: far children and their entry distances. A tree of depth D never
     # holds more than D entries; the arrays grow if a deeper tree comes along.
     stack_node = np.zeros((n_rays, 64), dtype=np.int64)
-    stack_t = np.zeros((n_rays, 64), dtype=np.float64)
+    stack_t = np.zeros((n_rays, 64), dtype=dtype)
     sp = np.zeros(n_rays, dtype=np.int64)
 
     while live.size:
@@ -263,7 +283,7 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
             if push.size and sp[push].max() >= stack_node.shape[1]:
                 grow = stack_node.shape[1]
                 stack_node = np.concatenate([stack_node, np.zeros_like(stack_node)], axis=1)
-                stack_t = np.concatenate([stack_t, np.zeros((n_rays, grow))], axis=1)
+                stack_t = np.concatenate([stack_t, np.zeros((n_rays, grow), dtype)], axis=1)
             stack_node[push, sp[push]] = far[both]
             stack_t[push, sp[push]] = far_t[both]
             sp[push] += 1
@@ -302,7 +322,7 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
         live = live[node[live] >= 0]
 
     return {
-        "t": np.where(best_prim >= 0, best_t, np.inf),
+        "t": np.where(best_prim >= 0, best_t.astype(np.float64), np.inf),
         "prim": best_prim,
         "node_visits": visits,
         "tri_tests": tests,

@@ -41,9 +41,9 @@
 //
 // Stack depth: at most one entry is pushed per interior node on the path from the root,
 // and popping removes the entry that is descended into, so a tree of depth D needs at most
-// D entries. The engine caps depth at 64 (service/options.py MAX_DEPTH), hence
-// STACK_SIZE = 64. A deeper tree sets status[ray] = 1 (the host raises) instead of
-// overflowing.
+// D entries. The host builds with STACK_SIZE = MAX_DEPTH, the engine's depth cap
+// (service/options.py); a deeper tree sets status[ray] = 1 (the host raises) instead of
+// overflowing the stack.
 
 #pragma OPENCL FP_CONTRACT OFF
 
@@ -53,7 +53,7 @@
 #endif
 
 #ifndef STACK_SIZE
-#define STACK_SIZE 64
+#define STACK_SIZE 128
 #endif
 
 // pbrt-v4 gamma(3) = 3u / (1 - 3u) with u = FLT_EPSILON / 2, the float unit roundoff.

@@ -290,7 +290,8 @@ def t_close(t: np.ndarray, t_ref: np.ndarray, directions: np.ndarray, diameter: 
     nearer the origin than the scene size, where float32 t carries an absolute error of
     the order of the coordinates (the distance then is compared in scene units)."""
     scale = np.maximum(t_ref, diameter / np.linalg.norm(directions, axis=1))
-    return np.abs(t - t_ref) <= rtol * scale
+    with np.errstate(invalid="ignore"):  # inf - inf where either misses: not close
+        return np.abs(t - t_ref) <= rtol * scale
 
 
 def diameter_of(triangles: np.ndarray) -> float:
@@ -522,3 +523,21 @@ def test_twin_matches_brute_force_on_random_scenes(seed: int, n: int, leaf: int)
     np.testing.assert_array_equal(np.isfinite(got["t"]), np.isfinite(ref["t"]))
     hit = np.isfinite(ref["t"])
     np.testing.assert_allclose(got["t"][hit], ref["t"][hit], rtol=1e-9)
+
+
+def test_float32_mode_is_float32_and_close_to_float64() -> None:
+    """``dtype=np.float32`` (the kernel's arithmetic, for device comparisons) really rounds
+    to float32, stays within float32 error of the float64 result, and only float32/64 are
+    accepted."""
+    tris = soup(400)
+    bvh = median_bvh(tris)
+    o, d = ray_set(tris, n=200)
+    f64 = twin(bvh, tris, o, d)
+    f32 = twin(bvh, tris, o, d, dtype=np.float32)
+    both = np.isfinite(f64["t"]) & np.isfinite(f32["t"])
+    assert both.sum() > 100
+    np.testing.assert_array_equal(f32["t"][both].astype(np.float32), f32["t"][both])
+    assert (f32["t"][both] != f64["t"][both]).mean() > 0.5  # not secretly float64
+    assert t_close(f32["t"][both], f64["t"][both], d[both], diameter_of(tris), 1e-5).all()
+    with pytest.raises(ValueError, match="dtype"):
+        twin(bvh, tris, o, d, dtype=np.float16)
