@@ -10,7 +10,8 @@
 #include "common.h"
 #include "bins.h"
 
-__kernel void bin_chunks(__global const int4 *chunks, __global const float4 *node_clo, __global const float4 *node_chi,
+__kernel void bin_chunks(__global const int4 *chunks, __global const int *node_count,
+                         int adaptive, __global const float4 *node_clo, __global const float4 *node_chi,
                          __global const float4 *pos_lo, __global const float4 *pos_hi,
                          __global float4 *chunk_bins,
                          int n_chunks) {
@@ -21,11 +22,12 @@ __kernel void bin_chunks(__global const int4 *chunks, __global const float4 *nod
     if (chunk.w < 0) return;  // not a chunk of a multi-chunk binned node
     float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
     int bin_n[3 * BINS];
-    clear_bins(bin_lo, bin_hi, bin_n);
-    accumulate_bins(chunk.y, chunk.z, pos_lo, pos_hi, node_clo[node], node_chi[node],
+    int nb = bins_for(node_count[node], adaptive);
+    clear_bins(bin_lo, bin_hi, bin_n, nb);
+    accumulate_bins(chunk.y, chunk.z, pos_lo, pos_hi, node_clo[node], node_chi[node], nb,
                     bin_lo, bin_hi, bin_n);
     __global float4 *out = chunk_bins + (size_t)chunk.w * 6 * BINS;
-    for (int k = 0; k < 3 * BINS; ++k) {
+    for (int k = 0; k < 3 * BINS; ++k) {  // unused bins (k % BINS >= nb) are never read
         float4 lo = bin_lo[k];
         lo.w = as_float(bin_n[k]);
         out[2 * k] = lo;

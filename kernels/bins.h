@@ -1,10 +1,11 @@
 /* Private bin arrays shared by bin_chunks, evaluate_splits and the subtree kernel.
  * Bins of axis a are entries [a*BINS, (a+1)*BINS). */
 
-inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n) {
-    for (int k = 0; k < 3 * BINS; ++k) {
-        bin_lo[k] = empty_lo(); bin_hi[k] = empty_hi(); bin_n[k] = 0;
-    }
+inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n, int nb) {
+    for (int axis = 0; axis < 3; ++axis)
+        for (int k = axis * BINS; k < axis * BINS + nb; ++k) {
+            bin_lo[k] = empty_lo(); bin_hi[k] = empty_hi(); bin_n[k] = 0;
+        }
 }
 
 /* Add the primitives at positions [begin, end) to the bins (box arrays in position order:
@@ -12,8 +13,8 @@ inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n) {
  * extent are skipped: every centroid would land in bin 0, and no plane there separates. */
 inline void accumulate_bins(int begin, int end,
                             __global const float4 *pos_lo, __global const float4 *pos_hi,
-                            float4 c_lo, float4 c_hi, float4 *bin_lo, float4 *bin_hi,
-                            int *bin_n) {
+                            float4 c_lo, float4 c_hi, int nb, float4 *bin_lo,
+                            float4 *bin_hi, int *bin_n) {
     float4 extent = c_hi - c_lo;
     for (int j = begin; j < end; ++j) {
         float4 lo = pos_lo[j], hi = pos_hi[j];
@@ -21,7 +22,7 @@ inline void accumulate_bins(int begin, int end,
         for (int axis = 0; axis < 3; ++axis) {
             float ext = axis_of(extent, axis);
             if (!(ext > 0.0f)) continue;
-            int k = axis * BINS + bin_of(axis_of(c, axis), axis_of(c_lo, axis), ext);
+            int k = axis * BINS + bin_of(axis_of(c, axis), axis_of(c_lo, axis), ext, nb);
             bin_lo[k] = fmin(bin_lo[k], lo);
             bin_hi[k] = fmax(bin_hi[k], hi);
             bin_n[k] += 1;
@@ -35,7 +36,8 @@ inline void accumulate_bins(int begin, int end,
  * metric (ties: lowest axis, then lowest plane), or INFINITY with axis -1 when no plane
  * has primitives on both sides. */
 inline float best_bin_plane(const float4 *bin_lo, const float4 *bin_hi, const int *bin_n,
-                            float4 extent, float area_scale, int *best_axis, int *best_plane) {
+                            int nb, float4 extent, float area_scale, int *best_axis,
+                            int *best_plane) {
     float best = INFINITY;
     *best_axis = -1;
     *best_plane = -1;
@@ -47,17 +49,17 @@ inline float best_bin_plane(const float4 *bin_lo, const float4 *bin_hi, const in
         int left_n[BINS];
         float4 lo = empty_lo(), hi = empty_hi();
         int n = 0;
-        for (int p = 0; p < BINS - 1; ++p) {
+        for (int p = 0; p < nb - 1; ++p) {
             lo = fmin(lo, bin_lo[base + p]); hi = fmax(hi, bin_hi[base + p]);
             n += bin_n[base + p];
             left_area[p] = half_area(lo, hi, area_scale);
             left_n[p] = n;
         }
-        // Backward scan: the right side of plane p holds bins p+1..BINS-1.
+        // Backward scan: the right side of plane p holds bins p+1..nb-1.
         lo = empty_lo(); hi = empty_hi(); n = 0;
         float axis_best = INFINITY;
         int axis_plane = -1;
-        for (int p = BINS - 2; p >= 0; --p) {
+        for (int p = nb - 2; p >= 0; --p) {
             lo = fmin(lo, bin_lo[base + p + 1]); hi = fmax(hi, bin_hi[base + p + 1]);
             n += bin_n[base + p + 1];
             if (n == 0 || left_n[p] == 0) continue;

@@ -30,11 +30,17 @@ inline float half_area(float4 lo, float4 hi, float scale) {
 
 inline float axis_of(float4 v, int axis) { return axis == 0 ? v.x : (axis == 1 ? v.y : v.z); }
 
-/* Bin of a centroid coordinate. c >= c_lo holds exactly (c_lo is the min of the same
- * values), so the index is never negative; clamp: a centroid on the upper bound gives BINS. */
-inline int bin_of(float c, float c_lo, float extent) {
-    int b = (int)((c - c_lo) / extent * (float)BINS);
-    return min(b, BINS - 1);
+/* Bins of a node of n primitives: BINS, or with adaptive bins min(BINS, 4 + n/16), since a
+ * small node cannot use many bins (Embree's rule is min(32, 4 + 0.05 n)) and every bin costs
+ * a clear and two scan steps. Kept in sync with twin.bins_for. */
+inline int bins_for(int n, int adaptive) { return adaptive ? min(BINS, 4 + n / 16) : BINS; }
+
+/* Bin of a centroid coordinate among nb bins. c >= c_lo holds exactly (c_lo is the min of
+ * the same values), so the index is never negative; clamp: a centroid on the upper bound
+ * gives nb. */
+inline int bin_of(float c, float c_lo, float extent, int nb) {
+    int b = (int)((c - c_lo) / extent * (float)nb);
+    return min(b, nb - 1);
 }
 
 inline float4 empty_lo(void) { return (float4)(INFINITY); }

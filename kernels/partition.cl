@@ -13,16 +13,16 @@
 #include "common.h"
 
 inline int goes_left(int mode, int axis, int plane, int position, int first, int n,
-                     float4 lo, float4 hi, float4 c_lo, float4 c_hi) {
+                     float4 lo, float4 hi, float4 c_lo, float4 c_hi, int adaptive) {
     if (mode == MODE_MEDIAN) return position - first < n / 2;
     float c = axis_of(box_centroid(lo, hi), axis);
     float lo_c = axis_of(c_lo, axis);
-    return bin_of(c, lo_c, axis_of(c_hi, axis) - lo_c) <= plane;
+    return bin_of(c, lo_c, axis_of(c_hi, axis) - lo_c, bins_for(n, adaptive)) <= plane;
 }
 
 inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }
 
-__kernel void partition_count(__global const int4 *chunks, int n_chunks,
+__kernel void partition_count(__global const int4 *chunks, int n_chunks, int adaptive,
                               __global const int *node_mode, __global const int *node_axis,
                               __global const int *node_plane, __global const int *node_first,
                               __global const int *node_count,
@@ -43,7 +43,7 @@ __kernel void partition_count(__global const int4 *chunks, int n_chunks,
     for (int j = chunk.y; j < chunk.z; ++j) {
         float4 lo = pos_lo[j], hi = pos_hi[j];
         float4 cen = box_centroid(lo, hi);
-        if (goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi)) {
+        if (goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi, adaptive)) {
             ++n_left;
             llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen);
         } else {
@@ -85,7 +85,7 @@ __kernel void emit_children(__global const int *level, __global const int *node_
     node_count[i] = 0;  // interior nodes have count 0; first stays the subtree's start
 }
 
-__kernel void partition_scatter(__global const int4 *chunks, int n_chunks,
+__kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int adaptive,
                                 __global const int *node_mode, __global const int *node_axis,
                                 __global const int *node_plane, __global const int *node_first,
                                 __global const int *node_left, __global const int *node_count,
@@ -111,8 +111,8 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks,
     int to_right = first + n_left + (chunk.y - first - chunk_left[c]);
     for (int j = chunk.y; j < chunk.z; ++j) {
         float4 lo = pos_lo[j], hi = pos_hi[j];
-        int to = goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi) ? to_left++
-                                                                               : to_right++;
+        int to = goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi, adaptive)
+                     ? to_left++ : to_right++;
         idx_tmp[to] = idx[j];
         tmp_lo[to] = lo;
         tmp_hi[to] = hi;

@@ -6,7 +6,7 @@
 #include "bins.h"
 
 __kernel void evaluate_splits(__global const int *level, float area_scale,
-                              float c_trav, float c_isect, int max_leaf,
+                              float c_trav, float c_isect, int max_leaf, int adaptive,
                               __global int *node_mode, __global int *node_axis,
                               __global int *node_plane,
                               __global const int *node_chunk_begin,
@@ -21,18 +21,21 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
     if (i >= level[1] || node_mode[i] != MODE_BIN) return;
     float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
     int bin_n[3 * BINS];
-    clear_bins(bin_lo, bin_hi, bin_n);
+    int n = node_count[i];
+    int nb = bins_for(n, adaptive);
+    clear_bins(bin_lo, bin_hi, bin_n, nb);
     int c_begin = node_chunk_begin[i], c_end = node_chunk_end[i];
     float4 c_lo = node_clo[i], c_hi = node_chi[i];
     if (c_end - c_begin == 1) {
         int first = node_first[i];
-        accumulate_bins(first, first + node_count[i], pos_lo, pos_hi, c_lo, c_hi,
-                        bin_lo, bin_hi, bin_n);
+        accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, c_hi, nb, bin_lo, bin_hi,
+                        bin_n);
     } else {
         // Merge the per-chunk histograms of bin_chunks, in chunk order.
         for (int c = c_begin; c < c_end; ++c) {
             __global const float4 *in = chunk_bins + (size_t)chunks[c].w * 6 * BINS;
             for (int k = 0; k < 3 * BINS; ++k) {
+                if (k % BINS >= nb) continue;
                 float4 lo = in[2 * k];
                 bin_n[k] += as_int(lo.w);
                 bin_lo[k] = fmin(bin_lo[k], lo);
@@ -41,9 +44,9 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
         }
     }
     int best_axis, best_plane;
-    float best = best_bin_plane(bin_lo, bin_hi, bin_n, c_hi - c_lo, area_scale, &best_axis,
+    float best = best_bin_plane(bin_lo, bin_hi, bin_n, nb, c_hi - c_lo, area_scale, &best_axis,
                                 &best_plane);
-    node_mode[i] = split_decision(node_count[i], best_axis, best,
+    node_mode[i] = split_decision(n, best_axis, best,
                                   half_area(node_lo[i], node_hi[i], area_scale),
                                   c_trav, c_isect, max_leaf);
     node_axis[i] = best_axis;

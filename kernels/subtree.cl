@@ -14,7 +14,7 @@
 
 __kernel void build_subtrees(__global const int *small_nodes, __global const int *small_depth,
                              int n_small, float area_scale,
-                             float c_trav, float c_isect, int max_leaf,
+                             float c_trav, float c_isect, int max_leaf, int adaptive,
                              __global const int *node_first, __global const int *node_count,
                              __global const float4 *node_lo, __global const float4 *node_hi,
                              __global int *idx, __global int *idx_tmp,
@@ -49,13 +49,16 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
             c_lo = fmin(c_lo, c); c_hi = fmax(c_hi, c);
         }
         float4 extent = c_hi - c_lo;
-        int mode, axis = -1, plane = -1;
+        int mode, axis = -1, plane = -1, nb = BINS;
         if (depth >= SAH_DEPTH_LIMIT || !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
             mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
         } else {
-            clear_bins(bin_lo, bin_hi, bin_n);
-            accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, c_hi, bin_lo, bin_hi, bin_n);
-            float best = best_bin_plane(bin_lo, bin_hi, bin_n, extent, area_scale, &axis, &plane);
+            nb = bins_for(n, adaptive);
+            clear_bins(bin_lo, bin_hi, bin_n, nb);
+            accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, c_hi, nb, bin_lo, bin_hi,
+                            bin_n);
+            float best = best_bin_plane(bin_lo, bin_hi, bin_n, nb, extent, area_scale, &axis,
+                                        &plane);
             mode = split_decision(n, axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
                                   c_trav, c_isect, max_leaf);
         }
@@ -71,7 +74,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                 float4 lo = pos_lo[j], hi = pos_hi[j];
                 int left = mode == MODE_MEDIAN
                     ? (j - first < n / 2)
-                    : bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, ext_c) <= plane;
+                    : bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, ext_c, nb) <= plane;
                 if (left != (pass == 0)) continue;
                 idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
                 ++out;

@@ -268,7 +268,8 @@ class DeviceBuild:
             ns = _I32(n_small)
             launch(kern.build_subtrees, queue, n_small, self.small_nodes, self.small_depth, ns,
                                 scale, _F32(options.c_trav), _F32(options.c_isect),
-                                _I32(options.max_leaf_size), self.node_first, self.node_count,
+                                _I32(options.max_leaf_size), _I32(options.adaptive_bins),
+                                self.node_first, self.node_count,
                                 self.node_lo, self.node_hi, self.idx, self.idx_tmp,
                                 self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi, t_lo,
                                 t_hi, t_first, t_count,
@@ -353,14 +354,16 @@ class BinnedLevels(LevelMethod):
 
     def split_level(self, n_level: int, n_chunks: int) -> None:
         b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
+        adaptive = _I32(o.adaptive_bins)
         if n_chunks:
             nc = _I32(n_chunks)
             # 2. Bin counting of nodes spread over several chunks.
-            launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_clo, b.node_chi,
+            launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_count, adaptive, b.node_clo,
+                   b.node_chi,
                    b.prim_lo, b.prim_hi, self.chunk_bins, nc)
             # 3. Split evaluation: prefix scans, arg-min, leaf decision.
             launch(kern.evaluate_splits, queue, n_level, b.level, b.scale, _F32(o.c_trav),
-                                 _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode,
+                                 _F32(o.c_isect), _I32(o.max_leaf_size), adaptive, b.node_mode,
                                  b.node_axis, b.node_plane, b.node_chunk_begin,
                                  b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
                                  b.node_hi, b.node_clo, b.node_chi, b.prim_lo, b.prim_hi,
@@ -369,7 +372,8 @@ class BinnedLevels(LevelMethod):
         launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
         if n_chunks:
             # 5.-7. Stable partition and child records.
-            launch(kern.partition_count, queue, n_chunks, b.chunks, nc, b.node_mode, b.node_axis,
+            launch(kern.partition_count, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
+                   b.node_axis,
                                  b.node_plane, b.node_first, b.node_count, b.node_clo,
                                  b.node_chi, b.prim_lo, b.prim_hi, self.chunk_left,
                                  self.chunk_boxes)
@@ -377,7 +381,7 @@ class BinnedLevels(LevelMethod):
                                b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
                                b.node_lo, b.node_hi, b.node_clo, b.node_chi, b.node_n_left,
                                self.chunk_left, self.chunk_boxes)
-            launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, b.node_mode,
+            launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
                                    b.node_axis, b.node_plane, b.node_first, b.node_left,
                                    b.node_count, b.node_n_left, b.node_clo, b.node_chi, b.idx,
                                    b.prim_lo, b.prim_hi, self.chunk_left, b.idx_tmp, b.tmp_lo,

@@ -27,6 +27,9 @@ SAH_DEPTH_LIMIT = 96
 class BuildOptions:
     #: Number of centroid bins per axis for ``method="binned"`` (2..256).
     bins: int = 16
+    #: Fewer bins where they cannot pay: a node of n primitives gets min(bins, 4 + n // 16)
+    #: (Embree's rule is min(32, 4 + 0.05 n)). False: every node gets ``bins``.
+    adaptive_bins: bool = True
     #: ``"binned"``: candidate planes at bin boundaries; ``"sweep"``: all n-1 planes
     #: between primitives sorted by centroid (exact greedy SAH, slower).
     method: Method = "binned"
@@ -47,6 +50,9 @@ class BuildOptions:
         if not isinstance(self.bins, int) or not 2 <= self.bins <= 256:
             raise OptionError("bins must be an integer from 2 to 256", option="bins",
                               value=self.bins)
+        if not isinstance(self.adaptive_bins, bool):
+            raise OptionError("adaptive_bins must be true or false", option="adaptive_bins",
+                              value=self.adaptive_bins)
         if self.method not in ("binned", "sweep"):
             raise OptionError("method must be 'binned' or 'sweep'", option="method",
                               value=self.method)

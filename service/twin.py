@@ -9,7 +9,8 @@ rule:
    the box centres. Surface areas are taken from extents scaled by a power of two chosen
    from the root box (``area_scale``), so 1e-18 and 1e18 scenes cost the same as unit ones.
 2. A node with one primitive is a leaf. Otherwise the candidate planes are evaluated:
-   ``binned``: ``bins`` equal bins of the centroid range on each axis with non-zero extent;
+   ``binned``: equal bins of the centroid range on each axis with non-zero extent (``bins``,
+   or ``bins_for(n)`` fewer for small nodes with ``adaptive_bins``);
    ``sweep``: all n-1 boundaries between primitives sorted by centroid (ties by index).
    The cost of a plane is the split metric ``SA(L)·N(L) + SA(R)·N(R)``; the cheapest wins,
    ties to the lowest axis, then the lowest plane.
@@ -53,6 +54,11 @@ def half_area(lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
     """Half the surface area of boxes (..., 3) after scaling; empty boxes (lo > hi) give 0."""
     d = np.maximum((hi - lo) * scale, 0.0)
     return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+
+
+def bins_for(n: int, bins: int, adaptive: bool) -> int:
+    """Bins of a node of n primitives (kernels/common.h ``bins_for``)."""
+    return min(bins, 4 + n // 16) if adaptive else bins
 
 
 def bin_indices(centroids: np.ndarray, c_lo: float, c_hi: float, bins: int) -> np.ndarray:
@@ -170,7 +176,8 @@ def build_twin(triangles: np.ndarray, options: BuildOptions | None = None) -> Bu
         node_area = float(half_area(node_min[node], node_max[node], scale))
         split = None
         if depth < SAH_DEPTH_LIMIT and np.any(cen.max(axis=0) > cen.min(axis=0)):
-            split = (best_binned_split(lo, hi, cen, options.bins, scale)
+            split = (best_binned_split(lo, hi, cen,
+                                       bins_for(n, options.bins, options.adaptive_bins), scale)
                      if options.method == "binned" else best_sweep_split(lo, hi, cen, ids, scale))
         if split is not None:
             metric, _, _, goes_left = split
