@@ -510,6 +510,9 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
             release.wait(10)
         if triangles in ("a", "b"):
             time.sleep(0.2)  # both still loaded when the second one is placed
+        if triangles == "until-cancelled":
+            assert cancel is not None and cancel.wait(10), "cancel was never set"
+            raise RuntimeError("stopped between levels")  # what the engine does
         return (triangles, device.index)
 
     async def scenario() -> None:
@@ -556,8 +559,42 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
             assert await blocked == ("block", 0)
             assert await after == ("after", 0)
             assert ("queued", 0) not in calls  # the cancelled job never ran
+            # A running build gets its cancel event set and frees the device.
+            running = asyncio.ensure_future(scheduler.submit("until-cancelled"))
+            while single[0].in_flight != 1:
+                await asyncio.sleep(0.01)
+            running.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await running
+            while single[0].in_flight:
+                await asyncio.sleep(0.01)
+            assert await scheduler.submit("next") == ("next", 0)
+            assert single[0].healthy  # a cancelled build is not a device failure
         finally:
             release.set()
             scheduler.close()
 
     asyncio.run(asyncio.wait_for(scenario(), 30))
+
+
+def test_an_unexpected_exception_is_a_json_500(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The safety net: a bug (not bad input) still answers JSON, never a bare traceback."""
+    from clbvh.service import app as app_module
+    from clbvh.service.settings import Settings
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("a bug in the parser")
+
+    monkeypatch.setattr(app_module, "load_triangles", broken)
+
+    async def post() -> httpx.Response:
+        transport = httpx.ASGITransport(app=app_module.create_app(Settings()),
+                                        raise_app_exceptions=False)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            return await http.post("/v1/bvh", content=random_soup(3).tobytes(),
+                                   headers={"Content-Type": RAW})
+
+    response = asyncio.run(post())
+    assert response.status_code == 500
+    assert response.json()["error"] == "internal_error"
+    assert "a bug in the parser" in response.json()["message"]
