@@ -21,7 +21,6 @@ the cost statistics.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -198,6 +197,7 @@ class DeviceBuild:
         cl.enqueue_copy(queue, root_lo, self.node_lo, is_blocking=False)
         cl.enqueue_copy(queue, root_hi, self.node_hi, is_blocking=True)
         self.scale = _F32(_area_scale(root_lo[:3], root_hi[:3]))
+        self.root_lo, self.root_hi = root_lo, root_hi
         self.phases["bounds"] = time.perf_counter() - t_uploaded
         self.chunk_capacity = 0
         self.chunks: cl.Buffer | None = None
@@ -287,7 +287,9 @@ class DeviceBuild:
         # Statistics on the device.
         n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
         partial = self.buffer(8 * rounded_count(n_sum_chunks))
-        launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, self.node_lo,
+        root_area = float(_half_area32(self.root_lo, self.root_hi, scale))
+        launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, _I32(root_area == 0),
+               self.node_lo,
                        self.node_hi, self.node_left, self.node_count, partial)
         launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
 
@@ -312,7 +314,7 @@ class DeviceBuild:
         result = BuildResult(node_min=np.ascontiguousarray(lo4[:, :3]),
                              node_max=np.ascontiguousarray(hi4[:, :3]), left=left, right=right,
                              first=first, count=count, prim_index=prim_index)
-        root_area = float(_half_area32(lo4[0], hi4[0], scale))
+        root_area = root_area or 1.0  # unit areas: the root counts 1
         result.stats = {
             "build_seconds": t_end - self.t_start,
             "phase_seconds": self.phases,
@@ -320,8 +322,8 @@ class DeviceBuild:
             "small_subtrees": n_small,
             "device": self.device.name,
             "device_sums": {
-                "interior_area_sum": float(sums[0]) / root_area if root_area > 0 else math.nan,
-                "leaf_area_count_sum": float(sums[1]) / root_area if root_area > 0 else math.nan,
+                "interior_area_sum": float(sums[0]) / root_area,
+                "leaf_area_count_sum": float(sums[1]) / root_area,
             },
         }
         return result

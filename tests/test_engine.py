@@ -238,10 +238,6 @@ def test_exact_inputs_give_the_twin_tree(name: str, base: BuildOptions, threshol
     assert result.stats["sah_cost"] == twin.stats["sah_cost"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine bug: with a zero-area root (all vertices on one line) builder.py divides the "
-    "device sums by root_area = 0, so sah_cost_device and sah_cost_relative_error are NaN; "
-    "stats.py counts nodes (area 1 each) in that case, the device sums do not"))
 def test_zero_area_root_device_statistics_are_finite() -> None:
     tri = segment_line()
     result = build(tri)
