@@ -28,7 +28,9 @@
 //    culled, and so no hit that an exact computation would find is lost to the BVH.
 //    A direction component of 0 would make (bound - o) * inf = NaN when the origin lies on
 //    a slab plane; such axes are decided exactly by lo <= o <= hi instead. Components below
-//    FLT_MIN are flushed to 0 first (1/d would overflow to inf for them).
+//    FLT_MIN are flushed to 0 first (1/d would overflow to inf for them). As a second line
+//    of defence the interval updates are written "a > b ? a : b", which keep the old bound
+//    when the new one is NaN (a NaN-propagating max would turn such a box into a miss).
 //
 // Build with -cl-fp32-correctly-rounded-divide-sqrt (service/raycast.py does): the gamma
 // bound assumes correctly rounded 1/d, and OpenCL otherwise allows 2.5 ulp for division.
