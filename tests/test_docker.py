@@ -104,9 +104,9 @@ def _pip_install_targets(command: str) -> list[str]:
     targets: list[str] = []
     for part in re.split(r"&&|;|\|\|", command):
         words = shlex.split(part)
-        while words and words[0] in ("python", "python3", "-m"):
+        while words and Path(words[0]).name in ("python", "python3", "-m"):
             words = words[1:]
-        if words[:2] in (["pip", "install"], ["pip3", "install"]):
+        if words and Path(words[0]).name in ("pip", "pip3") and words[1:2] == ["install"]:
             targets += [w for w in words[2:] if not w.startswith("-")]
     return targets
 
@@ -127,8 +127,7 @@ def test_install_step_matches_the_readme(instructions) -> None:
     lines = [line.strip().lstrip("$ ").strip() for line in readme.read_text().splitlines()]
     readme_targets = [t for line in lines if "pip install" in line
                       for t in _pip_install_targets(line) if "[service]" in t]
-    if not readme_targets:
-        pytest.skip("the README has no pip install of the service extra")
+    assert readme_targets, "the README has no pip install of the service extra"
     ours = [t for key, args in instructions if key == "RUN" for t in _pip_install_targets(args)]
     # The README installs from the source tree (".[service]") or names the package; the
     # image always installs the tree it was built from, with the same extra.
