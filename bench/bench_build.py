@@ -20,6 +20,11 @@ For every mesh (default: the whole corpus, see ``bench/README.md``):
 Outputs in ``--out``: ``build.md`` (tables and PASS/FAIL lines), ``build.png``, ``build.json``.
 
     python bench/bench_build.py [--meshes a.ply,b.ply] [--quick] [--out bench/results]
+                                [--code REV]
+
+``--code REV`` benchmarks the clbvh code of a git revision (``git archive`` into a temp
+folder, imported instead of the working tree), so that edits in progress in the shared
+working tree neither change nor break a run; without it the installed (working tree) code runs.
 """
 
 from __future__ import annotations
@@ -38,12 +43,11 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from clbvh.service.engine import build
-from clbvh.service.options import BuildOptions
 from common import (  # bench/ is on sys.path (above)
     REPO,
     Mesh,
     Timing,
+    code_snapshot,
     corpus_dir,
     git_state,
     load_mesh,
@@ -54,6 +58,27 @@ from common import (  # bench/ is on sys.path (above)
     write_json,
     write_report,
 )
+
+
+def _code_argument(argv: Sequence[str]) -> str | None:
+    """The ``--code`` value, read before argparse: it decides where clbvh is imported from."""
+    for i, item in enumerate(argv):
+        if item == "--code" and i + 1 < len(argv):
+            return argv[i + 1]
+        if item.startswith("--code="):
+            return item.split("=", 1)[1]
+    return None
+
+
+CODE_REV = _code_argument(sys.argv[1:]) if __name__ == "__main__" else None
+CODE_SHA: str | None = None
+if CODE_REV:
+    _code_root, CODE_SHA = code_snapshot(CODE_REV)
+    sys.path.insert(0, str(_code_root))
+
+# clbvh is imported only now, from the snapshot when --code is given.
+from clbvh.service.engine import build  # noqa: E402
+from clbvh.service.options import BuildOptions  # noqa: E402
 
 BIN_COUNTS = (4, 8, 16, 32, 64)
 #: Stands in for the exact sweep while ``method="sweep"`` is unavailable.
@@ -293,7 +318,7 @@ class Check:
     detail: str
 
     def line(self) -> str:
-        return f"{self.status:<4}  {self.target}: {self.detail}"
+        return f"{self.status:<5} {self.target}: {self.detail}"
 
 
 def verdict(ok: bool, provisional: bool = False) -> str:
@@ -329,7 +354,7 @@ def check_targets(meshes: list[dict[str, Any]]) -> list[Check]:
         detail = f"{ratio:.4f}x"
         if provisional:
             detail += (f" of bins={FALLBACK_BINS} (sweep n/a; PROVISIONAL: the exact sweep is"
-                       " usually cheaper, so the true ratio is likely higher)")
+                       " usually cheaper, so the true ratio is usually higher)")
         checks.append(Check(verdict(ratio <= limit, provisional), target, detail))
 
     # 3. Exact sweep vs its float64 twin.
@@ -437,6 +462,23 @@ def threshold_table(meshes: list[dict[str, Any]]) -> str:
     return markdown_table(header, rows)
 
 
+def level_lines(meshes: list[dict[str, Any]]) -> str:
+    """Per-level times (ms) on the time-target mesh (or the largest mesh of the run)."""
+    if not meshes:
+        return ""
+    mesh = next((m for m in meshes if m["name"] == TIME_TARGET_MESH),
+                max(meshes, key=lambda m: m["triangles"]))
+    lines = [f"Per-level times on {mesh['name']}, ms (level 0 first; each includes the "
+             "previous level's kernels, see the notes above):", ""]
+    for key in (DEFAULT_KEY, LEVELS_ONLY.key, SWEEP.key):
+        entry = run(mesh, key)
+        if entry is None:
+            continue
+        levels = entry["stats"].get("phase_seconds", {}).get("levels", [])
+        lines.append(f"* {key}: " + " ".join(fmt_ms(t) for t in levels))
+    return "\n".join(lines) + "\n"
+
+
 def twin_table(meshes: list[dict[str, Any]]) -> str:
     header = ["mesh", "triangles", "device sweep SAH cost", "float64 twin SAH cost",
               "relative difference", "twin seconds", f"default (bins={DEFAULT.bins}) / twin"]
@@ -462,6 +504,21 @@ def load_summary(meta: dict[str, Any], meshes: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def code_line(meta: dict[str, Any]) -> str:
+    code, git = meta["code"], meta["git"]
+    if code["sha"]:
+        return (f"* clbvh code: commit `{code['sha'][:12]}` (`--code {code['rev']}`, extracted "
+                "with git archive; the working tree's uncommitted edits are not in it)")
+    text = f"* clbvh code: the working tree at commit `{git['commit'][:12]}`"
+    if git["changed"]:
+        text += (" **with uncommitted changes** in service/ or kernels/ (diff sha1 "
+                 f"`{git['diff_sha1'][:12]}`): "
+                 + ", ".join(f"`{c.strip()}`" for c in git["changed"]))
+    else:
+        text += " (service/ and kernels/ clean)"
+    return text
+
+
 def write_markdown(out: Path, meta: dict[str, Any], meshes: list[dict[str, Any]],
                    checks: list[Check], plot_name: str | None) -> Path:
     ref = reference_label(meshes)
@@ -474,11 +531,7 @@ def write_markdown(out: Path, meta: dict[str, Any], meshes: list[dict[str, Any]]
     preamble = (
         f"{'**QUICK RUN** (for development; not the reference figures). ' if meta['quick'] else ''}"
         f"Generated by `python bench/bench_build.py {meta['argv']}` on {meta['date']}.\n\n"
-        f"* clbvh commit `{meta['git']['commit'][:12]}`"
-        + (" with uncommitted changes in service/ or kernels/ (diff sha1 "
-           f"`{meta['git']['diff_sha1'][:12]}`): "
-           + ", ".join(f"`{c.strip()}`" for c in meta["git"]["changed"])
-           if meta["git"]["changed"] else " (service/ and kernels/ clean)") + "\n"
+        + code_line(meta) + "\n"
         f"* device: {meta['device']} ({meta['compute_units']} compute units), "
         f"pyopencl {meta['pyopencl']}; Embree {meta['embree_version']}, 2 threads, "
         "default build quality (medium)\n"
@@ -509,7 +562,10 @@ def write_markdown(out: Path, meta: dict[str, Any], meshes: list[dict[str, Any]]
          "(waited for by the final, empty level, which is not recorded) lands in `not in a "
          "phase`;\n"
          "* `download` also waits for the device statistics kernels (`node_sums`, "
-         "`fold_sums`), which are enqueued before the download clock starts.\n"),
+         "`fold_sums`), which are enqueued before the download clock starts;\n"
+         "* for the sweep, the host presort of the three centroid lists (and their upload) "
+         "runs between `bounds` and `levels`, in `not in a phase`.\n\n"
+         + level_lines(meshes)),
         ("Small-subtree kernel vs level by level",
          "Default options (subtree_threshold=256) against `subtree_threshold=0` (every node "
          "built level by level down to the leaves). The target applies to "
@@ -612,6 +668,13 @@ def write_plot(out: Path, meshes: list[dict[str, Any]]) -> Path:
 # --------------------------------------------------------------------------- main
 
 
+def code_description() -> dict[str, object]:
+    """Where the benchmarked clbvh came from (a ``--code`` snapshot or the working tree)."""
+    import clbvh.service.builder as builder_module
+
+    return {"rev": CODE_REV, "sha": CODE_SHA, "builder_file": builder_module.__file__}
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--meshes", help="comma-separated corpus names or paths "
@@ -624,6 +687,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, help="timed repeats (default 3, --quick 1)")
     parser.add_argument("--twin-max", type=int, help="largest mesh (triangles) checked "
                         "against the float64 twin (default 70000, --quick 20000)")
+    parser.add_argument("--code", metavar="REV", help="benchmark the clbvh code of this git "
+                        "revision (e.g. HEAD) instead of the working tree")
     parser.add_argument("--no-plot", action="store_true")
     return parser.parse_args(argv)
 
@@ -655,6 +720,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "embree_version": f"{embree_version // 10000}.{embree_version // 100 % 100}."
                           f"{embree_version % 100}",
         "git": git_state(["service", "kernels"]), "load_start": machine_load(),
+        "code": code_description(),
         "default_options": DEFAULT.to_dict(), "bin_counts": list(BIN_COUNTS),
     }
     log(f"clbvh build benchmark: {len(paths)} meshes, best of {repeats}, out {out}")

@@ -9,6 +9,10 @@
   collects samples taken elsewhere (e.g. interleaved rounds) with :meth:`Timing.add`.
 * Output: :func:`markdown_table`, :func:`write_report` (a Markdown file of sections),
   :func:`write_json` (numpy-safe), :func:`machine_load`, :func:`git_state`.
+* Code under test: :func:`code_snapshot` extracts ``service/``, ``client/`` and
+  ``kernels/`` of a git revision as a ``clbvh`` package in a temp folder; put that folder
+  first on ``sys.path`` *before* importing ``clbvh`` to benchmark committed code while
+  others edit the working tree (the editable install's finder comes after ``sys.path``).
 
 Run a benchmark from the repository root, e.g. ``python bench/bench_build.py``; scripts
 import this module as ``from common import ...`` (``bench/`` is on ``sys.path`` then).
@@ -16,11 +20,16 @@ import this module as ``from common import ...`` (``bench/`` is on ``sys.path`` 
 
 from __future__ import annotations
 
+import atexit
 import hashlib
+import io
 import json
 import math
 import os
+import shutil
 import subprocess
+import tarfile
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -256,3 +265,20 @@ def git_state(paths: Sequence[str] = ()) -> dict[str, object]:
     return {"commit": git("rev-parse", "HEAD"),
             "changed": [line for line in changed.splitlines() if line],
             "diff_sha1": hashlib.sha1(diff.encode()).hexdigest()}
+
+
+def code_snapshot(rev: str) -> tuple[Path, str]:
+    """Extract the ``clbvh`` packages of git revision ``rev`` into a temp folder (removed at
+    exit). Returns (folder to put first on ``sys.path``, full commit sha)."""
+    sha = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+                         capture_output=True, text=True, check=True).stdout.strip()
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", sha,
+                              "service", "client", "kernels"], capture_output=True, check=True)
+    root = Path(tempfile.mkdtemp(prefix=f"clbvh-{sha[:8]}-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
+    package = root / "clbvh"
+    package.mkdir()
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(package, filter="data")
+    (package / "__init__.py").write_text(f'"""clbvh at {sha} (bench snapshot)."""\n')
+    return root, sha
