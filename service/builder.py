@@ -80,7 +80,7 @@ class _Kernels:
 
 
 _SOURCES = {
-    "bounds.cl": ("primitive_bounds", "root_bounds"),
+    "bounds.cl": ("primitive_bounds", "root_bounds", "forest_roots"),
     "plan.cl": ("plan_level", "allocate_children"),
     "binning.cl": ("bin_chunks",),
     "split.cl": ("evaluate_splits",),
@@ -134,27 +134,65 @@ def build_on_device(triangles: np.ndarray, options: BuildOptions, device: Device
     """Build the BVH of validated (T,3,3) float32 triangles on ``device``."""
     try:
         build = DeviceBuild(triangles, options, device)
-        if options.method == "sweep":
-            from .sweep import SweepLevels
-
-            build.run_levels(SweepLevels(build, triangles), cancel)
-        else:
-            build.run_levels(BinnedLevels(build), cancel)
+        build.run_levels(level_method(build, triangles), cancel)
         return build.finish()
     except cl.Error as exc:
         raise DeviceError(f"OpenCL error during the build: {exc}", device=device.name) from exc
+
+
+def level_method(build: DeviceBuild, triangles: np.ndarray) -> LevelMethod:
+    """The per-level split of the build's method."""
+    if build.options.method == "sweep":
+        from .sweep import SweepLevels
+
+        return SweepLevels(build, triangles, build.forest)
+    return BinnedLevels(build)
+
+
+def device_cost_sums(result: BuildResult, device: Device, options: BuildOptions, scale: float,
+                     root_area: float) -> dict[str, float]:
+    """The device's float32 cost sums over finished node arrays (used for stitched trees)."""
+    kern = kernels_for(device, options.bins)
+    queue, mf, ctx = device.queue, cl.mem_flags, device.context
+    n = result.node_count
+    pad = np.zeros((n, 1), dtype=_F32)
+
+    def up(array: np.ndarray) -> cl.Buffer:
+        return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
+
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    partial = cl.Buffer(ctx, mf.READ_WRITE, 8 * rounded_count(n_chunks))
+    launch(kern.node_sums, queue, n_chunks, _I32(n), _F32(scale), _I32(root_area == 0),
+           up(np.hstack([result.node_min, pad])), up(np.hstack([result.node_max, pad])),
+           up(result.left), up(result.count), partial)
+    launch(kern.fold_sums, queue, 1, _I32(n_chunks), partial)
+    totals = np.empty(2, dtype=_F32)
+    cl.enqueue_copy(queue, totals, partial, is_blocking=True)
+    area = root_area or 1.0
+    return {"interior_area_sum": float(totals[0]) / area,
+            "leaf_area_count_sum": float(totals[1]) / area}
 
 
 class DeviceBuild:
     """The buffers of one build and the steps every method shares: upload, primitive bounds,
     the level loop with its plan, the deferred subtrees, the cost sums and the download."""
 
-    def __init__(self, triangles: np.ndarray, options: BuildOptions, device: Device) -> None:
-        self.options, self.device = options, device
+    def __init__(self, triangles: np.ndarray, options: BuildOptions, device: Device,
+                 forest: Forest | None = None) -> None:
+        """Upload and compute the primitive boxes and the root(s).
+
+        Without ``forest``: one tree over all triangles. With it: several independent trees
+        (subtrees of a shared build, see ``multidevice.py``) over the positions
+        ``forest.order``, with the area scale of the whole mesh so that every decision is the
+        one the whole build would make.
+        """
+        self.options, self.device, self.forest = options, device, forest
         self.kern = kern = kernels_for(device, options.bins)
         self.queue = queue = device.queue
-        self.n_tri = n_tri = int(triangles.shape[0])
-        capacity = 2 * n_tri - 1 if n_tri > 1 else 1
+        order = forest.order if forest is not None else np.arange(len(triangles), dtype=_I32)
+        self.n_tri = n_tri = int(order.shape[0])  # positions, each one triangle
+        n_roots = 1 if forest is None else int(forest.roots.shape[0])
+        capacity = max(2 * n_tri - n_roots, 1)
         self.phases: dict[str, object] = {}
         ints, float4s = self.ints, self.float4s
 
@@ -163,11 +201,11 @@ class DeviceBuild:
         tri = np.ascontiguousarray(triangles, dtype=_F32)
         mf = cl.mem_flags
         tri_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tri)
-        # Primitive boxes. The binned method keeps them in position order (they move with
-        # idx through the partitions); the sweep keeps them in triangle order.
+        # Primitive boxes in position order. The binned method moves them with idx through
+        # the partitions; the sweep reads them through its lists.
         self.prim_lo, self.prim_hi = float4s(n_tri), float4s(n_tri)
         self.tmp_lo, self.tmp_hi = float4s(n_tri), float4s(n_tri)
-        self.idx = self.upload(np.arange(n_tri, dtype=_I32))
+        self.idx = self.upload(np.ascontiguousarray(order, dtype=_I32))
         self.idx_tmp = ints(n_tri)
         #: Whose first n_tri ints are the final primitive order (the sweep uses its x list).
         self.index_buffer = self.idx
@@ -179,25 +217,31 @@ class DeviceBuild:
         self.node_chunk_begin, self.node_chunk_end = ints(capacity), ints(capacity)
         self.node_n_left = ints(capacity)
         self.small_nodes, self.small_depth = ints(n_tri), ints(n_tri)
-        self.level_host = np.array([0, 0, 0, 0, 1, 0, 0, 0], dtype=_I32)
+        self.level_host = np.array([0, 0, 0, 0, n_roots, 0, 0, 0], dtype=_I32)
         self.level = self.upload(self.level_host)
         queue.finish()
         t_uploaded = time.perf_counter()
         self.phases["upload"] = t_uploaded - self.t_start
 
-        # Step 1: primitive bounds and the root.
+        # Step 1: primitive bounds and the root(s).
         self.n_bound_chunks = n_bound = (n_tri + CHUNK - 1) // CHUNK
         part = float4s(4 * rounded_count(n_bound))
-        launch(kern.primitive_bounds, queue, n_bound, tri_buf, _I32(n_tri), self.prim_lo,
-                              self.prim_hi, part)
-        launch(kern.root_bounds, queue, 1, part, _I32(n_bound), _I32(n_tri), self.node_lo,
-                         self.node_hi, self.node_clo, self.node_chi, self.node_first,
-                         self.node_count, self.node_left)
-        root_lo, root_hi = np.empty(4, dtype=_F32), np.empty(4, dtype=_F32)
-        cl.enqueue_copy(queue, root_lo, self.node_lo, is_blocking=False)
-        cl.enqueue_copy(queue, root_hi, self.node_hi, is_blocking=True)
-        self.scale = _F32(_area_scale(root_lo[:3], root_hi[:3]))
-        self.root_lo, self.root_hi = root_lo, root_hi
+        launch(kern.primitive_bounds, queue, n_bound, tri_buf, self.idx, _I32(n_tri),
+               self.prim_lo, self.prim_hi, part)
+        root_nodes = (self.node_lo, self.node_hi, self.node_clo, self.node_chi, self.node_first,
+                      self.node_count, self.node_left)
+        if forest is None:
+            launch(kern.root_bounds, queue, 1, part, _I32(n_bound), _I32(n_tri), *root_nodes)
+            root_lo, root_hi = np.empty(4, dtype=_F32), np.empty(4, dtype=_F32)
+            cl.enqueue_copy(queue, root_lo, self.node_lo, is_blocking=False)
+            cl.enqueue_copy(queue, root_hi, self.node_hi, is_blocking=True)
+            self.scale = _F32(_area_scale(root_lo[:3], root_hi[:3]))
+            self.root_area = float(_half_area32(root_lo, root_hi, self.scale))
+        else:
+            roots = self.upload(np.ascontiguousarray(forest.roots, dtype=_I32))
+            launch(kern.forest_roots, queue, n_roots, roots, _I32(n_roots), self.prim_lo,
+                   self.prim_hi, *root_nodes)
+            self.scale, self.root_area = _F32(forest.scale), forest.root_area
         self.phases["bounds"] = time.perf_counter() - t_uploaded
         self.chunk_capacity = 0
         self.chunks: cl.Buffer | None = None
@@ -216,14 +260,19 @@ class DeviceBuild:
         mf = cl.mem_flags
         return cl.Buffer(self.device.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=array)
 
-    def run_levels(self, method: LevelMethod, cancel: threading.Event | None) -> None:
-        """The breadth-first loop: plan a level, let ``method`` split its nodes, repeat."""
+    def run_levels(self, method: LevelMethod, cancel: threading.Event | None,
+                   defer_threshold: int | None = None, depth_offset: int = 0) -> None:
+        """The breadth-first loop: plan a level, let ``method`` split its nodes, repeat.
+
+        Nodes of at most ``defer_threshold`` primitives (default: the method's subtree
+        threshold) are deferred; ``depth_offset`` is the depth of the roots."""
         kern, queue, options = self.kern, self.queue, self.options
-        threshold = _I32(method.subtree_threshold)
+        threshold = _I32(method.subtree_threshold if defer_threshold is None
+                         else defer_threshold)
         max_leaf = _I32(options.max_leaf_size)
         level_seconds: list[float] = []
-        max_next_chunks = self.n_bound_chunks + 1
-        depth = 0
+        max_next_chunks = self.n_bound_chunks + int(self.level_host[4])
+        depth = depth_offset
         while True:
             t_level = time.perf_counter()
             if cancel is not None and cancel.is_set():
@@ -250,6 +299,19 @@ class DeviceBuild:
             depth += 1
             level_seconds.append(time.perf_counter() - t_level)
         self.phases["levels"] = level_seconds
+
+    def finish_top(self) -> tuple[BuildResult, np.ndarray, np.ndarray]:
+        """Download the level nodes and the deferred nodes instead of building their
+        subtrees: (top tree, deferred node ids, their depths). A deferred node looks like a
+        leaf holding its whole range until its subtree replaces it."""
+        n_level_nodes = int(self.level_host[1])
+        n_small = int(self.level_host[3])
+        self.phases["subtrees"] = 0.0
+        deferred = np.empty(n_small, dtype=_I32)
+        depths = np.empty(n_small, dtype=_I32)
+        extra = ((deferred, self.small_nodes), (depths, self.small_depth)) if n_small else ()
+        result = self._download(n_level_nodes, n_small, extra, sums=False)
+        return result, deferred, depths
 
     def finish(self) -> BuildResult:
         """Deferred subtrees, cost sums on the device, and the one download."""
@@ -284,49 +346,74 @@ class DeviceBuild:
             n_nodes = int(self.level_host[5])
         self.phases["subtrees"] = time.perf_counter() - t_sub
 
-        # Statistics on the device.
+        return self._download(n_nodes, n_small)
+
+    def _download(self, n_nodes: int, n_small: int, extra: tuple = (),
+                  sums: bool = True) -> BuildResult:
+        """Cost sums on the device (when ``sums``), then the one download."""
+        kern, queue, scale = self.kern, self.queue, self.scale
         n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
         partial = self.buffer(8 * rounded_count(n_sum_chunks))
-        root_area = float(_half_area32(self.root_lo, self.root_hi, scale))
-        launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, _I32(root_area == 0),
-               self.node_lo,
-                       self.node_hi, self.node_left, self.node_count, partial)
-        launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
+        if sums:
+            launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale,
+                   _I32(self.root_area == 0), self.node_lo, self.node_hi, self.node_left,
+                   self.node_count, partial)
+            launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
 
-        # The one download.
         t_down = time.perf_counter()
         lo4 = np.empty((n_nodes, 4), dtype=_F32)
         hi4 = np.empty((n_nodes, 4), dtype=_F32)
         left = np.empty(n_nodes, dtype=_I32)
         first = np.empty(n_nodes, dtype=_I32)
         count = np.empty(n_nodes, dtype=_I32)
-        prim_index = np.empty(n_tri, dtype=_I32)
-        sums = np.empty(2, dtype=_F32)
-        for host, dev in ((lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
-                          (first, self.node_first), (count, self.node_count),
-                          (prim_index, self.index_buffer), (sums, partial)):
+        prim_index = np.empty(self.n_tri, dtype=_I32)
+        totals = np.zeros(2, dtype=_F32)
+        copies = [(lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
+                  (first, self.node_first), (count, self.node_count),
+                  (prim_index, self.index_buffer), *extra]
+        if sums:
+            copies.append((totals, partial))
+        for host, dev in copies:
             cl.enqueue_copy(queue, host, dev, is_blocking=False)
         queue.finish()
         t_end = time.perf_counter()
         self.phases["download"] = t_end - t_down
 
+        if self.index_buffer is not self.idx and self.forest is not None:
+            prim_index = self.forest.order[prim_index]  # sweep lists hold positions
         right = np.where(left >= 0, left + 1, -1).astype(_I32)
         result = BuildResult(node_min=np.ascontiguousarray(lo4[:, :3]),
                              node_max=np.ascontiguousarray(hi4[:, :3]), left=left, right=right,
                              first=first, count=count, prim_index=prim_index)
-        root_area = root_area or 1.0  # unit areas: the root counts 1
+        root_area = self.root_area or 1.0  # unit areas: the root counts 1
         result.stats = {
             "build_seconds": t_end - self.t_start,
             "phase_seconds": self.phases,
             "levels": len(self.phases["levels"]),
             "small_subtrees": n_small,
             "device": self.device.name,
-            "device_sums": {
-                "interior_area_sum": float(sums[0]) / root_area,
-                "leaf_area_count_sum": float(sums[1]) / root_area,
-            },
         }
+        if sums:
+            result.stats["device_sums"] = {
+                "interior_area_sum": float(totals[0]) / root_area,
+                "leaf_area_count_sum": float(totals[1]) / root_area,
+            }
         return result
+
+
+@dataclass
+class Forest:
+    """Several independent trees built in one device build (a share of a shared build).
+
+    ``order``: the triangle of every position, the trees' ranges one after another;
+    ``roots``: (first position, count) per tree; ``scale``/``root_area``: those of the whole
+    mesh, so every decision equals the one a single build makes."""
+
+    order: np.ndarray
+    roots: np.ndarray
+    scale: float
+    root_area: float
+
 
 class LevelMethod:
     """How the nodes of one planned level are split (binned or sweep)."""

@@ -30,14 +30,27 @@ def as_triangle_array(triangles: object) -> np.ndarray:
 
 
 def build(triangles: object, options: BuildOptions | None = None, device: Device | None = None,
-          cancel: threading.Event | None = None) -> BuildResult:
-    """Build the SAH BVH of ``triangles`` on ``device`` (see README, "Options")."""
+          cancel: threading.Event | None = None,
+          devices: list[Device] | None = None) -> BuildResult:
+    """Build the SAH BVH of ``triangles`` (see README, "Options").
+
+    ``device``: one device builds the whole tree (default: the process default device).
+    ``devices``: a device pool; meshes of at least ``SHARED_MIN_TRIANGLES`` are shared by all
+    of them (the output is the same for a pool of any size), smaller ones run on the first.
+    """
     from .builder import build_on_device
 
     options = options or BuildOptions()
     array = as_triangle_array(triangles)
-    device = device or default_device()
-    result = build_on_device(array, options, device, cancel)
+    if devices:
+        from .multidevice import SHARED_MIN_TRIANGLES, shared_build
+
+        if array.shape[0] >= SHARED_MIN_TRIANGLES:
+            result = shared_build(array, options, list(devices), cancel)
+        else:
+            result = build_on_device(array, options, devices[0], cancel)
+    else:
+        result = build_on_device(array, options, device or default_device(), cancel)
     finish_statistics(result, options)
     dropped = getattr(triangles, "dropped", 0)
     result.stats["dropped_triangles"] = int(dropped)

@@ -13,14 +13,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from .builder import _F32, _I32, DeviceBuild, LevelMethod, launch
+from .builder import _F32, _I32, DeviceBuild, Forest, LevelMethod, launch
 
 
-def sorted_lists(triangles: np.ndarray) -> np.ndarray:
-    """(3, T) int32: triangle indices sorted by centroid on x, y, z; ties by index."""
+def sorted_lists(triangles: np.ndarray, forest: Forest | None = None) -> np.ndarray:
+    """(3, n) int32 position lists sorted by centroid on x, y, z (ties by triangle index),
+    each tree's range of a forest sorted on its own. The boxes are indexed by position."""
     lo, hi = triangles.min(axis=1), triangles.max(axis=1)
     centroids = _F32(0.5) * lo + _F32(0.5) * hi  # float32, as box_centroid on the device
-    return np.stack([np.argsort(centroids[:, a], kind="stable") for a in range(3)]).astype(_I32)
+    if forest is None:
+        return np.stack([np.argsort(centroids[:, a], kind="stable")
+                         for a in range(3)]).astype(_I32)
+    order = forest.order
+    tree = np.repeat(np.arange(len(forest.roots)), forest.roots[:, 1])
+    cen = centroids[order]
+    return np.stack([np.lexsort((order, cen[:, a], tree)) for a in range(3)]).astype(_I32)
 
 
 class SweepLevels(LevelMethod):
@@ -28,14 +35,16 @@ class SweepLevels(LevelMethod):
 
     subtree_threshold = 0  # the subtree kernel bins; the sweep stays exact to the leaves
 
-    def __init__(self, build: DeviceBuild, triangles: np.ndarray) -> None:
+    def __init__(self, build: DeviceBuild, triangles: np.ndarray,
+                 forest: Forest | None = None) -> None:
         self.b = build
         n = build.n_tri
-        self.lists = build.upload(np.ascontiguousarray(sorted_lists(triangles)))
+        self.lists = build.upload(np.ascontiguousarray(sorted_lists(triangles, forest)))
         self.lists_tmp = build.ints(3 * n)
         self.side = build.buffer(n)
         self.left_area = build.buffer(4 * n)
-        build.index_buffer = self.lists  # list 0 holds the leaves' primitives in order
+        # The lists hold positions; the leaves' triangles are idx[x list], gathered at the end.
+        build.index_buffer = self.lists
 
     def grow(self, chunk_capacity: int) -> None:
         b = self.b

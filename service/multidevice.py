@@ -1,0 +1,187 @@
+"""One large build shared by several devices.
+
+1. Top phase (one device): the usual level loop, but every node of at most
+   ``share_threshold(T)`` primitives is deferred instead of built: these are the tasks.
+2. Tasks go to the devices by primitive count (longest first, each to the least-loaded
+   device); each device builds its tasks together as one *forest* (several roots in one
+   level loop), with the whole mesh's area scale, so each task's subtree is exactly the one
+   the same rules give it anywhere.
+3. Stitch: the top nodes, then every task's subtree in task order, indices remapped.
+
+A subtree's nodes keep their relative order inside a forest whatever else shares it (level
+order is kept per tree, small subtrees follow in plan order), so the stitched arrays do not
+depend on how the tasks were grouped: 1, 2 or 4 devices give byte-identical output.
+The decomposition depends only on the mesh and options: it is used for every build of at
+least ``SHARED_MIN_TRIANGLES`` through a device pool, including a pool of one.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pyopencl as cl
+
+from .builder import (
+    _I32,
+    BuildCancelled,
+    DeviceBuild,
+    Forest,
+    device_cost_sums,
+    level_method,
+)
+from .device import Device
+from .errors import DeviceError
+from .options import BuildOptions
+from .result import BuildResult
+
+#: Smallest mesh that is shared; smaller ones build on one device (launch overheads win).
+SHARED_MIN_TRIANGLES = 262_144
+
+#: Tasks per mesh, roughly: a node becomes a task at T / TASK_DIVISOR primitives or fewer,
+#: giving 30-100 tasks, enough to balance 2-8 devices by primitive count.
+TASK_DIVISOR = 64
+
+
+def share_threshold(n_triangles: int, options: BuildOptions) -> int:
+    return max(n_triangles // TASK_DIVISOR, options.subtree_threshold)
+
+
+def assign_tasks(counts: np.ndarray, n_devices: int) -> list[list[int]]:
+    """Longest task first to the device with the fewest primitives (ties: lowest index);
+    each device's tasks in task order."""
+    load = [0] * n_devices
+    groups: list[list[int]] = [[] for _ in range(n_devices)]
+    for task in sorted(range(len(counts)), key=lambda k: (-int(counts[k]), k)):
+        target = min(range(n_devices), key=lambda d: (load[d], d))
+        load[target] += int(counts[task])
+        groups[target].append(task)
+    return [sorted(group) for group in groups]
+
+
+def tree_of_nodes(left: np.ndarray, n_roots: int) -> np.ndarray:
+    """Which root (0..n_roots-1) each node of a forest descends from."""
+    tree = np.full(left.shape[0], -1, dtype=np.int64)
+    frontier = np.arange(n_roots)
+    tree[frontier] = frontier
+    while frontier.size:
+        kids = left[frontier]
+        parents = frontier[kids >= 0]
+        kids = kids[kids >= 0].astype(np.int64)
+        tree[kids] = tree[parents]
+        tree[kids + 1] = tree[parents]
+        frontier = np.concatenate([kids, kids + 1])
+    return tree
+
+
+def shared_build(triangles: np.ndarray, options: BuildOptions, devices: list[Device],
+                 cancel: threading.Event | None = None) -> BuildResult:
+    """Build one BVH with all ``devices`` (see the module docstring)."""
+    t_start = time.perf_counter()
+    n_tri = int(triangles.shape[0])
+    lead = devices[0]
+    try:
+        top_build = DeviceBuild(triangles, options, lead)
+        top_build.run_levels(level_method(top_build, triangles), cancel,
+                             defer_threshold=share_threshold(n_tri, options))
+        top, deferred, depths = top_build.finish_top()
+    except cl.Error as exc:
+        raise DeviceError(f"OpenCL error in the top levels: {exc}", device=lead.name) from exc
+    scale, root_area = float(top_build.scale), top_build.root_area
+    t_top = time.perf_counter()
+
+    task_first = top.first[deferred].astype(np.int64)
+    task_count = top.count[deferred].astype(np.int64)
+    depth_offset = int(depths.max()) if depths.size else 0
+    groups = [g for g in assign_tasks(task_count, len(devices)) if g]
+
+    def build_group(device: Device, group: list[int]) -> tuple[list[int], BuildResult]:
+        order = np.concatenate([top.prim_index[task_first[k]:task_first[k] + task_count[k]]
+                                for k in group]).astype(_I32)
+        counts = task_count[group]
+        roots = np.stack([np.cumsum(counts) - counts, counts], axis=1).astype(_I32)
+        forest = Forest(order=order, roots=roots, scale=scale, root_area=root_area)
+        try:
+            build = DeviceBuild(triangles, options, device, forest)
+            build.run_levels(level_method(build, triangles), cancel, depth_offset=depth_offset)
+            return group, build.finish()
+        except cl.Error as exc:
+            raise DeviceError(f"OpenCL error in a shared build: {exc}",
+                              device=device.name) from exc
+
+    if groups:
+        with ThreadPoolExecutor(max_workers=len(groups)) as pool:
+            futures = [pool.submit(build_group, devices[d], g) for d, g in enumerate(groups)]
+            parts = [f.result() for f in futures]
+    else:
+        parts = []
+    if cancel is not None and cancel.is_set():
+        raise BuildCancelled()
+    t_forests = time.perf_counter()
+
+    result = stitch(top, deferred, task_first, parts)
+    result.stats = {
+        "device_sums": device_cost_sums(result, lead, options, scale, root_area),
+        "build_seconds": time.perf_counter() - t_start,
+        "phase_seconds": {"top": t_top - t_start, "forests": t_forests - t_top,
+                          "stitch": time.perf_counter() - t_forests,
+                          "top_levels": top.stats["phase_seconds"]["levels"]},
+        "levels": top.stats["levels"],
+        "shared_tasks": len(deferred),
+        "devices_used": len(groups),
+        "device": ", ".join(sorted({d.name for d in devices})),
+    }
+    return result
+
+
+def stitch(top: BuildResult, deferred: np.ndarray, task_first: np.ndarray,
+           parts: list[tuple[list[int], BuildResult]]) -> BuildResult:
+    """The top nodes, then each task's subtree (root excluded) in task order."""
+    n_tasks = deferred.shape[0]
+    n_top = top.node_count
+    # Subtree sizes first: they fix every task's offset in the output.
+    sizes = np.zeros(n_tasks, dtype=np.int64)
+    trees = []
+    for group, forest in parts:
+        tree = tree_of_nodes(forest.left, len(group))
+        sizes[group] = np.bincount(tree, minlength=len(group))
+        trees.append(tree)
+    offsets = n_top + np.concatenate([[0], np.cumsum(sizes - 1)])[:-1]
+    n_nodes = int(n_top + (sizes - 1).sum())
+
+    node_min = np.empty((n_nodes, 3), np.float32)
+    node_max = np.empty((n_nodes, 3), np.float32)
+    left = np.empty(n_nodes, np.int32)
+    first = np.empty(n_nodes, np.int32)
+    count = np.empty(n_nodes, np.int32)
+    node_min[:n_top], node_max[:n_top] = top.node_min, top.node_max
+    left[:n_top], first[:n_top], count[:n_top] = top.left, top.first, top.count
+    prim_index = top.prim_index.copy()
+    for (group, forest), tree in zip(parts, trees, strict=True):
+        task = np.asarray(group, dtype=np.int64)[tree]  # task of every forest node
+        # Rank of each node within its tree, in forest order (the root is rank 0).
+        by_tree = np.argsort(tree, kind="stable")
+        starts = np.searchsorted(tree[by_tree], np.arange(len(group)))
+        rank = np.empty_like(tree)
+        rank[by_tree] = np.arange(tree.shape[0]) - starts[tree[by_tree]]
+        final = np.where(rank == 0, deferred[task], offsets[task] + rank - 1)
+        # Forest positions -> mesh positions, per task.
+        shift = task_first[task] - forest.first[tree]
+        inner = rank > 0
+        dst = final[inner]
+        node_min[dst], node_max[dst] = forest.node_min[inner], forest.node_max[inner]
+        first[dst] = forest.first[inner] + shift[inner]
+        count[final] = forest.count  # roots too: 0 when their subtree split them
+        kids = forest.left
+        left[final] = np.where(kids >= 0, final[np.maximum(kids, 0)], -1)
+        # The leaves' triangle order, task range by task range.
+        roots = np.flatnonzero(rank == 0)
+        for root in roots:
+            begin, n = int(forest.first[root]), int(top.count[deferred[task[root]]])
+            dst_begin = int(task_first[task[root]])
+            prim_index[dst_begin:dst_begin + n] = forest.prim_index[begin:begin + n]
+    right = np.where(left >= 0, left + 1, -1).astype(np.int32)
+    return BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
+                       first=first, count=count, prim_index=prim_index)
