@@ -75,7 +75,7 @@ CONTENT_TYPES: dict[str, str | None] = {
 }
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-                 "subtree_threshold")
+                 "subtree_threshold", "adaptive_bins")
 _KNOWN_QUERY = {*_OPTION_NAMES, "format", "stats_only"}
 
 
@@ -313,6 +313,8 @@ def create_app(settings: Settings | None = None, *,
                                           "triangles instead of refusing the mesh"),
         subtree_threshold: int | None = Query(None, description="Finish nodes this small "
                                               "in one launch (0..4096)"),
+        adaptive_bins: bool | None = Query(None, description="Fewer bins for small nodes: "
+                                           "min(bins, 4 + n/16)"),
     ) -> Response:
         unknown = sorted(set(request.query_params) - _KNOWN_QUERY)
         if unknown:
@@ -320,7 +322,7 @@ def create_app(settings: Settings | None = None, *,
                               f"{', '.join(sorted(_KNOWN_QUERY))}", option=unknown[0])
         given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
                  "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
-                 "subtree_threshold": subtree_threshold}
+                 "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins}
         options = BuildOptions(**{k: v for k, v in given.items() if v is not None})
         fmt = _request_format(request, format)
 

@@ -97,6 +97,11 @@ def _parser() -> argparse.ArgumentParser:
                        help="largest leaf (1..255)")
     build.add_argument("--drop-invalid", action="store_true", default=None,
                        help="drop triangles with non-finite/out-of-range coordinates")
+    build.add_argument("--fixed-bins", action="store_false", default=None,
+                       dest="adaptive_bins",
+                       help="the same bin count for every node (default: adaptive)")
+    build.add_argument("--subtree-threshold", type=int, dest="subtree_threshold",
+                       help="finish nodes this small in one launch (0: level by level)")
     build.add_argument("--devices", help="device spec for a local build: all, N or i,j "
                        "(the first selected device builds)")
     build.add_argument("--server", metavar="URL",
@@ -126,7 +131,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
-    names = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid")
+    names = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
+             "adaptive_bins", "subtree_threshold")
     return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
 
 
