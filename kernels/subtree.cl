@@ -17,6 +17,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                              float c_trav, float c_isect, int max_leaf, int adaptive,
                              __global const int *node_first, __global const int *node_count,
                              __global const float4 *node_lo, __global const float4 *node_hi,
+                             __global const float4 *node_clo, __global const float4 *node_chi,
                              __global int *idx, __global int *idx_tmp,
                              __global float4 *pos_lo, __global float4 *pos_hi,
                              __global float4 *tmp_lo, __global float4 *tmp_hi,
@@ -30,24 +31,23 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
     int base = 2 * root_first;  // scratch slots of this subtree
     t_lo[base] = node_lo[root]; t_hi[base] = node_hi[root];
     t_first[base] = root_first; t_count[base] = node_count[root];
+    // Stack entries: local node, depth, and the node's centroid bounds (computed by the
+    // parent's partition pass, so no node reads its primitives an extra time for them).
     int stack_node[STACK_SIZE], stack_depth[STACK_SIZE];
+    float4 stack_clo[STACK_SIZE], stack_chi[STACK_SIZE];
     int top = 0, used = 1;
-    stack_node[top] = 0; stack_depth[top++] = small_depth[k];
+    stack_node[top] = 0; stack_depth[top] = small_depth[k];
+    stack_clo[top] = node_clo[root]; stack_chi[top++] = node_chi[root];
     float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
     int bin_n[3 * BINS];
     while (top > 0) {
         --top;
         int here = stack_node[top], depth = stack_depth[top];
+        float4 c_lo = stack_clo[top], c_hi = stack_chi[top];
         int slot = base + here;
         int first = t_first[slot], n = t_count[slot];
         t_left[slot] = -1;
         if (n == 1) continue;
-        // Centroid bounds of the node.
-        float4 c_lo = empty_lo(), c_hi = empty_hi();
-        for (int j = first; j < first + n; ++j) {
-            float4 c = box_centroid(pos_lo[j], pos_hi[j]);
-            c_lo = fmin(c_lo, c); c_hi = fmax(c_hi, c);
-        }
         float4 extent = c_hi - c_lo;
         int mode, axis = -1, plane = -1, nb = BINS;
         if (depth >= SAH_DEPTH_LIMIT || !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
@@ -63,28 +63,28 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                                   c_trav, c_isect, max_leaf);
         }
         if (mode == MODE_LEAF) continue;
-        // Stable partition through idx_tmp: left side in order, then right side in order.
-        float4 llo = empty_lo(), lhi = empty_hi(), rlo = empty_lo(), rhi = empty_hi();
-        int n_left = 0;
+        // Stable partition in one pass: the left side forward from `first`, the right side
+        // backward from the end of the range in tmp; the copy back reverses the right side.
+        float4 llo = empty_lo(), lhi = empty_hi(), lclo = empty_lo(), lchi = empty_hi();
+        float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
+        int n_left = 0, n_right = 0, last = first + n - 1;
         float lo_c = axis >= 0 ? axis_of(c_lo, axis) : 0.0f;
         float ext_c = axis >= 0 ? axis_of(extent, axis) : 0.0f;
-        for (int pass = 0; pass < 2; ++pass) {
-            int out = pass == 0 ? first : first + n_left;
-            for (int j = first; j < first + n; ++j) {
-                float4 lo = pos_lo[j], hi = pos_hi[j];
-                int left = mode == MODE_MEDIAN
-                    ? (j - first < n / 2)
-                    : bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, ext_c, nb) <= plane;
-                if (left != (pass == 0)) continue;
-                idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
-                ++out;
-                if (pass == 0) { llo = fmin(llo, lo); lhi = fmax(lhi, hi); }
-                else { rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); }
-            }
-            if (pass == 0) n_left = out - first;
-        }
         for (int j = first; j < first + n; ++j) {
+            float4 lo = pos_lo[j], hi = pos_hi[j], cen = box_centroid(lo, hi);
+            int left = mode == MODE_MEDIAN ? (j - first < n / 2)
+                                           : bin_of(axis_of(cen, axis), lo_c, ext_c, nb) <= plane;
+            int out = left ? first + n_left++ : last - n_right++;
+            idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
+            if (left) { llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen); }
+            else { rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); rclo = fmin(rclo, cen); rchi = fmax(rchi, cen); }
+        }
+        for (int j = first; j < first + n_left; ++j) {
             idx[j] = idx_tmp[j]; pos_lo[j] = tmp_lo[j]; pos_hi[j] = tmp_hi[j];
+        }
+        for (int r = 0; r < n_right; ++r) {
+            int j = first + n_left + r, from = last - r;
+            idx[j] = idx_tmp[from]; pos_lo[j] = tmp_lo[from]; pos_hi[j] = tmp_hi[from];
         }
         // Children: adjacent local slots; push the right one first so the left is next.
         int child = used;
@@ -93,9 +93,11 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         t_count[slot] = 0;
         int ls = base + child, rs = ls + 1;
         t_lo[ls] = llo; t_hi[ls] = lhi; t_first[ls] = first; t_count[ls] = n_left;
-        t_lo[rs] = rlo; t_hi[rs] = rhi; t_first[rs] = first + n_left; t_count[rs] = n - n_left;
-        stack_node[top] = child + 1; stack_depth[top++] = depth + 1;
-        stack_node[top] = child; stack_depth[top++] = depth + 1;
+        t_lo[rs] = rlo; t_hi[rs] = rhi; t_first[rs] = first + n_left; t_count[rs] = n_right;
+        stack_node[top] = child + 1; stack_depth[top] = depth + 1;
+        stack_clo[top] = rclo; stack_chi[top++] = rchi;
+        stack_node[top] = child; stack_depth[top] = depth + 1;
+        stack_clo[top] = lclo; stack_chi[top++] = lchi;
     }
     subtree_size[k] = used - 1;  // descendants of the small node
 }

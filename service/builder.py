@@ -332,7 +332,8 @@ class DeviceBuild:
                                 scale, _F32(options.c_trav), _F32(options.c_isect),
                                 _I32(options.max_leaf_size), _I32(options.adaptive_bins),
                                 self.node_first, self.node_count,
-                                self.node_lo, self.node_hi, self.idx, self.idx_tmp,
+                                self.node_lo, self.node_hi, self.node_clo, self.node_chi,
+                                self.idx, self.idx_tmp,
                                 self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi, t_lo,
                                 t_hi, t_first, t_count,
                                 t_left, subtree_size)
