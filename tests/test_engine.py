@@ -23,7 +23,7 @@ from clbvh.service.meshio import load_triangles
 from clbvh.service.options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
 from clbvh.service.result import ARRAY_NAMES, BuildResult
 from clbvh.service.stats import node_depths
-from clbvh.service.twin import area_scale, build_twin, half_area, primitive_bounds
+from clbvh.service.twin import build_twin
 from conftest import (
     corpus_files,
     flat_grid,
@@ -135,7 +135,17 @@ METHODS = [
     pytest.param(BuildOptions(bins=2), id="binned2"),
     pytest.param(BuildOptions(bins=4), id="binned4"),
     pytest.param(BuildOptions(bins=16), id="binned16"),
+    pytest.param(BuildOptions(bins=16, adaptive_bins=False), id="binned16fixed"),
     pytest.param(BuildOptions(bins=64), id="binned64"),
+    pytest.param(BuildOptions(method="sweep"), id="sweep", marks=needs_sweep),
+]
+#: Power-of-two bin counts on every node (adaptive bins give 4 + n//16, e.g. 5, 7, 9, for
+#: which float32 and float64 bin positions may differ at boundaries), and the sweep.
+EXACT_METHODS = [
+    pytest.param(BuildOptions(bins=2, adaptive_bins=False), id="binned2"),
+    pytest.param(BuildOptions(bins=4, adaptive_bins=False), id="binned4"),
+    pytest.param(BuildOptions(bins=16, adaptive_bins=False), id="binned16"),
+    pytest.param(BuildOptions(bins=64, adaptive_bins=False), id="binned64"),
     pytest.param(BuildOptions(method="sweep"), id="sweep", marks=needs_sweep),
 ]
 THRESHOLDS = [pytest.param(0, id="t0"), pytest.param(BuildOptions().subtree_threshold, id="tdef")]
@@ -147,20 +157,6 @@ def mesh(name: str) -> np.ndarray:
     if name not in _mesh_cache:
         _mesh_cache[name] = (MESHES | EXACT_MESHES)[name]()
     return _mesh_cache[name]
-
-
-def root_has_area(triangles: np.ndarray) -> bool:
-    lo, hi = primitive_bounds(triangles)
-    root_lo, root_hi = lo.min(axis=0), hi.max(axis=0)
-    return float(half_area(root_lo, root_hi, area_scale(root_lo, root_hi))) > 0.0
-
-
-def without_device_sums(result: BuildResult) -> BuildResult:
-    """The result with the device-sum statistics removed (known NaN on zero-area roots,
-    see ``test_zero_area_root_device_statistics_are_finite``)."""
-    stats = {k: v for k, v in result.stats.items()
-             if k not in ("sah_cost_device", "sah_cost_relative_error")}
-    return BuildResult(**result.arrays(), stats=stats)
 
 
 def relative(a: float, b: float) -> float:
@@ -178,11 +174,8 @@ def test_generated_mesh_against_twin(name: str, base: BuildOptions, threshold: i
     options = base.replace(subtree_threshold=threshold)
     result = build(tri, options)
     twin = build_twin(tri, options)
-    if root_has_area(tri):
-        check_tree(result, tri, options)
-        assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL, result.stats
-    else:
-        check_tree(without_device_sums(result), tri, options)
+    check_tree(result, tri, options)
+    assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL, result.stats
     check_tree(twin, tri, options)
     assert result.stats["options"] == options.to_dict()
     assert relative(result.stats["sah_cost"], twin.stats["sah_cost"]) < TWIN_COST_RTOL, \
@@ -221,11 +214,12 @@ def _node_records(result: BuildResult) -> list[tuple[object, ...]]:
 
 
 @pytest.mark.parametrize("threshold", THRESHOLDS)
-@pytest.mark.parametrize("base", METHODS)
+@pytest.mark.parametrize("base", EXACT_METHODS)
 @pytest.mark.parametrize("name", list(EXACT_MESHES))
 def test_exact_inputs_give_the_twin_tree(name: str, base: BuildOptions, threshold: int) -> None:
-    """On inputs where float32 is exact (integer coordinates, power-of-two bins), the
-    device and the float64 twin take every decision alike: byte-identical arrays."""
+    """On inputs where float32 is exact (integer coordinates, power-of-two bins on every
+    node), the device and the float64 twin take every decision alike: byte-identical
+    arrays (the same nodes, numbered depth first in small subtrees)."""
     tri = mesh(name)
     options = base.replace(subtree_threshold=threshold)
     result = build(tri, options)
@@ -239,6 +233,8 @@ def test_exact_inputs_give_the_twin_tree(name: str, base: BuildOptions, threshol
 
 
 def test_zero_area_root_device_statistics_are_finite() -> None:
+    """All vertices on one line: every area is 0, and both the float64 statistics and the
+    device sums count nodes instead (area 1 each), so the cost stays finite."""
     tri = segment_line()
     result = build(tri)
     assert np.isfinite(result.stats["sah_cost_device"]), result.stats["sah_cost_device"]
@@ -414,6 +410,20 @@ def test_bigger_max_leaf_size_allows_bigger_leaves() -> None:
     assert big.node_count < small.node_count
 
 
+def test_adaptive_bins_change_the_tree() -> None:
+    """With adaptive bins, nodes under (bins - 4)·16 primitives get fewer bins."""
+    tri = sphere_triangles(3)
+    fixed = build(tri, BuildOptions(bins=64, adaptive_bins=False))
+    adaptive = build(tri, BuildOptions(bins=64, adaptive_bins=True))
+    check_tree(adaptive, tri, BuildOptions(bins=64, adaptive_bins=True))
+    assert fixed.stats["sah_cost"] != adaptive.stats["sah_cost"]
+    with pytest.raises(AssertionError):
+        assert_same_arrays(fixed, adaptive)
+    # A node over (64 - 4)·16 = 960 primitives gets all 64 bins either way: the root split.
+    assert fixed.left[0] == adaptive.left[0] == 1
+    assert fixed.count[1] == adaptive.count[1]
+
+
 def test_bins_change_the_tree() -> None:
     tri = random_soup(2000, seed=4)
     trees = {bins: build(tri, BuildOptions(bins=bins)) for bins in (2, 16, 64)}
@@ -444,7 +454,7 @@ def test_dropped_triangles_are_reported() -> None:
 
 @pytest.mark.parametrize(("option", "value"), [
     ("bins", 1), ("bins", 257), ("bins", 0), ("bins", 16.0), ("bins", "16"),
-    ("method", "sah"), ("method", None),
+    ("method", "sah"), ("method", None), ("adaptive_bins", 1), ("adaptive_bins", "yes"),
     ("c_trav", 0.0), ("c_trav", -1.0), ("c_trav", 1e6), ("c_trav", float("nan")),
     ("c_trav", float("inf")), ("c_trav", "0.5"),
     ("c_isect", 0), ("c_isect", float("nan")), ("c_isect", 2e6),

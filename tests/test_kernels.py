@@ -874,6 +874,7 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
         small, depths = [0], [0]
         node_first, node_count = lev.first, lev.count
         node_lo, node_hi = lev.node_lo, lev.node_hi
+        node_clo, node_chi = lev.node_clo, lev.node_chi
         node_left = ints([-1])
     else:
         assert len(groups) == 2
@@ -882,6 +883,8 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
         node_count = ints([0, *lev.count.tolist()])
         node_lo = np.concatenate([lev.node_lo.min(0)[None], lev.node_lo])
         node_hi = np.concatenate([lev.node_hi.max(0)[None], lev.node_hi])
+        node_clo = np.concatenate([lev.node_clo.min(0)[None], lev.node_clo])
+        node_chi = np.concatenate([lev.node_chi.max(0)[None], lev.node_chi])
         node_left = ints([1, -1, -1])
     n_level_nodes = len(node_first)
     capacity = 2 * n_tri - 1
@@ -893,6 +896,7 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
 
     nodes = {"node_first": grown(node_first), "node_count": grown(node_count),
              "node_lo": grown(float4(node_lo)), "node_hi": grown(float4(node_hi))}
+    centroid_boxes = {"node_clo": grown(float4(node_clo)), "node_chi": grown(float4(node_chi))}
     node_left_buf = grown(node_left)
     scratch = {"t_lo": dev.buf(np.zeros((2 * n_tri, 4), F32)),
                "t_hi": dev.buf(np.zeros((2 * n_tri, 4), F32)),
@@ -910,7 +914,8 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
              small_depth=dev.buf(ints(depths)), n_small=n_small, area_scale=F32(scale),
              c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
              max_leaf=I32(options.max_leaf_size), adaptive=I32(options.adaptive_bins),
-             **nodes, idx=idx, idx_tmp=dev.buf(np.zeros(n_tri, I32)), pos_lo=pos_lo,
+             **nodes, **centroid_boxes, idx=idx, idx_tmp=dev.buf(np.zeros(n_tri, I32)),
+             pos_lo=pos_lo,
              pos_hi=pos_hi, tmp_lo=dev.buf(np.zeros((n_tri, 4), F32)),
              tmp_hi=dev.buf(np.zeros((n_tri, 4), F32)), **scratch, subtree_size=size)
     level = dev.buf(np.zeros(8, I32))
