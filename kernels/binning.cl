@@ -24,8 +24,9 @@ __kernel void bin_chunks(__global const int4 *chunks, __global const int *node_c
     int bin_n[3 * BINS];
     int nb = bins_for(node_count[node], adaptive);
     clear_bins(bin_lo, bin_hi, bin_n, nb);
-    accumulate_bins(chunk.y, chunk.z, pos_lo, pos_hi, node_clo[node], node_chi[node], nb,
-                    bin_lo, bin_hi, bin_n);
+    float4 c_lo = node_clo[node];
+    accumulate_bins(chunk.y, chunk.z, pos_lo, pos_hi, c_lo, bin_scales(node_chi[node] - c_lo, nb),
+                    nb, bin_lo, bin_hi, bin_n);
     __global float4 *out = chunk_bins + (size_t)chunk.w * 6 * BINS;
     for (int k = 0; k < 3 * BINS; ++k) {  // unused bins (k % BINS >= nb) are never read
         float4 lo = bin_lo[k];

@@ -9,40 +9,38 @@ inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n, int nb) {
 }
 
 /* Add the primitives at positions [begin, end) to the bins (box arrays in position order:
- * they move with the partition, so every read here is sequential). Axes with zero centroid
- * extent are skipped: every centroid would land in bin 0, and no plane there separates. */
+ * they move with the partition, so every read here is sequential). All three axes are
+ * updated without a branch; an axis that cannot be binned (scale 0) collects everything in
+ * its bin 0 and is skipped by best_bin_plane. */
 inline void accumulate_bins(int begin, int end,
                             __global const float4 *pos_lo, __global const float4 *pos_hi,
-                            float4 c_lo, float4 c_hi, int nb, float4 *bin_lo,
+                            float4 c_lo, float4 scale, int nb, float4 *bin_lo,
                             float4 *bin_hi, int *bin_n) {
-    float4 extent = c_hi - c_lo;
     for (int j = begin; j < end; ++j) {
         float4 lo = pos_lo[j], hi = pos_hi[j];
         float4 c = box_centroid(lo, hi);
-        for (int axis = 0; axis < 3; ++axis) {
-            float ext = axis_of(extent, axis);
-            if (!(ext > 0.0f)) continue;
-            int k = axis * BINS + bin_of(axis_of(c, axis), axis_of(c_lo, axis), ext, nb);
-            bin_lo[k] = fmin(bin_lo[k], lo);
-            bin_hi[k] = fmax(bin_hi[k], hi);
-            bin_n[k] += 1;
-        }
+        int kx = bin_of(c.x, c_lo.x, scale.x, nb);
+        int ky = BINS + bin_of(c.y, c_lo.y, scale.y, nb);
+        int kz = 2 * BINS + bin_of(c.z, c_lo.z, scale.z, nb);
+        bin_lo[kx] = fmin(bin_lo[kx], lo); bin_hi[kx] = fmax(bin_hi[kx], hi); bin_n[kx] += 1;
+        bin_lo[ky] = fmin(bin_lo[ky], lo); bin_hi[ky] = fmax(bin_hi[ky], hi); bin_n[ky] += 1;
+        bin_lo[kz] = fmin(bin_lo[kz], lo); bin_hi[kz] = fmax(bin_hi[kz], hi); bin_n[kz] += 1;
     }
 }
 
-/* Split heuristic over the bins. For each axis with centroid extent: a forward scan
+/* Split heuristic over the bins. For each binnable axis: a forward scan
  * accumulates the left side's (count, box) for every plane, a backward scan the right
  * side's; the SAH metric of plane p is SA(L_p)·N(L_p) + SA(R_p)·N(R_p). Returns the cheapest
  * metric (ties: lowest axis, then lowest plane), or INFINITY with axis -1 when no plane
  * has primitives on both sides. */
 inline float best_bin_plane(const float4 *bin_lo, const float4 *bin_hi, const int *bin_n,
-                            int nb, float4 extent, float area_scale, int *best_axis,
+                            int nb, float4 scale, float area_scale, int *best_axis,
                             int *best_plane) {
     float best = INFINITY;
     *best_axis = -1;
     *best_plane = -1;
     for (int axis = 0; axis < 3; ++axis) {
-        if (!(axis_of(extent, axis) > 0.0f)) continue;
+        if (!(axis_of(scale, axis) > 0.0f)) continue;  // not binnable
         int base = axis * BINS;
         // Forward scan: the left side of plane p holds bins 0..p.
         float left_area[BINS];

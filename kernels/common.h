@@ -35,12 +35,23 @@ inline float axis_of(float4 v, int axis) { return axis == 0 ? v.x : (axis == 1 ?
  * a clear and two scan steps. Kept in sync with twin.bins_for. */
 inline int bins_for(int n, int adaptive) { return adaptive ? min(BINS, 4 + n / 16) : BINS; }
 
-/* Bin of a centroid coordinate among nb bins. c >= c_lo holds exactly (c_lo is the min of
- * the same values), so the index is never negative; clamp: a centroid on the upper bound
- * gives nb. */
-inline int bin_of(float c, float c_lo, float extent, int nb) {
-    int b = (int)((c - c_lo) / extent * (float)nb);
-    return min(b, nb - 1);
+/* Bin scale of an axis: nb / extent, or 0 for an axis that cannot be binned (no extent, or
+ * an extent so small that nb / extent overflows). Every kernel derives a node's bins from
+ * the same float32 operations, so binning and partition always agree. */
+inline float bin_scale(float extent, int nb) {
+    float k = (float)nb / extent;
+    return (extent > 0.0f && k < INFINITY) ? k : 0.0f;
+}
+
+inline float4 bin_scales(float4 extent, int nb) {
+    return (float4)(bin_scale(extent.x, nb), bin_scale(extent.y, nb), bin_scale(extent.z, nb), 0.0f);
+}
+
+/* Bin of a centroid coordinate. c >= c_lo holds exactly (c_lo is the min of the same
+ * values), so the index is never negative; clamp: rounding, or a centroid on the upper
+ * bound, can give nb. */
+inline int bin_of(float c, float c_lo, float k, int nb) {
+    return min((int)((c - c_lo) * k), nb - 1);
 }
 
 inline float4 empty_lo(void) { return (float4)(INFINITY); }

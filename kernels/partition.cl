@@ -15,9 +15,10 @@
 inline int goes_left(int mode, int axis, int plane, int position, int first, int n,
                      float4 lo, float4 hi, float4 c_lo, float4 c_hi, int adaptive) {
     if (mode == MODE_MEDIAN) return position - first < n / 2;
-    float c = axis_of(box_centroid(lo, hi), axis);
+    int nb = bins_for(n, adaptive);
     float lo_c = axis_of(c_lo, axis);
-    return bin_of(c, lo_c, axis_of(c_hi, axis) - lo_c, bins_for(n, adaptive)) <= plane;
+    float k = bin_scale(axis_of(c_hi, axis) - lo_c, nb);
+    return bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, k, nb) <= plane;
 }
 
 inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }

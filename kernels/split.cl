@@ -25,10 +25,11 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
     int nb = bins_for(n, adaptive);
     clear_bins(bin_lo, bin_hi, bin_n, nb);
     int c_begin = node_chunk_begin[i], c_end = node_chunk_end[i];
-    float4 c_lo = node_clo[i], c_hi = node_chi[i];
+    float4 c_lo = node_clo[i];
+    float4 scale = bin_scales(node_chi[i] - c_lo, nb);
     if (c_end - c_begin == 1) {
         int first = node_first[i];
-        accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, c_hi, nb, bin_lo, bin_hi,
+        accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, scale, nb, bin_lo, bin_hi,
                         bin_n);
     } else {
         // Merge the per-chunk histograms of bin_chunks, in chunk order.
@@ -44,7 +45,7 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
         }
     }
     int best_axis, best_plane;
-    float best = best_bin_plane(bin_lo, bin_hi, bin_n, nb, c_hi - c_lo, area_scale, &best_axis,
+    float best = best_bin_plane(bin_lo, bin_hi, bin_n, nb, scale, area_scale, &best_axis,
                                 &best_plane);
     node_mode[i] = split_decision(n, best_axis, best,
                                   half_area(node_lo[i], node_hi[i], area_scale),

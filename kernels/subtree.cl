@@ -50,14 +50,16 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         if (n == 1) continue;
         float4 extent = c_hi - c_lo;
         int mode, axis = -1, plane = -1, nb = BINS;
+        float4 scale = (float4)(0.0f);
         if (depth >= SAH_DEPTH_LIMIT || !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
             mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
         } else {
             nb = bins_for(n, adaptive);
+            scale = bin_scales(extent, nb);
             clear_bins(bin_lo, bin_hi, bin_n, nb);
-            accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, c_hi, nb, bin_lo, bin_hi,
+            accumulate_bins(first, first + n, pos_lo, pos_hi, c_lo, scale, nb, bin_lo, bin_hi,
                             bin_n);
-            float best = best_bin_plane(bin_lo, bin_hi, bin_n, nb, extent, area_scale, &axis,
+            float best = best_bin_plane(bin_lo, bin_hi, bin_n, nb, scale, area_scale, &axis,
                                         &plane);
             mode = split_decision(n, axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
                                   c_trav, c_isect, max_leaf);
@@ -69,11 +71,11 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
         int n_left = 0, n_right = 0, last = first + n - 1;
         float lo_c = axis >= 0 ? axis_of(c_lo, axis) : 0.0f;
-        float ext_c = axis >= 0 ? axis_of(extent, axis) : 0.0f;
+        float k_c = axis >= 0 ? axis_of(scale, axis) : 0.0f;
         for (int j = first; j < first + n; ++j) {
             float4 lo = pos_lo[j], hi = pos_hi[j], cen = box_centroid(lo, hi);
             int left = mode == MODE_MEDIAN ? (j - first < n / 2)
-                                           : bin_of(axis_of(cen, axis), lo_c, ext_c, nb) <= plane;
+                                           : bin_of(axis_of(cen, axis), lo_c, k_c, nb) <= plane;
             int out = left ? first + n_left++ : last - n_right++;
             idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
             if (left) { llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen); }

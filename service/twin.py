@@ -61,10 +61,18 @@ def bins_for(n: int, bins: int, adaptive: bool) -> int:
     return min(bins, 4 + n // 16) if adaptive else bins
 
 
-def bin_indices(centroids: np.ndarray, c_lo: float, c_hi: float, bins: int) -> np.ndarray:
-    """Bin of each centroid on one axis. Clamp: a centroid on the upper bound maps to ``bins``."""
-    extent = c_hi - c_lo
-    idx = np.floor((centroids - c_lo) / extent * bins).astype(np.int64)
+def bin_scale(extent: float, bins: int) -> float:
+    """bins / extent, or 0 for an axis that cannot be binned: no extent, or one so small
+    that the device's float32 ``bins / extent`` overflows (kernels/common.h ``bin_scale``)."""
+    with np.errstate(divide="ignore", over="ignore"):
+        k32 = np.float32(bins) / np.float32(extent)
+    return bins / extent if extent > 0.0 and np.isfinite(k32) else 0.0
+
+
+def bin_indices(centroids: np.ndarray, c_lo: float, k: float, bins: int) -> np.ndarray:
+    """Bin of each centroid on one axis. Clamp: rounding, or a centroid on the upper bound,
+    can give ``bins``."""
+    idx = np.floor((centroids - c_lo) * k).astype(np.int64)
     return np.clip(idx, 0, bins - 1)
 
 
@@ -86,9 +94,10 @@ def best_binned_split(
     best: tuple[float, int, int, np.ndarray] | None = None
     c_lo, c_hi = cen.min(axis=0), cen.max(axis=0)
     for axis in range(3):
-        if not c_hi[axis] > c_lo[axis]:
+        k = bin_scale(float(c_hi[axis] - c_lo[axis]), bins)
+        if k == 0.0:
             continue  # zero centroid extent: nothing to bin on this axis
-        b = bin_indices(cen[:, axis], c_lo[axis], c_hi[axis], bins)
+        b = bin_indices(cen[:, axis], c_lo[axis], k, bins)
         # Bin counting: count and box of the primitives in each bin.
         counts = np.bincount(b, minlength=bins)
         bin_lo = np.full((bins, 3), np.inf)

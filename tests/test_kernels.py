@@ -34,6 +34,7 @@ from clbvh.service.twin import (
     area_scale,
     best_binned_split,
     bin_indices,
+    bin_scale,
     bins_for,
     build_twin,
     half_area,
@@ -127,8 +128,9 @@ def centroid32(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def bin_of32(c: np.ndarray, c_lo: F32, extent: F32, bins: int) -> np.ndarray:
-    """bin_of: (int)((c - c_lo) / extent * (float)nb), clamped to nb - 1."""
-    q = (c.astype(F32) - F32(c_lo)) / F32(extent) * F32(bins)
+    """bin_of with bin_scale: (int)((c - c_lo) * (nb / extent)), clamped to nb - 1."""
+    k = F32(bins) / F32(extent)
+    q = (c.astype(F32) - F32(c_lo)) * k
     return np.minimum(q.astype(np.int64), bins - 1)
 
 
@@ -238,7 +240,8 @@ def test_forest_roots(dev: Dev) -> None:
 # -- binning.cl ---------------------------------------------------------------------------
 
 def twin_bins(c: np.ndarray, c_lo: F32, c_hi: F32, nb: int) -> np.ndarray:
-    return bin_indices(c.astype(np.float64), float(c_lo), float(c_hi), nb)
+    k = bin_scale(float(c_hi) - float(c_lo), nb)
+    return bin_indices(c.astype(np.float64), float(c_lo), k, nb)
 
 
 def port_bins(c: np.ndarray, c_lo: F32, c_hi: F32, nb: int) -> np.ndarray:
@@ -247,16 +250,18 @@ def port_bins(c: np.ndarray, c_lo: F32, c_hi: F32, nb: int) -> np.ndarray:
 
 def histogram(lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, nb: int,
               bin_index: Any = port_bins) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(3, nb) counts and (3, nb, 3) boxes of the primitives in each bin; axes of zero
-    centroid extent stay empty (counts 0, boxes +inf/-inf), as accumulate_bins skips them."""
+    """(3, nb) counts and (3, nb, 3) boxes of the primitives in each bin; on an axis of zero
+    centroid extent (bin scale 0) every primitive lands in bin 0, as in accumulate_bins,
+    which updates all axes without a branch (best_bin_plane skips such axes)."""
     cen = centroid32(lo, hi)
     counts = np.zeros((3, nb), dtype=np.int64)
     bin_lo = np.full((3, nb, 3), np.inf, dtype=F32)
     bin_hi = np.full((3, nb, 3), -np.inf, dtype=F32)
     for axis in range(3):
-        if not c_hi[axis] > c_lo[axis]:
-            continue
-        b = bin_index(cen[:, axis], c_lo[axis], c_hi[axis], nb)
+        if c_hi[axis] > c_lo[axis]:
+            b = bin_index(cen[:, axis], c_lo[axis], c_hi[axis], nb)
+        else:
+            b = np.zeros(cen.shape[0], dtype=np.int64)
         np.add.at(counts[axis], b, 1)
         np.minimum.at(bin_lo[axis], b, lo)
         np.maximum.at(bin_hi[axis], b, hi)
@@ -278,8 +283,8 @@ def chunk_bin_slot(counts: np.ndarray, bin_lo: np.ndarray, bin_hi: np.ndarray, b
 def test_bin_chunks_matches_twin_histogram(dev: Dev, bins: int, adaptive: bool) -> None:
     """Two multi-chunk nodes and a chunk without a bin slot (w = -1, must be skipped).
     Node B is flat (zero centroid extent on z: that axis stays empty). Counts and boxes
-    match the float32 bin formula bit for bit; with the dyadic coordinates and a
-    power-of-two bin count that is twin.bin_indices exactly. The maximal centroid lies on
+    match the float32 bin formula bit for bit, and twin.bin_indices up to boundary
+    rounding. The maximal centroid lies on
     the upper bound and lands in the last bin. With adaptive bins and BINS = 256, these
     nodes get bins_for(n) < 256 bins."""
     a = dyadic_soup(CHUNK + 300, seed=1)
@@ -314,9 +319,9 @@ def test_bin_chunks_matches_twin_histogram(dev: Dev, bins: int, adaptive: bool) 
         assert nb == bins or adaptive
         s = slice(begin, end)
         counts, blo, bhi = histogram(lo[s], hi[s], node_clo[node], node_chi[node], nb)
-        if nb & (nb - 1) == 0:  # power of two: the twin's float64 bins are the same
-            twin = histogram(lo[s], hi[s], node_clo[node], node_chi[node], nb, twin_bins)
-            assert np.array_equal(twin[0], counts)
+        # The twin's float64 bins may differ by rounding at bin boundaries only.
+        twin = histogram(lo[s], hi[s], node_clo[node], node_chi[node], nb, twin_bins)
+        assert np.abs(twin[0] - counts).sum() <= 2e-2 * counts.sum()
         rec = got[slot, :, :nb]
         assert np.array_equal(rec[:, :, 0, 3].view(I32), counts), (node, slot)
         assert np.array_equal(rec[:, :, 0, :3], blo), (node, slot)
@@ -327,7 +332,9 @@ def test_bin_chunks_matches_twin_histogram(dev: Dev, bins: int, adaptive: bool) 
                 assert counts[axis, -1] > 0
     assert np.all(got[n_slots] == SENTINEL_FLOAT), "bin_chunks wrote to an unused slot"
     nb_b = bins_for(nb_, bins, adaptive)
-    assert np.all(got[2, 2, :nb_b, 0, 3].view(I32) == 0)  # node B: z skipped
+    # node B, z (no extent): everything in bin 0
+    assert got[2, 2, 0, 0, 3].view(I32) == CHUNK
+    assert np.all(got[2, 2, 1:nb_b, 0, 3].view(I32) == 0)
     nb_a = bins_for(na, bins, adaptive)
     assert np.all(got[0, :, :nb_a, 0, 3].view(I32).sum(axis=1) == CHUNK)  # once per axis
 
