@@ -9,9 +9,11 @@ twin's tree, the float64 statistics, a second build, a build in a fresh process.
 from __future__ import annotations
 
 import importlib.util
+import os
 import subprocess
 import sys
 import textwrap
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -241,6 +243,28 @@ def test_zero_area_root_device_statistics_are_finite() -> None:
     assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "engine bug: builder.py casts twin.area_scale to float32; a root extent below 2^-128 "
+    "(legal input: meshio has no lower bound) gives a scale above FLT_MAX, i.e. inf, so the "
+    "device sums are NaN: sah_cost_device and sah_cost_relative_error are NaN"))
+@pytest.mark.parametrize("name", ["triangle_1e-39", "sphere_2^-135"])
+def test_tiny_scene_device_statistics_are_finite(name: str) -> None:
+    """Coordinates of 1e-39 (float32 subnormals) are accepted by meshio; the float64
+    statistics handle them, the device sums must too."""
+    if name == "triangle_1e-39":
+        tri = np.array([[[0, 0, 0], [1e-39, 0, 0], [0, 1e-39, 0]]], dtype=np.float32)
+    else:
+        tri = np.ldexp(sphere_triangles(2).astype(np.float64) + 1.0, -135).astype(np.float32)
+    loaded = load_triangles(tri)
+    assert loaded.count == tri.shape[0]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = build(loaded)
+    assert np.isfinite(result.stats["sah_cost"])
+    assert np.isfinite(result.stats["sah_cost_device"]), result.stats["sah_cost_device"]
+    assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL
+
+
 # -- structure of special cases -----------------------------------------------------------
 
 def test_single_triangle_is_a_root_leaf() -> None:
@@ -338,21 +362,32 @@ def test_multi_chunk_build_is_deterministic() -> None:
 FRESH_PROCESS_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
+    from clbvh.service.device import default_device
     from clbvh.service.engine import build
     from clbvh.service.options import BuildOptions
     tri = np.load(sys.argv[1])
     for i, threshold in enumerate((0, 256)):
         result = build(tri, BuildOptions(bins=int(sys.argv[3]), subtree_threshold=threshold))
         np.savez(sys.argv[2] + f"{i}.npz", **result.arrays())
+    print(default_device().compute_units)
 """)
 
 
-def test_fresh_process_gives_identical_arrays(tmp_path: Path) -> None:
+@pytest.mark.parametrize("threads", [None, 1], ids=["default", "one_thread"])
+def test_fresh_process_gives_identical_arrays(tmp_path: Path, threads: int | None) -> None:
+    """A build in another process, optionally with PoCL on one worker thread (one compute
+    unit), gives the same bytes: no result depends on scheduling."""
     tri = np.concatenate([random_soup(3000, seed=7), sphere_triangles(2)])
     np.save(tmp_path / "tri.npy", tri)
     bins = 32
-    subprocess.run([sys.executable, "-c", FRESH_PROCESS_SCRIPT, str(tmp_path / "tri.npy"),
-                    str(tmp_path / "out"), str(bins)], check=True, timeout=120)
+    env = dict(os.environ)
+    if threads is not None:
+        env["POCL_MAX_PTHREAD_COUNT"] = str(threads)
+    done = subprocess.run([sys.executable, "-c", FRESH_PROCESS_SCRIPT, str(tmp_path / "tri.npy"),
+                           str(tmp_path / "out"), str(bins)], check=True, timeout=120, env=env,
+                          capture_output=True, text=True)
+    if threads is not None:
+        assert int(done.stdout.split()[-1]) == threads
     for i, threshold in enumerate((0, 256)):
         here = build(tri, BuildOptions(bins=bins, subtree_threshold=threshold))
         with np.load(tmp_path / f"out{i}.npz") as there:
