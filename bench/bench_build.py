@@ -539,6 +539,9 @@ def write_markdown(out: Path, meta: dict[str, Any], meshes: list[dict[str, Any]]
         "default build quality (medium)\n"
         f"* times: best of {meta['repeats']} after one untimed warm-up build per configuration; "
         "clbvh = `stats[\"build_seconds\"]` (upload → download), Embree = `rtcCommitScene`\n"
+        f"* default options: `{meta['default_options']}`; each bins=N column changes only "
+        "`bins` (with `adaptive_bins` on, N is the most bins a node gets), `sweep` only "
+        "`method`, `subtree_threshold=0` only that\n"
         f"* corpus: `{meta['corpus']}`\n"
         f"* sweep: {'available' if meta['sweep_available'] else 'n/a — ' + meta['sweep_note']}\n"
     )
