@@ -48,7 +48,7 @@ from .device import Device
 from .errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
 from .meshio import load_triangles, normalize_format
 from .metrics import Metrics
-from .options import BuildOptions
+from .options import BuildOptions, resolve_options
 from .scheduler import Busy, Cancelled, Scheduler
 from .settings import Settings
 
@@ -75,7 +75,7 @@ CONTENT_TYPES: dict[str, str | None] = {
 }
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-                 "subtree_threshold", "adaptive_bins")
+                 "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
 _KNOWN_QUERY = {*_OPTION_NAMES, "format", "stats_only"}
 
 
@@ -315,6 +315,11 @@ def create_app(settings: Settings | None = None, *,
                                               "in one launch (0..4096)"),
         adaptive_bins: bool | None = Query(None, description="Fewer bins for small nodes: "
                                            "min(bins, 4 + n/16)"),
+        quality: Literal["fast", "balanced", "high"] | None = Query(
+            None, description="Preset of bins/method; explicit options override it"),
+        max_cost_overhead: float | None = Query(
+            None, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
+            "fastest preset within it"),
     ) -> Response:
         unknown = sorted(set(request.query_params) - _KNOWN_QUERY)
         if unknown:
@@ -323,7 +328,7 @@ def create_app(settings: Settings | None = None, *,
         given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
                  "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
                  "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins}
-        options = BuildOptions(**{k: v for k, v in given.items() if v is not None})
+        options = resolve_options(quality, max_cost_overhead, **given)
         fmt = _request_format(request, format)
 
         body = await _read_body(request, settings.max_body_bytes)

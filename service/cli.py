@@ -21,7 +21,7 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 #: Summary lines of ``clbvh build`` without ``--json`` (when the engine reports them).
 _SUMMARY_KEYS = ("triangles", "dropped_triangles", "node_count", "leaf_count", "max_depth",
-                 "sah_cost", "build_seconds", "device")
+                 "sah_cost", "build_seconds", "device", "devices_used")
 
 
 class UserError(Exception):
@@ -97,13 +97,19 @@ def _parser() -> argparse.ArgumentParser:
                        help="largest leaf (1..255)")
     build.add_argument("--drop-invalid", action="store_true", default=None,
                        help="drop triangles with non-finite/out-of-range coordinates")
+    build.add_argument("--quality", choices=("fast", "balanced", "high"),
+                       help="preset of bins/method (explicit options override it)")
+    build.add_argument("--max-cost-overhead", type=float, dest="max_cost_overhead",
+                       help="accepted SAH cost above the exact sweep (0.02 = 2%%): the "
+                       "fastest preset within it")
     build.add_argument("--fixed-bins", action="store_false", default=None,
                        dest="adaptive_bins",
                        help="the same bin count for every node (default: adaptive)")
     build.add_argument("--subtree-threshold", type=int, dest="subtree_threshold",
                        help="finish nodes this small in one launch (0: level by level)")
-    build.add_argument("--devices", help="device spec for a local build: all, N or i,j "
-                       "(the first selected device builds)")
+    build.add_argument("--devices", help="device pool for a local build: all, N or i,j; "
+                       "a mesh of at least 262,144 triangles is shared by every device of "
+                       "the pool, a smaller one builds on the first")
     build.add_argument("--server", metavar="URL",
                        help="build on a clbvh service instead of locally")
     build.add_argument("--api-key", help="API key for --server (default: $CLBVH_API_KEY)")
@@ -132,7 +138,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
     names = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-             "adaptive_bins", "subtree_threshold")
+             "adaptive_bins", "subtree_threshold", "quality", "max_cost_overhead")
     return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
 
 
@@ -160,18 +166,18 @@ def _build_local(args: argparse.Namespace, path: Path, options: dict[str, Any],
                  progress: _Progress) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     from .engine import build
     from .meshio import load_triangles
-    from .options import BuildOptions
+    from .options import resolve_options
 
-    build_options = BuildOptions(**options)  # bad options fail before the mesh is read
+    build_options = resolve_options(**options)  # bad options fail before the mesh is read
     progress.update(f"reading {path.name}")
     triangles = load_triangles(path, args.format, drop_invalid=build_options.drop_invalid)
-    device = None
+    devices = None
     if args.devices is not None:
         from .device import select_devices
 
-        device = select_devices(args.devices)[0]
+        devices = select_devices(args.devices)
     progress.update(f"building {triangles.count:,} triangles")
-    result = build(triangles, build_options, device)
+    result = build(triangles, build_options, devices=devices)
     return result.arrays(), dict(result.stats)
 
 

@@ -73,3 +73,41 @@ class BuildOptions:
 
     def to_dict(self) -> dict[str, object]:
         return dataclasses.asdict(self)
+
+
+#: Quality presets: what each sets, and the worst SAH cost above the exact sweep measured on
+#: the corpus (bench/results/build.md: bins=8 peaks at +3.9% on sponza, bins=16 at +1.7% on
+#: fandisk). Build time barely depends on the bin count; the exact sweep takes about twice
+#: as long as binning.
+QUALITY_PRESETS: dict[str, dict[str, object]] = {
+    "fast": {"bins": 8, "method": "binned"},
+    "balanced": {"bins": 16, "method": "binned"},
+    "high": {"method": "sweep"},
+}
+QUALITY_WORST_OVERHEAD = {"fast": 0.039, "balanced": 0.017, "high": 0.0}
+
+
+def resolve_options(quality: str | None = None, max_cost_overhead: float | None = None,
+                    **given: object) -> BuildOptions:
+    """Options from a quality knob plus explicit settings (explicit ones win).
+
+    ``quality``: ``fast``, ``balanced`` (the defaults) or ``high`` (exact sweep).
+    ``max_cost_overhead``: the SAH cost above the exact sweep the caller accepts (0.02 = 2%):
+    the fastest preset whose worst measured overhead is within it.
+    """
+    if quality is not None and max_cost_overhead is not None:
+        raise OptionError("give quality or max_cost_overhead, not both", option="quality")
+    if max_cost_overhead is not None:
+        if not isinstance(max_cost_overhead, int | float) or not max_cost_overhead >= 0:
+            raise OptionError("max_cost_overhead must be a number >= 0",
+                              option="max_cost_overhead", value=max_cost_overhead)
+        quality = next(name for name in ("fast", "balanced", "high")
+                       if QUALITY_WORST_OVERHEAD[name] <= max_cost_overhead)
+    preset: dict[str, object] = {}
+    if quality is not None:
+        if quality not in QUALITY_PRESETS:
+            raise OptionError("quality must be fast, balanced or high", option="quality",
+                              value=quality)
+        preset = dict(QUALITY_PRESETS[quality])
+    preset.update({k: v for k, v in given.items() if v is not None})
+    return BuildOptions(**preset)
