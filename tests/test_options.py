@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from clbvh.service.errors import OptionError
 from clbvh.service.options import (
     QUALITY_PRESETS,
