@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from clbvh.service import errors
+from clbvh.service.builder import CHUNK
 from clbvh.service.engine import build
 from clbvh.service.meshio import load_triangles
 from clbvh.service.options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
@@ -338,6 +339,24 @@ def test_power_of_two_scaling_changes_only_the_boxes(exponent: int) -> None:
     check_tree(b, scaled)
 
 
+@pytest.mark.parametrize("extra", [1, CHUNK + 1])
+@pytest.mark.parametrize("options", [
+    pytest.param(BuildOptions(bins=256, subtree_threshold=0), id="levels-256bins"),
+    pytest.param(BuildOptions(max_leaf_size=1, subtree_threshold=4096), id="subtree-4096"),
+])
+def test_chunk_boundaries_against_twin(extra: int, options: BuildOptions) -> None:
+    """Nodes just over one and two chunks (a chunk of one primitive), every seventh
+    triangle a copy of the first; the level path with the most bins, and the subtree
+    kernel on its largest node."""
+    tri = random_soup(CHUNK + extra, seed=extra, size=0.01)
+    tri[::7] = tri[0]
+    result = build(tri, options)
+    check_tree(result, tri, options)
+    assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL
+    twin = build_twin(tri, options)
+    assert relative(result.stats["sah_cost"], twin.stats["sah_cost"]) < TWIN_COST_RTOL
+
+
 # -- determinism --------------------------------------------------------------------------
 
 @pytest.mark.parametrize("threshold", THRESHOLDS)
@@ -350,8 +369,6 @@ def test_same_input_twice_gives_identical_arrays(name: str, threshold: int) -> N
 
 def test_multi_chunk_build_is_deterministic() -> None:
     """Big enough for several chunks per node (CHUNK = 1024) at the top levels."""
-    from clbvh.service.builder import CHUNK
-
     tri = random_soup(6 * CHUNK + 123, seed=11)
     first = build(tri)
     check_tree(first, tri)
@@ -384,8 +401,9 @@ def test_fresh_process_gives_identical_arrays(tmp_path: Path, threads: int | Non
     if threads is not None:
         env["POCL_MAX_PTHREAD_COUNT"] = str(threads)
     done = subprocess.run([sys.executable, "-c", FRESH_PROCESS_SCRIPT, str(tmp_path / "tri.npy"),
-                           str(tmp_path / "out"), str(bins)], check=True, timeout=120, env=env,
+                           str(tmp_path / "out"), str(bins)], timeout=120, env=env,
                           capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
     if threads is not None:
         assert int(done.stdout.split()[-1]) == threads
     for i, threshold in enumerate((0, 256)):
