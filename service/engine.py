@@ -29,12 +29,22 @@ def as_triangle_array(triangles: object) -> np.ndarray:
     return array
 
 
+def on_host(n_triangles: int, options: BuildOptions) -> bool:
+    """Tiny binned builds run on the host: launching kernels costs more than the build
+    (bench/results/host.md); the output bytes are the same."""
+    from .hostbuild import HOST_MAX_TRIANGLES
+
+    return (options.method == "binned"
+            and n_triangles <= min(HOST_MAX_TRIANGLES, max(options.subtree_threshold, 1)))
+
+
 def build(triangles: object, options: BuildOptions | None = None, device: Device | None = None,
           cancel: threading.Event | None = None,
           devices: list[Device] | None = None) -> BuildResult:
     """Build the SAH BVH of ``triangles`` (see README, "Options").
 
-    ``device``: one device builds the whole tree (default: the process default device).
+    ``device``: one device builds the whole tree (default: the process default device);
+    meshes of at most ``hostbuild.HOST_MAX_TRIANGLES`` are built on the host (same bytes).
     ``devices``: a device pool; meshes of at least ``SHARED_MIN_TRIANGLES`` are shared by all
     of them (the output is the same for a pool of any size), smaller ones run on the first.
     """
@@ -42,7 +52,11 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
 
     options = options or BuildOptions()
     array = as_triangle_array(triangles)
-    if devices:
+    if on_host(array.shape[0], options):
+        from .hostbuild import build_on_host
+
+        result = build_on_host(array, options)
+    elif devices:
         from .multidevice import SHARED_MIN_TRIANGLES, shared_build
 
         if array.shape[0] >= SHARED_MIN_TRIANGLES:
