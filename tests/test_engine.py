@@ -117,8 +117,8 @@ def lattice(n: int = 6) -> np.ndarray:
 MESHES: dict[str, Callable[[], np.ndarray]] = {
     "one": one_triangle,
     "two": two_triangles,
-    "sphere": lambda: sphere_triangles(3),
-    "soup": lambda: random_soup(1500, seed=1),
+    "sphere": lambda: sphere_triangles(2),  # 320: a level split, then small subtrees
+    "soup": lambda: random_soup(1500, seed=1),  # a root of two chunks
     "flat_grid": lambda: flat_grid(12),
     "coincident": coincident,
     "collinear": collinear_centroids,
@@ -597,7 +597,7 @@ def test_corpus_default_build(corpus: Path, path: Path) -> None:
             (result.stats["sah_cost"], twin.stats["sah_cost"])
 
 
-SMALL_CORPUS = [p for p in CORPUS if p.stem in ("suzanne", "fandisk")]
+SMALL_CORPUS = [p for p in CORPUS if p.stem in ("suzanne", "spot")]
 
 
 @pytest.mark.corpus
