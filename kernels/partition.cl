@@ -1,12 +1,14 @@
 /* Partition of each splitting node's range (step 4) and child emission (step 5).
  *
- * Stable and deterministic through a prefix sum instead of atomics:
- *   partition_count   per chunk: how many of its primitives go left, and the boxes and
- *                     centroid boxes of both sides;
- *   emit_children     per node: exclusive scan of its chunks' left counts, fold of the
- *                     chunk boxes, the two child records;
+ * Stable and deterministic through a prefix sum instead of atomics, and without a counting
+ * pass: the bins already hold how many primitives of each chunk go left.
+ *   emit_offsets      per node: each chunk's left count (from its bin histogram, or from
+ *                     the index for splits by index), their exclusive scan, the two child
+ *                     ranges;
  *   partition_scatter per chunk: each primitive (index and box) to its side, in order,
- *                     into the tmp arrays;
+ *                     into the tmp arrays, and the chunk's boxes and centroid boxes of
+ *                     both sides;
+ *   finish_children   per node: the fold of those chunk boxes into the child records;
  *   copy_back         per chunk: the tmp arrays back, for the next level.
  * The boxes travel with the indices so that every later pass reads them sequentially.
  */
@@ -23,67 +25,65 @@ inline int goes_left(int mode, int axis, int plane, int position, int first, int
 
 inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }
 
-__kernel void partition_count(__global const int4 *chunks, int n_chunks, int adaptive,
-                              __global const int *node_mode, __global const int *node_axis,
-                              __global const int *node_plane, __global const int *node_first,
-                              __global const int *node_count,
-                              __global const float4 *node_clo, __global const float4 *node_chi,
-                              __global const float4 *pos_lo, __global const float4 *pos_hi,
-                              __global int *chunk_left, __global float4 *chunk_boxes) {
-    int c = get_global_id(0);
-    if (c >= n_chunks) return;
-    int4 chunk = chunks[c];
-    int node = chunk.x, mode = node_mode[node];
+__kernel void emit_offsets(__global const int *level, __global const int *node_mode,
+                           __global const int *node_axis, __global const int *node_plane,
+                           __global const int *node_left,
+                           __global const int *node_chunk_begin,
+                           __global const int *node_chunk_end, __global const int4 *chunks,
+                           __global const float4 *chunk_bins, __global int *node_first,
+                           __global int *node_count, __global int *node_n_left,
+                           __global int *chunk_left) {
+    int i = level[0] + get_global_id(0);
+    if (i >= level[1]) return;
+    int mode = node_mode[i];
     if (!is_split(mode)) return;
-    int axis = node_axis[node], plane = node_plane[node];
-    int first = node_first[node], n = node_count[node];
-    float4 c_lo = node_clo[node], c_hi = node_chi[node];
-    float4 llo = empty_lo(), lhi = empty_hi(), lclo = empty_lo(), lchi = empty_hi();
-    float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
+    int first = node_first[i], n = node_count[i];
+    int c_begin = node_chunk_begin[i], c_end = node_chunk_end[i];
     int n_left = 0;
-    for (int j = chunk.y; j < chunk.z; ++j) {
-        float4 lo = pos_lo[j], hi = pos_hi[j];
-        float4 cen = box_centroid(lo, hi);
-        if (goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi, adaptive)) {
-            ++n_left;
-            llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen);
-        } else {
-            rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); rclo = fmin(rclo, cen); rchi = fmax(rchi, cen);
+    if (mode == MODE_MEDIAN) {
+        int half_n = n / 2;
+        for (int c = c_begin; c < c_end; ++c) {
+            int4 chunk = chunks[c];
+            chunk_left[c] = n_left;  // exclusive scan: left slots before this chunk
+            n_left += clamp(half_n - (chunk.y - first), 0, chunk.z - chunk.y);
+        }
+    } else if (c_end - c_begin == 1) {
+        chunk_left[c_begin] = 0;
+        n_left = node_n_left[i];  // evaluate_splits counted it from the node's bins
+    } else {
+        int base = node_axis[i] * BINS, plane = node_plane[i];
+        for (int c = c_begin; c < c_end; ++c) {
+            __global const float4 *bins = chunk_bins + (size_t)chunks[c].w * 6 * BINS;
+            chunk_left[c] = n_left;
+            for (int b = 0; b <= plane; ++b) n_left += as_int(bins[2 * (base + b)].w);
         }
     }
-    chunk_left[c] = n_left;
-    __global float4 *out = chunk_boxes + 8 * c;
-    out[0] = llo; out[1] = lhi; out[2] = lclo; out[3] = lchi;
-    out[4] = rlo; out[5] = rhi; out[6] = rclo; out[7] = rchi;
+    int left = node_left[i];
+    node_n_left[i] = n_left;
+    node_first[left] = first; node_count[left] = n_left;
+    node_first[left + 1] = first + n_left; node_count[left + 1] = n - n_left;
+    node_count[i] = 0;  // interior nodes have count 0; first stays the subtree's start
 }
 
-__kernel void emit_children(__global const int *level, __global const int *node_mode,
-                            __global const int *node_left,
-                            __global const int *node_chunk_begin, __global const int *node_chunk_end,
-                            __global int *node_first, __global int *node_count,
-                            __global float4 *node_lo, __global float4 *node_hi,
-                            __global float4 *node_clo, __global float4 *node_chi,
-                            __global int *node_n_left, __global int *chunk_left,
-                            __global const float4 *chunk_boxes) {
+__kernel void finish_children(__global const int *level, __global const int *node_mode,
+                              __global const int *node_left,
+                              __global const int *node_chunk_begin,
+                              __global const int *node_chunk_end,
+                              __global float4 *node_lo, __global float4 *node_hi,
+                              __global float4 *node_clo, __global float4 *node_chi,
+                              __global const float4 *chunk_boxes) {
     int i = level[0] + get_global_id(0);
     if (i >= level[1] || !is_split(node_mode[i])) return;
     float4 b[8];
     for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? empty_lo() : empty_hi();
-    int n_left = 0;
     for (int c = node_chunk_begin[i]; c < node_chunk_end[i]; ++c) {
-        int here = chunk_left[c];
-        chunk_left[c] = n_left;  // exclusive scan in place: left slots before this chunk
-        n_left += here;
         __global const float4 *in = chunk_boxes + 8 * c;
         for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? fmin(b[k], in[k]) : fmax(b[k], in[k]);
     }
-    int first = node_first[i], n = node_count[i], left = node_left[i];
-    node_n_left[i] = n_left;
+    int left = node_left[i];
     node_lo[left] = b[0]; node_hi[left] = b[1]; node_clo[left] = b[2]; node_chi[left] = b[3];
-    node_first[left] = first; node_count[left] = n_left;
-    node_lo[left + 1] = b[4]; node_hi[left + 1] = b[5]; node_clo[left + 1] = b[6]; node_chi[left + 1] = b[7];
-    node_first[left + 1] = first + n_left; node_count[left + 1] = n - n_left;
-    node_count[i] = 0;  // interior nodes have count 0; first stays the subtree's start
+    node_lo[left + 1] = b[4]; node_hi[left + 1] = b[5];
+    node_clo[left + 1] = b[6]; node_chi[left + 1] = b[7];
 }
 
 __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int adaptive,
@@ -95,7 +95,7 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
                                 __global const int *idx, __global const float4 *pos_lo,
                                 __global const float4 *pos_hi, __global const int *chunk_left,
                                 __global int *idx_tmp, __global float4 *tmp_lo,
-                                __global float4 *tmp_hi) {
+                                __global float4 *tmp_hi, __global float4 *chunk_boxes) {
     int c = get_global_id(0);
     if (c >= n_chunks) return;
     int4 chunk = chunks[c];
@@ -103,21 +103,32 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
     if (!is_split(mode)) return;
     int axis = node_axis[node], plane = node_plane[node];
     int first = node_first[node];
-    // emit_children zeroed the node's count: the children hold the two halves.
+    // emit_offsets zeroed the node's count: the children hold the two halves.
     int left = node_left[node];
     int n = node_count[left] + node_count[left + 1];
     int n_left = node_n_left[node];
     float4 c_lo = node_clo[node], c_hi = node_chi[node];
     int to_left = first + chunk_left[c];
     int to_right = first + n_left + (chunk.y - first - chunk_left[c]);
+    float4 llo = empty_lo(), lhi = empty_hi(), lclo = empty_lo(), lchi = empty_hi();
+    float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
     for (int j = chunk.y; j < chunk.z; ++j) {
-        float4 lo = pos_lo[j], hi = pos_hi[j];
-        int to = goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi, adaptive)
-                     ? to_left++ : to_right++;
+        float4 lo = pos_lo[j], hi = pos_hi[j], cen = box_centroid(lo, hi);
+        int to;
+        if (goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi, adaptive)) {
+            to = to_left++;
+            llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen);
+        } else {
+            to = to_right++;
+            rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); rclo = fmin(rclo, cen); rchi = fmax(rchi, cen);
+        }
         idx_tmp[to] = idx[j];
         tmp_lo[to] = lo;
         tmp_hi[to] = hi;
     }
+    __global float4 *out = chunk_boxes + 8 * c;
+    out[0] = llo; out[1] = lhi; out[2] = lclo; out[3] = lchi;
+    out[4] = rlo; out[5] = rhi; out[6] = rclo; out[7] = rchi;
 }
 
 __kernel void copy_back(__global const int4 *chunks, int n_chunks, __global const int *node_mode,

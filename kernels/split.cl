@@ -16,7 +16,7 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
                               __global const float4 *node_clo, __global const float4 *node_chi,
                               __global const float4 *pos_lo, __global const float4 *pos_hi,
                               __global const int4 *chunks,
-                              __global const float4 *chunk_bins) {
+                              __global const float4 *chunk_bins, __global int *node_n_left) {
     int i = level[0] + get_global_id(0);
     if (i >= level[1] || node_mode[i] != MODE_BIN) return;
     float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
@@ -52,4 +52,8 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
                                   c_trav, c_isect, max_leaf);
     node_axis[i] = best_axis;
     node_plane[i] = best_plane;
+    // The left count of the chosen plane, for the partition of a one-chunk node.
+    int n_left = 0;
+    for (int b = 0; b <= best_plane; ++b) n_left += bin_n[best_axis * BINS + b];
+    node_n_left[i] = n_left;
 }

@@ -10,9 +10,9 @@ One level (kernels in ``kernels/``, one concern per file):
 2. ``bin_chunks``        bin counting of nodes spread over several chunks
 3. ``evaluate_splits``   forward/backward prefix scans over the bins, arg-min, leaf decision
 4. ``allocate_children`` children numbered in level order (deterministic)
-5. ``partition_count``   per-chunk left counts and child boxes
-6. ``emit_children``     per-node scan of the chunk counts, child records
-7. ``partition_scatter`` + ``copy_back``: the stable partition itself
+5. ``emit_offsets``      per-node scan of the chunks' left counts, read off the bins
+6. ``partition_scatter`` the stable partition, with per-chunk child boxes
+7. ``finish_children``   child records from those boxes; ``copy_back`` for the next level
 
 After the last level, ``build_subtrees`` finishes every deferred small node in one launch,
 ``place_subtrees``/``relocate_subtrees`` append them, and ``node_sums``/``fold_sums`` reduce
@@ -84,7 +84,7 @@ _SOURCES = {
     "plan.cl": ("plan_level", "allocate_children"),
     "binning.cl": ("bin_chunks",),
     "split.cl": ("evaluate_splits",),
-    "partition.cl": ("partition_count", "emit_children", "partition_scatter", "copy_back"),
+    "partition.cl": ("emit_offsets", "partition_scatter", "finish_children", "copy_back"),
     "subtree.cl": ("build_subtrees", "place_subtrees", "relocate_subtrees"),
     "stats.cl": ("node_sums", "fold_sums"),
     "sweep.cl": ("sweep_chunk_boxes", "sweep_node_scan", "sweep_chunk_eval", "sweep_decide",
@@ -457,25 +457,21 @@ class BinnedLevels(LevelMethod):
                                  b.node_axis, b.node_plane, b.node_chunk_begin,
                                  b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
                                  b.node_hi, b.node_clo, b.node_chi, b.prim_lo, b.prim_hi,
-                                 b.chunks, self.chunk_bins)
+                                 b.chunks, self.chunk_bins, b.node_n_left)
         # 4. Children numbered in level order.
         launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
         if n_chunks:
-            # 5.-7. Stable partition and child records.
-            launch(kern.partition_count, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
-                   b.node_axis,
-                                 b.node_plane, b.node_first, b.node_count, b.node_clo,
-                                 b.node_chi, b.prim_lo, b.prim_hi, self.chunk_left,
-                                 self.chunk_boxes)
-            launch(kern.emit_children, queue, n_level, b.level, b.node_mode, b.node_left,
-                               b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
-                               b.node_lo, b.node_hi, b.node_clo, b.node_chi, b.node_n_left,
-                               self.chunk_left, self.chunk_boxes)
+            # 5.-7. Stable partition: chunk offsets from the bins, scatter, child records.
+            launch(kern.emit_offsets, queue, n_level, b.level, b.node_mode, b.node_axis,
+                   b.node_plane, b.node_left, b.node_chunk_begin, b.node_chunk_end, b.chunks,
+                   self.chunk_bins, b.node_first, b.node_count, b.node_n_left, self.chunk_left)
             launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
-                                   b.node_axis, b.node_plane, b.node_first, b.node_left,
-                                   b.node_count, b.node_n_left, b.node_clo, b.node_chi, b.idx,
-                                   b.prim_lo, b.prim_hi, self.chunk_left, b.idx_tmp, b.tmp_lo,
-                                   b.tmp_hi)
+                   b.node_axis, b.node_plane, b.node_first, b.node_left, b.node_count,
+                   b.node_n_left, b.node_clo, b.node_chi, b.idx, b.prim_lo, b.prim_hi,
+                   self.chunk_left, b.idx_tmp, b.tmp_lo, b.tmp_hi, self.chunk_boxes)
+            launch(kern.finish_children, queue, n_level, b.level, b.node_mode, b.node_left,
+                   b.node_chunk_begin, b.node_chunk_end, b.node_lo, b.node_hi, b.node_clo,
+                   b.node_chi, self.chunk_boxes)
             launch(kern.copy_back, queue, n_chunks, b.chunks, nc, b.node_mode, b.idx_tmp,
                    b.tmp_lo, b.tmp_hi, b.idx, b.prim_lo, b.prim_hi)
 
