@@ -245,9 +245,9 @@ def test_zero_area_root_device_statistics_are_finite() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "engine bug: builder.py casts twin.area_scale to float32; a root extent below 2^-128 "
-    "(legal input: meshio has no lower bound) gives a scale above FLT_MAX, i.e. inf, so the "
-    "device sums are NaN: sah_cost_device and sah_cost_relative_error are NaN"))
+    "engine bug: builder.py (and hostbuild.py for tiny meshes) casts twin.area_scale to "
+    "float32; a root extent below 2^-128 (legal input: meshio has no lower bound) gives a "
+    "scale above FLT_MAX, i.e. inf, so sah_cost_device and sah_cost_relative_error are NaN"))
 @pytest.mark.parametrize("name", ["triangle_1e-39", "sphere_2^-135"])
 def test_tiny_scene_device_statistics_are_finite(name: str) -> None:
     """Coordinates of 1e-39 (float32 subnormals) are accepted by meshio; the float64
@@ -355,6 +355,41 @@ def test_chunk_boundaries_against_twin(extra: int, options: BuildOptions) -> Non
     assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL
     twin = build_twin(tri, options)
     assert relative(result.stats["sah_cost"], twin.stats["sah_cost"]) < TWIN_COST_RTOL
+
+
+TINY_MESHES: dict[str, Callable[[], np.ndarray]] = {
+    "one": one_triangle,
+    "two": two_triangles,
+    "coincident8": lambda: coincident(8),
+    "soup8": lambda: random_soup(8, seed=21),
+    "soup5_line": lambda: segment_line(5),
+}
+
+
+@pytest.mark.parametrize("base", [
+    pytest.param(BuildOptions(), id="default"),
+    pytest.param(BuildOptions(bins=4, adaptive_bins=False, max_leaf_size=1), id="bins4-leaf1"),
+    pytest.param(BuildOptions(c_trav=4.0, max_leaf_size=3), id="dear-trav"),
+])
+@pytest.mark.parametrize("name", list(TINY_MESHES))
+def test_tiny_meshes_host_port_equals_device(name: str, base: BuildOptions) -> None:
+    """Meshes the engine builds on the host (hostbuild) give the device's bytes: compare
+    engine.build with builder.build_on_device on the same options."""
+    from clbvh.service.builder import build_on_device
+    from clbvh.service.device import default_device
+    from clbvh.service.engine import finish_statistics, on_host
+
+    tri = TINY_MESHES[name]()
+    assert on_host(tri.shape[0], base), "this mesh is no longer built on the host"
+    engine_result = build(tri, base)
+    device_result = build_on_device(tri, base, default_device())
+    finish_statistics(device_result, base)
+    check_tree(engine_result, tri, base)
+    check_tree(device_result, tri, base)
+    assert_same_arrays(engine_result, device_result)
+    assert engine_result.stats["sah_cost"] == device_result.stats["sah_cost"]
+    assert engine_result.stats["sah_cost_device"] == pytest.approx(
+        device_result.stats["sah_cost_device"], rel=1e-6)
 
 
 # -- determinism --------------------------------------------------------------------------
