@@ -23,6 +23,7 @@ from .errors import (
     ServiceBusy,
     ServiceError,
     TransportError,
+    TreeNotFound,
     Unauthorized,
 )
 from .sync import Client
@@ -43,6 +44,7 @@ __all__ = [
     "ServiceBusy",
     "ServiceError",
     "TransportError",
+    "TreeNotFound",
     "Unauthorized",
     "decode",
     "encode",

@@ -23,6 +23,7 @@ from .bvh import BVH
 from .errors import (
     MESH_ERROR_KINDS,
     OPTION_ERROR_KIND,
+    TREE_NOT_FOUND_KIND,
     FormatError,
     MeshInputError,
     MeshRejected,
@@ -32,6 +33,7 @@ from .errors import (
     ServiceBusy,
     ServiceError,
     TransportError,
+    TreeNotFound,
     Unauthorized,
 )
 
@@ -42,6 +44,8 @@ DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=10.0)
 FILE_MEDIA_TYPE = "application/octet-stream"
 #: Status codes worth retrying: the service says "busy, come back later".
 RETRY_STATUSES = frozenset({503})
+#: Response header naming the stored tree of a build (the id a refit takes).
+TREE_ID_HEADER = "X-Clbvh-Tree-Id"
 
 
 @functools.cache
@@ -265,6 +269,8 @@ def error_from_response(response: httpx.Response) -> ServiceError:
             if isinstance(candidate, int | float) and not isinstance(candidate, bool):
                 retry_after = max(0.0, float(candidate))
         return ServiceBusy(status, kind, message, body, retry_after=retry_after)
+    if status == 404 and kind == TREE_NOT_FOUND_KIND:
+        return TreeNotFound(status, kind, message, body)
     if 400 <= status < 500:
         if kind == OPTION_ERROR_KIND or (kind == "request_validation" and about_query):
             return OptionRejected(status, kind, message, body)
@@ -310,6 +316,24 @@ class ClientCore:
             content=body.content,
         )
 
+    def refit_request(self, tree_id: object, triangles: object, *,
+                      stats_only: bool = False) -> RequestSpec:
+        """``POST /v1/bvh/{id}/refit``: new positions of the tree's triangles, raw."""
+        from urllib.parse import quote
+
+        if isinstance(tree_id, BVH):
+            tree_id = tree_id.tree_id
+        if not isinstance(tree_id, str) or not tree_id:
+            raise ValueError("refit needs the tree id of a build (BVH.tree_id); this tree "
+                             "has none (loaded from a file, or the service keeps no trees)")
+        body = _triangle_body(triangles)
+        accept = "application/json" if stats_only else wire.BVH_MEDIA_TYPE
+        return RequestSpec(
+            "POST", f"/v1/bvh/{quote(tree_id, safe='')}/refit",
+            headers={"Content-Type": body.content_type, "Accept": accept},
+            content=body.content,
+        )
+
     def devices_request(self) -> RequestSpec:
         return RequestSpec("GET", "/v1/devices", headers={"Accept": "application/json"})
 
@@ -344,7 +368,9 @@ class ClientCore:
             raise FormatError(
                 f"expected {wire.BVH_MEDIA_TYPE} from the service, got {media_type!r}"
             )
-        return BVH.from_bytes(response.content)
+        bvh = BVH.from_bytes(response.content)
+        bvh.tree_id = response.headers.get(TREE_ID_HEADER)
+        return bvh
 
     @staticmethod
     def parse_json(response: httpx.Response) -> object:

@@ -63,6 +63,11 @@ class AsyncClient:
         response = await self._send(self._core.build_request(mesh, options, stats_only=True))
         return self._core.parse_stats(response)
 
+    async def refit(self, tree_id: str | BVH, triangles: object, /) -> BVH:
+        """Refit a stored tree to moved triangles; see :meth:`clbvh.client.Client.refit`."""
+        response = await self._send(self._core.refit_request(tree_id, triangles))
+        return self._core.parse_build(response)
+
     async def devices(self) -> list[dict[str, object]]:
         return self._core.parse_devices(await self._send(self._core.devices_request()))
 

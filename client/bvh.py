@@ -44,6 +44,7 @@ class BVH:
         stats: Mapping[str, object] | None = None,
         *,
         triangle_count: int | None = None,
+        tree_id: str | None = None,
     ) -> None:
         missing = [name for name in wire.ARRAY_NAMES if name not in arrays]
         if missing:
@@ -56,6 +57,10 @@ class BVH:
         self.triangle_count = (
             int(self.prim_index.shape[0]) if triangle_count is None else int(triangle_count)
         )
+        #: The service's id of this tree (``X-Clbvh-Tree-Id``), which ``Client.refit``
+        #: takes; None for a tree not answered by a service that keeps trees (e.g. loaded
+        #: from a file). Not part of the wire blob.
+        self.tree_id: str | None = tree_id
 
     # -- wire format ---------------------------------------------------------------------
 

@@ -20,6 +20,8 @@ exception              raised when
 ``Unauthorized``       401
 ``PayloadTooLarge``    413
 ``ServiceBusy``        503, after the retries ran out; ``retry_after`` in seconds or None
+``TreeNotFound``       404 ``tree_not_found``: a refit of a tree the service no longer
+                       keeps (unknown id, expired, evicted): build it again
 =====================  =============================================================
 """
 
@@ -37,7 +39,11 @@ MESH_ERROR_KINDS = frozenset({
     "coordinate_out_of_range",
     "index_out_of_range",
     "mesh_too_large",
+    "topology_mismatch",
 })
+
+#: The service's kind for a refit of a tree it does not keep (404).
+TREE_NOT_FOUND_KIND = "tree_not_found"
 
 #: The service's option error kind (``service/errors.py: OptionError``).
 OPTION_ERROR_KIND = "invalid_option"
@@ -94,6 +100,10 @@ class MeshRejected(ServiceError):
 
 class OptionRejected(ServiceError):
     """The service refused a build option (out of its documented domain)."""
+
+
+class TreeNotFound(ServiceError):
+    """A refit named a tree the service does not keep (unknown, expired or evicted)."""
 
 
 class Unauthorized(ServiceError):

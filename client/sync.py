@@ -65,6 +65,18 @@ class Client:
         response = self._send(self._core.build_request(mesh, options, stats_only=True))
         return self._core.parse_stats(response)
 
+    def refit(self, tree_id: str | BVH, triangles: object, /) -> BVH:
+        """The tree ``tree_id`` (a ``BVH.tree_id``, or the ``BVH`` itself) refit by the
+        service to new positions of its triangles: a (T, 3, 3) array (or any in-memory mesh
+        the client accepts) with the build's T triangles in the build's order.
+
+        Only the boxes change; ``stats["sah_cost_ratio"]`` is the refit tree's SAH cost over
+        the build's (rebuild when it grows). Raises ``TreeNotFound`` when the service no
+        longer keeps the tree, ``MeshRejected`` for a different triangle count.
+        """
+        response = self._send(self._core.refit_request(tree_id, triangles))
+        return self._core.parse_build(response)
+
     def devices(self) -> list[dict[str, object]]:
         """The service's OpenCL devices as it reports them."""
         return self._core.parse_devices(self._send(self._core.devices_request()))

@@ -44,6 +44,8 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from . import cache as response_cache
+from .cache import CacheEntry, ResponseCache, ReuseCollector
 from .device import Device
 from .errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
 from .meshio import load_triangles, normalize_format
@@ -51,6 +53,7 @@ from .metrics import Metrics
 from .options import BuildOptions, resolve_options
 from .scheduler import Busy, Cancelled, Scheduler
 from .settings import Settings
+from .store import StoredTree, TreeStore
 
 log = logging.getLogger("clbvh.service")
 access_log = logging.getLogger("clbvh.access")
@@ -100,6 +103,15 @@ class HTTPProblem(ClbvhError):
         super().__init__(message)
         self.status = status
         self.kind = {404: "not_found", 405: "method_not_allowed"}.get(status, "http_error")
+
+
+class TreeNotFound(HTTPProblem):
+    """No stored tree has the id of a refit: unknown, expired or evicted (404)."""
+
+    def __init__(self, message: str, **details: object) -> None:
+        super().__init__(message, 404)
+        self.kind = "tree_not_found"
+        self.details = details
 
 
 class InternalError(ClbvhError):
@@ -157,6 +169,11 @@ class ServiceState:
         self.scheduler: Scheduler | None = None
         #: Why the service cannot build (device discovery failed), if it cannot.
         self.startup_error: ClbvhError | None = None
+        #: Answers by content (service/cache.py) and trees by id for refits (store.py).
+        self.cache = ResponseCache(settings.cache_bytes)
+        self.trees = TreeStore(settings.tree_store_bytes, settings.tree_ttl_seconds)
+        self.metrics.registry.register(ReuseCollector(self.cache, self.trees))
+        self.refits_running = 0
 
     def start(self) -> None:
         """Open the devices and start the scheduler (its workers warm up in the background:
@@ -330,8 +347,19 @@ def create_app(settings: Settings | None = None, *,
                  "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins}
         options = resolve_options(quality, max_cost_overhead, **given)
         fmt = _request_format(request, format)
+        accept = request.headers.get("accept", "")
+        as_json = stats_only or ("application/json" in accept and BVH_MEDIA_TYPE not in accept)
 
-        body = await _read_body(request, settings.max_body_bytes)
+        # The cache's body key is hashed while the body streams in, so a repeated request
+        # is answered as soon as it has arrived, before parsing (service/cache.py).
+        body_hash = response_cache.hasher() if state.cache.enabled else None
+        body = await _read_body(request, settings.max_body_bytes, body_hash)
+        received = time.perf_counter()
+        body_digest = body_hash.digest() if body_hash is not None else None
+        key = response_cache.body_key(body_digest, fmt, options) if body_digest else None
+        cached = state.cache.get(key, "body")
+        if cached is not None:
+            return await _answer(request, state, cached, as_json, "hit", received)
         try:
             triangles = await run_in_threadpool(
                 load_triangles, body, fmt, drop_invalid=options.drop_invalid,
@@ -343,6 +371,15 @@ def create_app(settings: Settings | None = None, *,
             raise InternalError(f"unexpected error while reading the mesh: {exc}") from exc
         del body
         request.state.triangles = triangles.count
+        triangles_key = None
+        if state.cache.enabled:  # the same mesh in another encoding is a hit too
+            triangles_key = await run_in_threadpool(_triangles_key, triangles, fmt,
+                                                    body_digest, options)
+            cached = state.cache.get(triangles_key, "triangles")
+            if cached is not None:
+                state.cache.alias(key, cached)
+                return await _answer(request, state, cached, as_json, "hit", received)
+        state.cache.miss()
 
         result = await _schedule(request, state, triangles, options)
         state.metrics.builds.labels("ok").inc()
@@ -351,11 +388,60 @@ def create_app(settings: Settings | None = None, *,
         if isinstance(seconds, int | float):
             state.metrics.build_seconds.observe(float(seconds))
 
-        accept = request.headers.get("accept", "")
-        if stats_only or ("application/json" in accept and BVH_MEDIA_TYPE not in accept):
-            return JSONResponse(_jsonable(result.stats))
-        blob = await run_in_threadpool(_encode, result, triangles.count)
-        return Response(blob, media_type=BVH_MEDIA_TYPE)
+        entry = await run_in_threadpool(_keep, state, result, triangles.count, options,
+                                        state.cache.enabled or not as_json)
+        state.cache.put([key, triangles_key], entry)
+        return await _answer(request, state, entry, as_json, "miss", received)
+
+    @v1.post(
+        "/bvh/{tree_id}/refit",
+        summary="Refit a built tree to moved vertices (same triangles, same order)",
+        response_class=Response,
+        responses={200: {"content": {BVH_MEDIA_TYPE: {}, "application/json": {}},
+                         "description": "The refit tree's wire blob, or its statistics"},
+                   404: {"description": "No tree with this id (unknown, expired, evicted)"}},
+        openapi_extra={"requestBody": {"required": True, "content": {
+            TRIANGLES_MEDIA_TYPE: {}}}},
+    )
+    async def refit_bvh(
+        request: Request, tree_id: str,
+        stats_only: bool = Query(False, description="Return only the statistics as JSON"),
+    ) -> Response:
+        """New bounds for the tree ``tree_id`` (the ``X-Clbvh-Tree-Id`` of its build) over
+        new positions of its triangles: raw little-endian float32 (T, 3, 3) in the order of
+        the build, the same T. The topology is kept; the boxes are refit bottom-up on a
+        device. The statistics carry the refit tree's ``sah_cost``, the build's
+        (``build_sah_cost``) and their ratio (``sah_cost_ratio``)."""
+        from .refit import RAW_TRIANGLE_BYTES, TopologyMismatch
+
+        unknown = sorted(set(request.query_params) - {"stats_only"})
+        if unknown:
+            raise OptionError(f"unknown option {unknown[0]!r} for a refit; known: stats_only",
+                              option=unknown[0])
+        content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if content_type not in ("", TRIANGLES_MEDIA_TYPE, "application/octet-stream"):
+            from .errors import UnsupportedFormat
+
+            raise UnsupportedFormat(f"a refit body is raw triangles ({TRIANGLES_MEDIA_TYPE}),"
+                                    f" not {content_type!r}", content_type=content_type)
+        tree = state.trees.get(tree_id)
+        if tree is None:
+            raise TreeNotFound(f"no tree with id {tree_id!r}: unknown, expired (idle for "
+                               f"{settings.tree_ttl_seconds:g} s) or evicted; build it again",
+                               tree_id=tree_id)
+        expected = RAW_TRIANGLE_BYTES * tree.topology.triangle_count
+        declared = request.headers.get("content-length")
+        if declared is not None and declared.isdigit() and int(declared) != expected:
+            raise TopologyMismatch.of(tree, int(declared))
+        body = await _read_body(request, settings.max_body_bytes)
+        received = time.perf_counter()
+        if len(body) != expected:
+            raise TopologyMismatch.of(tree, len(body))
+        triangles = await run_in_threadpool(load_triangles, body, "raw",
+                                            max_triangles=settings.max_triangles)
+        del body
+        request.state.triangles = triangles.count
+        return await _refit(request, state, tree, triangles.array, stats_only, received)
 
     @v1.get("/devices", summary="The OpenCL devices builds run on")
     async def list_devices() -> list[dict[str, Any]]:
@@ -413,8 +499,9 @@ def _request_format(request: Request, given: str | None) -> str | None:
         f"{TRIANGLES_MEDIA_TYPE}", content_type=content_type)
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 as soon as it passes ``limit`` (never held whole first)."""
+async def _read_body(request: Request, limit: int, hasher: Any = None) -> bytes:
+    """The body, refused with 413 as soon as it passes ``limit`` (never held whole first).
+    ``hasher`` (a hashlib object), if given, is updated with every chunk as it arrives."""
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -432,6 +519,8 @@ async def _read_body(request: Request, limit: int) -> bytes:
             raise BodyTooLarge(f"the body is larger than the limit of {limit} bytes",
                                max_body_bytes=limit)
         chunks.append(chunk)
+        if hasher is not None:
+            hasher.update(chunk)
     return b"".join(chunks)
 
 
@@ -467,6 +556,115 @@ def _encode(result: Any, triangle_count: int) -> bytes:
     from clbvh.client.wire import encode  # the client owns the wire format
 
     return encode(result.arrays(), _jsonable(result.stats), triangle_count=triangle_count)
+
+
+# ------------------------------------------------------------------------------ reuse
+
+
+def _triangles_key(triangles: Any, fmt: str | None, body_digest: bytes | None,
+                   options: BuildOptions) -> str:
+    """The cache's triangle key; a raw body with nothing dropped *is* the triangles, so its
+    digest is reused rather than hashing the same bytes again."""
+    if fmt == "raw" and triangles.dropped == 0 and body_digest is not None:
+        digest = body_digest
+    else:
+        digest = response_cache.digest(triangles.array)
+    return response_cache.triangles_key(digest, triangles.dropped, options)
+
+
+def _keep(state: ServiceState, result: Any, triangle_count: int, options: BuildOptions,
+          encode: bool) -> CacheEntry:
+    """A finished build as a cache entry (the blob encoded if it may be served), its tree
+    kept in the tree store."""
+    from .refit import Topology
+
+    stats = _jsonable(result.stats)
+    blob = _encode(result, triangle_count) if encode else b""
+    tree_id = state.trees.put(Topology.of(result, triangle_count), options, stats)
+    return CacheEntry(blob, stats, triangle_count, tree_id)
+
+
+def _restore_tree(state: ServiceState, entry: CacheEntry) -> str | None:
+    """Put a cached answer's tree back into the store (it expired or was evicted)."""
+    from clbvh.client.wire import decode
+
+    from .refit import Topology
+
+    arrays, stats = decode(entry.blob, verify_checksum=False)
+    options = BuildOptions(**stats["options"])  # type: ignore[arg-type]
+    return state.trees.put(Topology.of(arrays, entry.triangle_count), options, stats)
+
+
+def _timed(response: Response, received: float, tree_id: str | None,
+           cache: str | None) -> Response:
+    """The reuse headers; the server's time runs from the complete body to this response."""
+    seconds = time.perf_counter() - received
+    response.headers["X-Clbvh-Server-Seconds"] = f"{seconds:.6f}"
+    response.headers["Server-Timing"] = f'clbvh;dur={1000 * seconds:.3f};desc="body to answer"'
+    if cache is not None:
+        response.headers["X-Clbvh-Cache"] = cache
+    if tree_id is not None:
+        response.headers["X-Clbvh-Tree-Id"] = tree_id
+    return response
+
+
+async def _answer(request: Request, state: ServiceState, entry: CacheEntry, as_json: bool,
+                  cache: str, received: float) -> Response:
+    """A build's answer from ``entry`` (fresh or cached): the blob or the statistics."""
+    if cache == "hit":
+        request.state.triangles = entry.triangle_count  # for the access log
+        state.metrics.builds.labels("ok").inc()
+    if cache == "hit" and entry.tree_id is not None and not state.trees.touch(entry.tree_id):
+        # The answer outlived its tree in the store (TTL, memory): keep the tree again.
+        entry.tree_id = await run_in_threadpool(_restore_tree, state, entry)
+    if as_json:
+        extra = {"cache": cache, **({"tree_id": entry.tree_id} if entry.tree_id else {})}
+        response: Response = JSONResponse({**entry.stats, **extra})
+    else:
+        response = Response(entry.blob, media_type=BVH_MEDIA_TYPE)
+    return _timed(response, received, entry.tree_id, cache)
+
+
+async def _refit(request: Request, state: ServiceState, tree: StoredTree,
+                 triangles: np.ndarray, stats_only: bool, received: float) -> Response:
+    """Refit ``tree`` on the least busy healthy device, answer the blob or statistics."""
+    from .refit import refit_on_device
+
+    scheduler = state.scheduler
+    if scheduler is None:
+        raise state.startup_error or DeviceError("no device is available")
+    devices = scheduler.healthy_devices()
+    if not devices:
+        raise DeviceError("no healthy OpenCL device is left to refit on",
+                          retry_after=state.settings.retry_after_seconds)
+    capacity = state.settings.queue_size * len(devices)
+    if state.refits_running >= capacity:
+        raise Busy(f"all {capacity} refit slots are taken; retry in "
+                   f"{state.settings.retry_after_seconds:g} s",
+                   retry_after=state.settings.retry_after_seconds, queue_size=capacity)
+    device = min(devices, key=lambda d: (d.in_flight, d.index))
+    state.refits_running += 1
+    try:
+        output = await run_in_threadpool(refit_on_device, tree.topology, triangles, device)
+    finally:
+        state.refits_running -= 1
+    state.trees.record_refit(tree)
+    accept = request.headers.get("accept", "")
+    as_json = stats_only or ("application/json" in accept and BVH_MEDIA_TYPE not in accept)
+    stats, blob = await run_in_threadpool(_refit_answer, tree, output, not as_json)
+    if as_json:
+        return _timed(JSONResponse(stats), received, tree.tree_id, None)
+    return _timed(Response(blob, media_type=BVH_MEDIA_TYPE), received, tree.tree_id, None)
+
+
+def _refit_answer(tree: StoredTree, output: Any, encode: bool) -> tuple[dict, bytes]:
+    from .refit import refit_statistics
+
+    result = tree.topology.result(output.node_min, output.node_max)
+    result.stats = refit_statistics(result, tree.options, tree.build_stats, output)
+    result.stats["tree_id"] = tree.tree_id
+    stats = _jsonable(result.stats)
+    return stats, _encode(result, tree.topology.triangle_count) if encode else b""
 
 
 def _install_error_handlers(app: FastAPI, state: ServiceState) -> None:

@@ -46,6 +46,14 @@ class Settings(BaseSettings):
     retry_after_seconds: int = Field(2, ge=0)
     #: Log level of the ``clbvh`` loggers and uvicorn (``debug``, ``info``, ``warning``…).
     log_level: str = "info"
+    #: Bytes of build answers kept by the response cache (``service/cache.py``): a repeated
+    #: request is answered without building. 0 disables it.
+    cache_bytes: int = Field(1 << 30, ge=0)
+    #: Bytes of trees kept for refits (``service/store.py``; ~20 bytes per triangle), least
+    #: recently used evicted first. 0: no tree ids, no refits.
+    tree_store_bytes: int = Field(1 << 30, ge=0)
+    #: A stored tree not built, served or refit for this long expires (refit: 404).
+    tree_ttl_seconds: float = Field(3600.0, gt=0)
 
     @field_validator("log_level")
     @classmethod

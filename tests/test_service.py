@@ -116,7 +116,8 @@ def guarded() -> Iterator[Server]:
 
 @pytest.fixture(scope="module")
 def tiny_queue() -> Iterator[Server]:
-    with running_server(queue_size="1", retry_after_seconds="1") as srv:
+    # No response cache: these tests send the same blocker twice and need it built twice.
+    with running_server(queue_size="1", retry_after_seconds="1", cache_bytes="0") as srv:
         yield srv
 
 
@@ -152,8 +153,10 @@ def _assert_same_tree(bvh: object, reference: object) -> None:
 
 
 def _comparable(stats: dict) -> dict:
-    """Statistics without the wall-clock timings (which differ run to run)."""
-    return {k: v for k, v in stats.items() if "seconds" not in k}
+    """Statistics without the wall-clock timings (which differ run to run) and the
+    per-answer fields of a stats-only answer (``cache``, ``tree_id``)."""
+    return {k: v for k, v in stats.items()
+            if "seconds" not in k and k not in ("cache", "tree_id")}
 
 
 def _metrics(url: str) -> dict[tuple[str, tuple], float]:
