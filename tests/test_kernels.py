@@ -127,10 +127,16 @@ def centroid32(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return F32(0.5) * lo.astype(F32) + F32(0.5) * hi.astype(F32)
 
 
+def bin_scale32(extent: F32, nb: int) -> F32:
+    """bin_scale: nb / extent, or 0 when there is no extent or the quotient overflows."""
+    with np.errstate(divide="ignore", over="ignore"):
+        k = F32(nb) / F32(extent)
+    return k if F32(extent) > 0 and k < np.inf else F32(0)
+
+
 def bin_of32(c: np.ndarray, c_lo: F32, extent: F32, bins: int) -> np.ndarray:
-    """bin_of with bin_scale: (int)((c - c_lo) * (nb / extent)), clamped to nb - 1."""
-    k = F32(bins) / F32(extent)
-    q = (c.astype(F32) - F32(c_lo)) * k
+    """bin_of with bin_scale: (int)((c - c_lo) * k), clamped to nb - 1."""
+    q = (c.astype(F32) - F32(c_lo)) * bin_scale32(extent, bins)
     return np.minimum(q.astype(np.int64), bins - 1)
 
 
@@ -389,10 +395,11 @@ class Level:
     def ids(self, k: int) -> slice:
         return slice(int(self.first[k]), int(self.first[k] + self.count[k]))
 
-    def chunks(self, nodes: list[int], with_slots: bool
+    def chunks(self, nodes: list[int], slotted: list[int]
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Chunk rows of CHUNK positions for ``nodes`` (as plan_level makes them), with bin
-        slots for the chunks of multi-chunk nodes when ``with_slots``; per-node ranges."""
+        slots for the chunks of the multi-chunk nodes among ``slotted`` (binned nodes);
+        per-node chunk ranges."""
         rows: list[list[int]] = []
         begin, end = np.zeros(len(self.count), I32), np.zeros(len(self.count), I32)
         slots = 0
@@ -400,7 +407,7 @@ class Level:
             begin[k] = len(rows)
             if k in nodes:
                 n, f = int(self.count[k]), int(self.first[k])
-                multi = with_slots and n > CHUNK
+                multi = k in slotted and n > CHUNK
                 for b in range(0, n, CHUNK):
                     rows.append([k, f + b, f + min(b + CHUNK, n), slots if multi else -1])
                     slots += multi
@@ -469,7 +476,7 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
     modes = np.full(n_nodes, MODE_BIN, I32)
     modes[8], modes[10] = MODE_LEAF, MODE_SMALL
     binned = [k for k in range(n_nodes) if modes[k] == MODE_BIN]
-    chunks, c_begin, c_end = lev.chunks(binned, with_slots=True)
+    chunks, c_begin, c_end = lev.chunks(binned, slotted=binned)
     scale = area_scale(lev.lo.min(0).astype(np.float64), lev.hi.max(0).astype(np.float64))
     n_slots = int(chunks[:, 3].max()) + 1
     assert n_slots == 3
@@ -484,6 +491,7 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
     mode_buf = dev.buf(modes)
     axis_buf = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
     plane_buf = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
+    n_left_buf = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
     dev.call(bins, "evaluate_splits", n_nodes, level=dev.buf(level), area_scale=F32(scale),
              c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
              max_leaf=I32(options.max_leaf_size), adaptive=I32(adaptive), node_mode=mode_buf,
@@ -493,10 +501,11 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
              node_hi=dev.buf(float4(lev.node_hi)), node_clo=dev.buf(float4(lev.node_clo)),
              node_chi=dev.buf(float4(lev.node_chi)), pos_lo=dev.buf(float4(lev.lo)),
              pos_hi=dev.buf(float4(lev.hi)), chunks=dev.buf(chunks),
-             chunk_bins=dev.buf(chunk_bins))
+             chunk_bins=dev.buf(chunk_bins), node_n_left=n_left_buf)
     got_mode = dev.read(mode_buf, modes)
     got_axis = dev.read(axis_buf, modes)
     got_plane = dev.read(plane_buf, modes)
+    got_n_left = dev.read(n_left_buf, modes)
     assert got_mode[8] == MODE_LEAF and got_mode[10] == MODE_SMALL
     assert got_axis[8] == got_axis[10] == SENTINEL_INT, "a non-binned node was evaluated"
     decisions = set()
@@ -509,11 +518,14 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
         assert split is not None  # every binned node here has centroid extent
         metric, axis, plane, _ = split
         assert 0 <= got_axis[k] < 3 and 0 <= got_plane[k] < nb - 1, (k, nb)
+        s = lev.ids(k)
+        a = int(got_axis[k])
+        cen = centroid32(lev.lo[s], lev.hi[s])[:, a]
+        mine = port_bins(cen, lev.node_clo[k, a], lev.node_chi[k, a], nb) <= got_plane[k]
+        # The left count of the chosen plane (the partition of a one-chunk node uses it).
+        assert got_n_left[k] == mine.sum(), k
+        assert 0 < mine.sum() < len(mine)
         if (got_axis[k], got_plane[k]) != (axis, plane):
-            s = lev.ids(k)
-            a = int(got_axis[k])
-            cen = centroid32(lev.lo[s], lev.hi[s])[:, a]
-            mine = port_bins(cen, lev.node_clo[k, a], lev.node_chi[k, a], nb) <= got_plane[k]
             assert relative(partition_metric(lev.lo[s], lev.hi[s], mine, scale), metric) < 1e-6, \
                 (k, (got_axis[k], got_plane[k]), (axis, plane))
     assert {MODE_LEAF, MODE_SPLIT_BIN} <= decisions, decisions  # both outcomes exercised
@@ -537,6 +549,7 @@ class PartitionCase:
     c_begin: np.ndarray
     c_end: np.ndarray
     idx: np.ndarray
+    chunk_bins: np.ndarray  # bin_chunks' output for the slotted chunks
     bins: int = BINS_PARTITION
     adaptive: bool = True
 
@@ -572,9 +585,10 @@ class PartitionCase:
 @pytest.fixture(scope="module")
 def partition_case() -> PartitionCase:
     """Level nodes: a leaf, a one-chunk bin split, a 3-chunk index split (n/2 crosses a
-    chunk border), a leaf, a 3-chunk bin split on z, a small node, and a bin split with
-    bins_for(64) = 8 adaptive bins whose plane takes all but the last bin. Positions hold
-    a shuffled idx, so moving indices and boxes together is visible."""
+    chunk border), a leaf, a 3-chunk bin split on z (left counts from its chunk bins), a
+    small node, and a bin split with bins_for(64) = 8 adaptive bins whose plane takes all
+    but the last bin. Positions hold a shuffled idx, so indices and boxes moving together
+    is visible."""
     groups = [random_soup(3, seed=0),
               random_soup(300, seed=1), random_soup(2 * CHUNK + 333, seed=2),
               random_soup(5, seed=3), random_soup(2 * CHUNK + 500, seed=4),
@@ -586,55 +600,75 @@ def partition_case() -> PartitionCase:
     axis = ints([-1, 0, -1, -1, 2, -1, 1])
     plane = ints([-1, 3, -1, -1, 7, -1, last])
     split = [k for k in range(len(groups)) if modes[k] in (MODE_SPLIT_BIN, MODE_MEDIAN)]
+    binned = [k for k in split if modes[k] == MODE_SPLIT_BIN]
     node_left = np.full(len(groups) + 2 * len(split), -1, I32)
     for j, k in enumerate(split):
         node_left[k] = len(groups) + 2 * j
-    chunks, c_begin, c_end = lev.chunks(split, with_slots=False)
+    chunks, c_begin, c_end = lev.chunks(split, slotted=binned)
+    n_slots = int(chunks[:, 3].max()) + 1
+    assert n_slots == 3
+    chunk_bins = np.zeros((n_slots * 6 * BINS_PARTITION, 4), dtype=F32)
+    for node, begin, end, slot in chunks.tolist():
+        if slot >= 0:
+            nb = bins_for(int(lev.count[node]), BINS_PARTITION, True)
+            hist = histogram(lev.lo[begin:end], lev.hi[begin:end], lev.node_clo[node],
+                             lev.node_chi[node], nb)
+            rows = slice(slot * 6 * BINS_PARTITION, (slot + 1) * 6 * BINS_PARTITION)
+            chunk_bins[rows] = chunk_bin_slot(*hist, BINS_PARTITION)
     idx = np.random.default_rng(9).permutation(lev.lo.shape[0]).astype(I32)
-    case = PartitionCase(lev, modes, axis, plane, node_left, chunks, c_begin, c_end, idx)
+    case = PartitionCase(lev, modes, axis, plane, node_left, chunks, c_begin, c_end, idx,
+                         chunk_bins)
     for k in split:  # every split separates something
         mask = case.goes_left(k)
         assert 0 < mask.sum() < len(mask), k
     return case
 
 
-def reference_count(case: PartitionCase) -> tuple[np.ndarray, np.ndarray]:
-    """partition_count's outputs in numpy: per-chunk left counts and the 8 side boxes."""
+def chunk_masks(case: PartitionCase) -> list[np.ndarray]:
+    """goes_left of each chunk's positions."""
+    first = case.lev.first
+    return [case.goes_left(node)[begin - first[node]:end - first[node]]
+            for node, begin, end, _ in case.chunks.tolist()]
+
+
+def reference_boxes(case: PartitionCase) -> np.ndarray:
+    """The 8 side boxes (xyz) of each chunk: lo, hi, centroid lo, centroid hi, left then
+    right; an empty side is (+inf, -inf)."""
     lev = case.lev
     cen = centroid32(lev.lo, lev.hi)
-    left_counts = np.zeros(len(case.chunks), I32)
     boxes = np.zeros((len(case.chunks), 8, 3), F32)
-    for c, (node, begin, end, _) in enumerate(case.chunks.tolist()):
-        mask = case.goes_left(node)[begin - lev.first[node]:end - lev.first[node]]
-        left_counts[c] = mask.sum()
+    for c, ((_, begin, end, _), mask) in enumerate(zip(case.chunks.tolist(),
+                                                        chunk_masks(case), strict=True)):
         s = slice(begin, end)
         for side, m in enumerate((mask, ~mask)):
-            values = (lev.lo[s][m], lev.hi[s][m], cen[s][m], cen[s][m])
-            for j, v in enumerate(values):
+            for j, v in enumerate((lev.lo[s][m], lev.hi[s][m], cen[s][m], cen[s][m])):
                 lower = j % 2 == 0
                 if len(v) == 0:
                     boxes[c, 4 * side + j] = np.inf if lower else -np.inf
                 else:
                     boxes[c, 4 * side + j] = v.min(0) if lower else v.max(0)
-    return left_counts, boxes
+    return boxes
 
 
-def reference_emit(case: PartitionCase) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """After emit_children: node_count (children filled, splitting parents 0),
-    node_n_left, and chunk_left turned into per-node exclusive scans."""
+def reference_offsets(case: PartitionCase) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+    """After emit_offsets: chunk_left (per-node exclusive scans of the chunks' left
+    counts), node_n_left, node_first and node_count (children filled, parents 0)."""
     lev = case.lev
-    want_left, _ = reference_count(case)
-    count = case.padded(lev.count, 0)
+    per_chunk = np.array([m.sum() for m in chunk_masks(case)], dtype=I32)
+    scan = np.full(len(case.chunks), SENTINEL_INT, I32)
     n_left = np.full(case.n_total, SENTINEL_INT, I32)
-    scan = want_left.copy()
+    first = case.padded(lev.first, SENTINEL_INT)
+    count = case.padded(lev.count, SENTINEL_INT)
     for k in case.splits():
         rows = np.arange(case.c_begin[k], case.c_end[k])
-        scan[rows] = np.concatenate([[0], np.cumsum(want_left[rows])[:-1]])
-        n_left[k] = want_left[rows].sum()
+        scan[rows] = np.concatenate([[0], np.cumsum(per_chunk[rows])[:-1]])
+        n_left[k] = per_chunk[rows].sum()
         child = case.node_left[k]
-        count[child], count[child + 1] = n_left[k], count[k] - n_left[k]
+        first[child], count[child] = first[k], n_left[k]
+        first[child + 1], count[child + 1] = first[k] + n_left[k], count[k] - n_left[k]
         count[k] = 0
-    return count, n_left, scan
+    return scan, n_left, first, count
 
 
 def stable_partition(case: PartitionCase) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -649,99 +683,103 @@ def stable_partition(case: PartitionCase) -> tuple[np.ndarray, np.ndarray, np.nd
     return idx, lo, hi
 
 
-def test_partition_count(dev: Dev, partition_case: PartitionCase) -> None:
-    case, lev = partition_case, partition_case.lev
-    n_chunks = len(case.chunks)
-    left_buf = dev.buf(np.full(n_chunks, SENTINEL_INT, I32))
-    boxes_host = np.zeros((8 * n_chunks, 4), F32)
-    boxes_buf = dev.buf(boxes_host)
-    dev.call(case.bins, "partition_count", n_chunks, chunks=dev.buf(case.chunks),
-             n_chunks=I32(n_chunks), adaptive=I32(case.adaptive), node_mode=dev.buf(case.modes),
-             node_axis=dev.buf(case.axis), node_plane=dev.buf(case.plane),
-             node_first=dev.buf(lev.first), node_count=dev.buf(lev.count),
-             node_clo=dev.buf(float4(lev.node_clo)), node_chi=dev.buf(float4(lev.node_chi)),
-             pos_lo=dev.buf(float4(lev.lo)), pos_hi=dev.buf(float4(lev.hi)),
-             chunk_left=left_buf, chunk_boxes=boxes_buf)
-    want_left, want_boxes = reference_count(case)
-    assert np.array_equal(dev.read(left_buf, want_left), want_left)
-    got = dev.read(boxes_buf, boxes_host).reshape(n_chunks, 8, 4)[:, :, :3]
-    assert np.array_equal(got, want_boxes)
-    median_chunks = case.chunks[:, 0] == 2  # the index split: n//2 left, across chunks
-    assert want_left[median_chunks].sum() == lev.count[2] // 2
+def split_positions(case: PartitionCase) -> np.ndarray:
+    split = np.zeros(case.lev.lo.shape[0], bool)
+    for k in case.splits():
+        split[case.lev.ids(k)] = True
+    return split
 
 
-def test_emit_children(dev: Dev, partition_case: PartitionCase) -> None:
+def test_emit_offsets(dev: Dev, partition_case: PartitionCase) -> None:
+    """Left counts from the index (median), from evaluate_splits' node_n_left (one-chunk
+    bin split) and from the chunk bins (multi-chunk bin split); their per-node exclusive
+    scans; the child ranges."""
     case, lev = partition_case, partition_case.lev
-    n_chunks, n_total = len(case.chunks), partition_case.n_total
-    want_left, want_boxes = reference_count(case)
-    chunk_boxes = np.zeros((n_chunks, 8, 4), F32)
-    chunk_boxes[:, :, :3] = want_boxes
+    want_scan, want_n_left, want_first, want_count = reference_offsets(case)
+    n_left_in = np.full(case.n_total, SENTINEL_INT, I32)
+    for k in case.splits():  # evaluate_splits leaves each bin split's left count here
+        if case.modes[k] == MODE_SPLIT_BIN:
+            n_left_in[k] = want_n_left[k]
+    n_left = dev.buf(n_left_in)
     first = dev.buf(case.padded(lev.first, SENTINEL_INT))
     count = dev.buf(case.padded(lev.count, SENTINEL_INT))
-    names = ("node_lo", "node_hi", "node_clo", "node_chi")
-    boxes = {name: dev.buf(case.padded(float4(getattr(lev, name)), SENTINEL_FLOAT))
-             for name in names}
-    n_left_buf = dev.buf(np.full(n_total, SENTINEL_INT, I32))
-    chunk_left = dev.buf(want_left)
-    level = ints([0, case.n_level, n_chunks, 0, n_total, 0, 0, 0])
-    dev.call(case.bins, "emit_children", case.n_level, level=dev.buf(level),
-             node_mode=dev.buf(case.modes), node_left=dev.buf(case.node_left),
+    chunk_left = dev.buf(np.full(len(case.chunks), SENTINEL_INT, I32))
+    level = ints([0, case.n_level, len(case.chunks), 0, case.n_total, 0, 0, 0])
+    dev.call(case.bins, "emit_offsets", case.n_level, level=dev.buf(level),
+             node_mode=dev.buf(case.modes), node_axis=dev.buf(case.axis),
+             node_plane=dev.buf(case.plane), node_left=dev.buf(case.node_left),
              node_chunk_begin=dev.buf(case.c_begin), node_chunk_end=dev.buf(case.c_end),
-             node_first=first, node_count=count, **boxes, node_n_left=n_left_buf,
-             chunk_left=chunk_left, chunk_boxes=dev.buf(chunk_boxes.reshape(-1, 4)))
-    want_count, want_n_left, want_scan = reference_emit(case)
-    got_first = dev.read(first, np.zeros(n_total, I32))
-    got_count = dev.read(count, np.zeros(n_total, I32))
-    assert np.array_equal(got_count[:case.n_level], want_count[:case.n_level])
-    assert np.array_equal(dev.read(n_left_buf, want_n_left), want_n_left)
-    assert np.array_equal(dev.read(chunk_left, want_left), want_scan)
-    assert np.array_equal(got_first[:case.n_level], lev.first)  # interior: first kept
-    got_boxes = {name: dev.read(buf, np.zeros((n_total, 4), F32))[:, :3]
-                 for name, buf in boxes.items()}
-    for k in case.splits():
-        child = case.node_left[k]
-        assert got_first[child] == lev.first[k]
-        assert got_first[child + 1] == lev.first[k] + want_n_left[k]
-        assert got_count[child] == want_count[child]
-        assert got_count[child + 1] == want_count[child + 1]
-        mask = case.goes_left(k)
-        s = lev.ids(k)
-        cen = centroid32(lev.lo[s], lev.hi[s])
-        for node, m in ((child, mask), (child + 1, ~mask)):
-            assert np.array_equal(got_boxes["node_lo"][node], lev.lo[s][m].min(0))
-            assert np.array_equal(got_boxes["node_hi"][node], lev.hi[s][m].max(0))
-            assert np.array_equal(got_boxes["node_clo"][node], cen[m].min(0))
-            assert np.array_equal(got_boxes["node_chi"][node], cen[m].max(0))
+             chunks=dev.buf(case.chunks), chunk_bins=dev.buf(case.chunk_bins),
+             node_first=first, node_count=count, node_n_left=n_left, chunk_left=chunk_left)
+    assert np.array_equal(dev.read(chunk_left, want_scan), want_scan)
+    assert np.array_equal(dev.read(n_left, want_n_left), want_n_left)
+    assert np.array_equal(dev.read(first, want_first), want_first)
+    assert np.array_equal(dev.read(count, want_count), want_count)
+    assert want_n_left[2] == lev.count[2] // 2  # the index split
 
 
 def test_partition_scatter(dev: Dev, partition_case: PartitionCase) -> None:
+    """The stable partition into the tmp arrays (indices and boxes), and each chunk's side
+    boxes; nothing written outside splitting nodes."""
     case, lev = partition_case, partition_case.lev
     n_chunks, n_tri = len(case.chunks), lev.lo.shape[0]
-    count, n_left, scan = reference_emit(case)
+    scan, n_left, first, count = reference_offsets(case)
     idx_tmp = dev.buf(np.full(n_tri, SENTINEL_INT, I32))
     tmp_lo = dev.buf(np.full((n_tri, 4), SENTINEL_FLOAT, F32))
     tmp_hi = dev.buf(np.full((n_tri, 4), SENTINEL_FLOAT, F32))
+    boxes_host = np.full((8 * n_chunks, 4), SENTINEL_FLOAT, F32)
+    boxes = dev.buf(boxes_host)
     dev.call(case.bins, "partition_scatter", n_chunks, chunks=dev.buf(case.chunks),
              n_chunks=I32(n_chunks), adaptive=I32(case.adaptive), node_mode=dev.buf(case.modes),
              node_axis=dev.buf(case.axis), node_plane=dev.buf(case.plane),
-             node_first=dev.buf(case.padded(lev.first, 0)), node_left=dev.buf(case.node_left),
+             node_first=dev.buf(first), node_left=dev.buf(case.node_left),
              node_count=dev.buf(count), node_n_left=dev.buf(n_left),
              node_clo=dev.buf(float4(lev.node_clo)), node_chi=dev.buf(float4(lev.node_chi)),
              idx=dev.buf(case.idx), pos_lo=dev.buf(float4(lev.lo)),
              pos_hi=dev.buf(float4(lev.hi)), chunk_left=dev.buf(scan), idx_tmp=idx_tmp,
-             tmp_lo=tmp_lo, tmp_hi=tmp_hi)
+             tmp_lo=tmp_lo, tmp_hi=tmp_hi, chunk_boxes=boxes)
     want_idx, want_lo, want_hi = stable_partition(case)
     got_idx = dev.read(idx_tmp, case.idx)
     got_lo = dev.read(tmp_lo, np.zeros((n_tri, 4), F32))
     got_hi = dev.read(tmp_hi, np.zeros((n_tri, 4), F32))
-    split = np.zeros(n_tri, bool)
-    for k in case.splits():
-        split[lev.ids(k)] = True
+    split = split_positions(case)
     assert np.array_equal(got_idx[split], want_idx[split])
     assert np.array_equal(got_lo[split, :3], want_lo[split])
     assert np.array_equal(got_hi[split, :3], want_hi[split])
     assert np.all(got_idx[~split] == SENTINEL_INT), "scatter wrote outside splitting nodes"
     assert np.all(got_lo[~split] == SENTINEL_FLOAT)
+    got_boxes = dev.read(boxes, boxes_host).reshape(n_chunks, 8, 4)[:, :, :3]
+    assert np.array_equal(got_boxes, reference_boxes(case))
+
+
+def test_finish_children(dev: Dev, partition_case: PartitionCase) -> None:
+    """Child boxes and centroid boxes: the fold of the chunks' side boxes, which must be
+    the exact unions of the children's primitives."""
+    case, lev = partition_case, partition_case.lev
+    chunk_boxes = np.zeros((len(case.chunks), 8, 4), F32)
+    chunk_boxes[:, :, :3] = reference_boxes(case)
+    names = ("node_lo", "node_hi", "node_clo", "node_chi")
+    boxes = {name: dev.buf(case.padded(float4(getattr(lev, name)), SENTINEL_FLOAT))
+             for name in names}
+    level = ints([0, case.n_level, len(case.chunks), 0, case.n_total, 0, 0, 0])
+    dev.call(case.bins, "finish_children", case.n_level, level=dev.buf(level),
+             node_mode=dev.buf(case.modes), node_left=dev.buf(case.node_left),
+             node_chunk_begin=dev.buf(case.c_begin), node_chunk_end=dev.buf(case.c_end),
+             **boxes, chunk_boxes=dev.buf(chunk_boxes.reshape(-1, 4)))
+    got = {name: dev.read(buf, np.zeros((case.n_total, 4), F32))[:, :3]
+           for name, buf in boxes.items()}
+    for name in names:  # level nodes keep their boxes
+        assert np.array_equal(got[name][:case.n_level], getattr(lev, name)), name
+    for k in case.splits():
+        child = case.node_left[k]
+        mask = case.goes_left(k)
+        s = lev.ids(k)
+        cen = centroid32(lev.lo[s], lev.hi[s])
+        for node, m in ((child, mask), (child + 1, ~mask)):
+            assert np.array_equal(got["node_lo"][node], lev.lo[s][m].min(0))
+            assert np.array_equal(got["node_hi"][node], lev.hi[s][m].max(0))
+            assert np.array_equal(got["node_clo"][node], cen[m].min(0))
+            assert np.array_equal(got["node_chi"][node], cen[m].max(0))
 
 
 def test_copy_back(dev: Dev, partition_case: PartitionCase) -> None:
@@ -749,9 +787,7 @@ def test_copy_back(dev: Dev, partition_case: PartitionCase) -> None:
     n_chunks, n_tri = len(case.chunks), lev.lo.shape[0]
     want_idx, want_lo, want_hi = stable_partition(case)
     # tmp arrays: the partition inside splitting nodes, garbage elsewhere (must not be copied).
-    split = np.zeros(n_tri, bool)
-    for k in case.splits():
-        split[lev.ids(k)] = True
+    split = split_positions(case)
     tmp_idx = np.where(split, want_idx, SENTINEL_INT).astype(I32)
     tmp_lo = np.where(split[:, None], float4(want_lo), SENTINEL_FLOAT).astype(F32)
     tmp_hi = np.where(split[:, None], float4(want_hi), SENTINEL_FLOAT).astype(F32)
