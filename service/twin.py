@@ -41,13 +41,19 @@ def primitive_bounds(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tri.min(axis=1), tri.max(axis=1)
 
 
+#: Largest area scale: the device holds the scale in float32 (max about 2^128). A root
+#: extent below 2^-126 (subnormal scenes) is scaled up by 2^126 only; its areas stay far
+#: above float32's smallest normal, so costs stay finite and ordered.
+MAX_AREA_SCALE_EXPONENT = 126
+
+
 def area_scale(root_lo: np.ndarray, root_hi: np.ndarray) -> float:
     """A power of two near 1/max(root extent): scaling by it is exact, and keeps areas in range."""
     extent = float(np.max(root_hi - root_lo))
     if not extent > 0.0 or not math.isfinite(extent):
         return 1.0
     _, exponent = math.frexp(extent)  # extent = m·2^e, 0.5 <= m < 1
-    return math.ldexp(1.0, -exponent)
+    return math.ldexp(1.0, min(-exponent, MAX_AREA_SCALE_EXPONENT))
 
 
 def half_area(lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:

@@ -244,10 +244,6 @@ def test_zero_area_root_device_statistics_are_finite() -> None:
     assert result.stats["sah_cost_relative_error"] < DEVICE_SUM_RTOL
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine bug: builder.py (and hostbuild.py for tiny meshes) casts twin.area_scale to "
-    "float32; a root extent below 2^-128 (legal input: meshio has no lower bound) gives a "
-    "scale above FLT_MAX, i.e. inf, so sah_cost_device and sah_cost_relative_error are NaN"))
 @pytest.mark.parametrize("name", ["triangle_1e-39", "sphere_2^-135"])
 def test_tiny_scene_device_statistics_are_finite(name: str) -> None:
     """Coordinates of 1e-39 (float32 subnormals) are accepted by meshio; the float64
