@@ -352,8 +352,10 @@ def edge_functions(triangles: np.ndarray, origins: np.ndarray, directions: np.nd
     sheared X = r_x - s_x r_z carries at most 4u(|r_x| + |s_x||r_z|) =: 4u·M (one rounding
     each of r, s_x, the product and the difference), Y likewise with N; then
     U = X_c Y_b - Y_c X_b errs by at most 10u(M_c N_b + N_c M_b) (:data:`EDGE_ERROR_ULPS`
-    u is used), V and W likewise. The distance t = Σ U_i z_i / Σ U_i (z_i = r_iz / d_z)
-    then errs by at most (Σ E_i (|z_i| + |t|)) / |det| + 8u (max |z_i| + |t|).
+    u is used), V and W likewise. The distance t = Σ U_i z_i / Σ U_i (z_i = r_iz / d_z) is a
+    weighted mean of the z_i, so errors E_i in the weights move it by at most
+    Σ E_i |z_i - t| / (|det| - Σ E_i) (unbounded when |det| <= Σ E_i), and the roundings of
+    the z_i, the sum and the division add 6u max |z_i| + 2u |t|.
 
     Returns ``uvw`` and ``bound`` (K, 3); ``t`` (K,) (the float64 plane distance where the
     float64 test hits, inf where it misses), ``t_bound`` (K,); ``status`` (K,) int8: 1 decided
@@ -388,8 +390,9 @@ def edge_functions(triangles: np.ndarray, origins: np.ndarray, directions: np.nd
         det = uvw.sum(axis=1)
         z = rz * sz[:, None]
         t = (uvw * z).sum(axis=1) / det
-        t_bound = ((bound * (np.abs(z) + np.abs(t)[:, None])).sum(axis=1) / np.abs(det)
-                   + 8 * _U32 * (np.abs(z).max(axis=1) + np.abs(t)))
+        slack = np.abs(det) - bound.sum(axis=1)
+        t_bound = np.where(slack > 0, (bound * np.abs(z - t[:, None])).sum(axis=1) / slack,
+                           np.inf) + 6 * _U32 * np.abs(z).max(axis=1) + 2 * _U32 * np.abs(t)
     inside64 = ~((uvw < 0).any(axis=1) & (uvw > 0).any(axis=1)) & (det != 0)
     t = np.where(inside64 & np.isfinite(t), t, np.inf)
     pos, neg = uvw > bound, uvw < -bound

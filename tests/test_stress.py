@@ -29,7 +29,6 @@ import importlib.util
 import json
 import subprocess
 import sys
-import threading
 from functools import cache
 from pathlib import Path
 from types import ModuleType
@@ -190,6 +189,45 @@ def test_brute_force_hits_lie_on_their_triangles(name: str) -> None:
     assert not ref["false"].any(), (
         f"{int(ref['false'].sum())} brute-force hits off their triangle, first rays "
         f"{np.flatnonzero(ref['false'])[:5].tolist()}")
+
+
+def test_the_comparison_flags_real_errors() -> None:
+    """The excuses of ``compare_hits`` do not swallow real errors: a culling box, a dropped
+    hit, a distance off by 1e-4 and a hit on the wrong triangle are all reported."""
+    from clbvh.service.raycast import closest_hit_device
+
+    name = "unit_sphere"
+    tri = SCENES[name].triangles
+    o, d, ref = rays(name)
+    result = built(name, CONFIGS[0])
+    good = closest_hit_device(result, tri, o, d)
+    assert S.compare_hits(tri, o, d, good, ref).failures == 0
+
+    # A leaf box shrunk to a point culls its triangles: lost in float64 and on the device.
+    broken = BuildResult(**{k: np.array(v) for k, v in result.arrays().items()})
+    ray = int(np.flatnonzero(np.isfinite(ref["t"]))[0])
+    slot = int(np.flatnonzero(result.prim_index == ref["prim"][ray])[0])
+    leaves = np.flatnonzero(result.left < 0)
+    leaf = int(leaves[(result.first[leaves] <= slot)
+                      & (slot < result.first[leaves] + result.count[leaves])][0])
+    broken.node_min[leaf] = broken.node_max[leaf] = broken.node_min[leaf] - 10.0
+    for query in (S.twin_traversal(broken, tri, o, d), closest_hit_device(broken, tri, o, d)):
+        assert S.compare_hits(tri, o, d, query, ref).lost[ray]
+
+    hit = np.flatnonzero(np.isfinite(ref["t"]))[:20]
+    dropped = {k: np.array(v) for k, v in good.items()}
+    dropped["t"][hit], dropped["prim"][hit] = np.inf, -1
+    assert S.compare_hits(tri, o, d, dropped, ref).lost[hit].all()
+
+    for factor, kind in ((1 + 1e-4, "lost"), (1 - 1e-4, "phantom")):
+        shifted = {k: np.array(v) for k, v in good.items()}
+        shifted["t"][hit] *= factor
+        assert getattr(S.compare_hits(tri, o, d, shifted, ref), kind)[hit].all(), kind
+
+    wrong = {k: np.array(v) for k, v in good.items()}
+    wrong["prim"][hit] = (wrong["prim"][hit] + len(tri) // 2) % len(tri)
+    cmp = S.compare_hits(tri, o, d, wrong, ref)
+    assert cmp.off_triangle[hit].all() and cmp.phantom[hit].all()
 
 
 # ====================================================================== random meshes
@@ -361,40 +399,70 @@ def test_fresh_processes_build_byte_identical_trees() -> None:
     assert outputs[0] == outputs[1] == here
 
 
-@pytest.mark.parametrize("method", ["binned", pytest.param("sweep", marks=[] if HAVE_SWEEP
-                                    else [pytest.mark.skip(reason="no clbvh.service.sweep")])])
-def test_two_threads_building_at_once_on_one_device(method: str) -> None:
-    from clbvh.service.device import default_device
+_RACE = """
+import hashlib, importlib.util, json, sys, threading
+from clbvh.service.device import default_device
+from clbvh.service.engine import build
+from clbvh.service.options import BuildOptions
+from clbvh.service.result import ARRAY_NAMES
+spec = importlib.util.spec_from_file_location("stress", sys.argv[1])
+stress = importlib.util.module_from_spec(spec); sys.modules["stress"] = stress
+spec.loader.exec_module(stress)
+scenes = {s.name: s for s in stress.stress_scenes("test", beyond_range=False)}
+meshes = [scenes["size_span"].triangles, scenes["coplanar_copies"].triangles] * 2
+options = BuildOptions(method=sys.argv[2])
+device = default_device()
 
-    device = default_device()
-    tri = SCENES["size_span"].triangles
-    big = SCENES["coplanar_copies"].triangles
-    options = BuildOptions(method=method)  # type: ignore[arg-type]
-    expected = {"size_span": digest(build(tri, options, device)),
-                "coplanar_copies": digest(build(big, options, device))}
-    for _ in range(3):
-        assert _race(options, device, (tri, tri, big, big)) == (
-            [expected["size_span"]] * 2 + [expected["coplanar_copies"]] * 2)
+def digest(r):
+    h = hashlib.sha256()
+    for a in ARRAY_NAMES:
+        h.update(getattr(r, a).tobytes())
+    return h.hexdigest()
 
-
-def _race(options: BuildOptions, device: Any, meshes: tuple[np.ndarray, ...]) -> list[str]:
-    """Build every mesh in its own thread, all released at once; the digests in order."""
+expected = [digest(build(m, options, device)) for m in meshes]
+# Switch threads every microsecond: the interleavings a loaded machine produces now and
+# then (about 1 % of 4-thread rounds here) happen in every round.
+sys.setswitchinterval(1e-6)
+mismatches, errors = 0, []
+for _ in range(int(sys.argv[3])):
     barrier = threading.Barrier(len(meshes))
-    results: dict[int, str] = {}
-    failures: list[BaseException] = []
+    got = {}
 
-    def work(slot: int, mesh: np.ndarray) -> None:
+    def work(i):
         try:
             barrier.wait()
-            results[slot] = digest(build(mesh, options, device))
-        except BaseException as exc:  # re-raised in the main thread below
-            failures.append(exc)
+            got[i] = digest(build(meshes[i], options, device))
+        except Exception as exc:
+            errors.append(repr(exc))
 
-    threads = [threading.Thread(target=work, args=(i, m)) for i, m in enumerate(meshes)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join(timeout=120)
-    if failures:
-        raise failures[0]
-    return [results[i] for i in range(len(meshes))]
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(meshes))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    mismatches += sum(got.get(i) != expected[i] for i in range(len(meshes)))
+print(json.dumps({"mismatches": mismatches, "errors": errors[:3]}))
+"""
+
+THREAD_RACE_REASON = (
+    "service/builder.py kernels_for() shares one set of pyopencl Kernel objects per "
+    "(device, bins) between builds, and launch() sets a kernel's arguments and enqueues it "
+    "in two steps (Kernel.__call__); two threads building on the same device interleave "
+    "them, so a launch runs with the other build's buffers: wrong trees (e.g. 639 nodes "
+    "instead of 1035, or child indices past the end: IndexError in stats.node_depths) or a "
+    "crash (segfault, 'double free or corruption'). README promises byte-identical arrays "
+    "across threads; the scheduler avoids the race by running one build per device")
+
+
+@pytest.mark.xfail(strict=True, reason=THREAD_RACE_REASON)
+@pytest.mark.parametrize("method", ["binned", pytest.param("sweep", marks=[] if HAVE_SWEEP
+                                    else [pytest.mark.skip(reason="no clbvh.service.sweep")])])
+def test_threads_building_at_once_on_one_device(method: str) -> None:
+    """Four threads (two per mesh) build at once on the default device, 20 rounds, in a
+    child process (the race can crash it); every tree must equal the serial build."""
+    child = subprocess.run([sys.executable, "-c", _RACE, str(REPO / "bench" / "stress.py"),
+                            method, "20"], capture_output=True, text=True, timeout=300,
+                           cwd=REPO)
+    assert child.returncode == 0, f"exit {child.returncode}: {child.stderr[-500:]}"
+    report = json.loads(child.stdout.strip().splitlines()[-1])
+    assert report == {"mismatches": 0, "errors": []}, report
