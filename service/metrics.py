@@ -47,6 +47,12 @@ class Metrics:
         self.device_failures = Counter("clbvh_device_failures", "Device errors; a failing "
                                        "device is taken out of rotation.", ["device"],
                                        registry=r)
+        self.retries = Counter("clbvh_build_retries", "Work redone on another device after a "
+                               "device failure: a whole build (kind=build) or a failed "
+                               "device's share of a shared build (kind=shared).", ["kind"],
+                               registry=r)
+        self.shared_builds = Counter("clbvh_shared_builds", "Builds of large meshes run by "
+                                     "every healthy device at once.", registry=r)
         self.device_healthy = Gauge("clbvh_device_healthy", "1 while the device is in "
                                     "rotation.", ["device"], registry=r)
         self.requests = Counter("clbvh_http_requests", "HTTP requests by route and status.",

@@ -13,13 +13,26 @@ order is kept per tree, small subtrees follow in plan order), so the stitched ar
 depend on how the tasks were grouped: 1, 2 or 4 devices give byte-identical output.
 The decomposition depends only on the mesh and options: it is used for every build of at
 least ``SHARED_MIN_TRIANGLES`` through a device pool, including a pool of one.
+
+Device failures: a :class:`DeviceError` (an OpenCL error, a program that fails to build, a
+device out of resources) in any phase takes that device out of rotation
+(``Device.healthy = False``, logged, listed in ``stats["device_failures"]``) and its share
+is redone on another healthy device of the pool: the top levels and the cost sums on the
+next healthy device, a failed forest group on the healthy device with the least work
+queued. A group's subtrees do not depend on the device that builds them, so the output
+stays byte-identical. Only when no device of the pool is left does the build fail.
+Each device builds its groups one after another (one thread per device): pyopencl kernel
+objects are shared per device and are not safe to launch from two threads at once.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from typing import TypeVar
 
 import numpy as np
 import pyopencl as cl
@@ -36,6 +49,10 @@ from .device import Device
 from .errors import DeviceError
 from .options import BuildOptions
 from .result import BuildResult
+
+log = logging.getLogger("clbvh.multidevice")
+
+_T = TypeVar("_T")
 
 #: Smallest mesh that is shared; smaller ones build on one device (launch overheads win).
 SHARED_MIN_TRIANGLES = 262_144
@@ -76,64 +93,166 @@ def tree_of_nodes(left: np.ndarray, n_roots: int) -> np.ndarray:
     return tree
 
 
+class _Pool:
+    """The devices of one shared build and the failures met on the way."""
+
+    def __init__(self, devices: list[Device]) -> None:
+        self.devices = [d for d in devices if d.healthy]
+        if not self.devices:
+            raise DeviceError("no healthy device in the pool of a shared build")
+        self.failures: list[dict[str, object]] = []
+        self._failed: set[int] = set()
+        self._lock = threading.Lock()
+
+    def healthy(self, among: list[Device] | None = None) -> list[Device]:
+        """The devices (of ``among``, default the pool) neither unhealthy nor failed here."""
+        return [d for d in (self.devices if among is None else among)
+                if d.healthy and id(d) not in self._failed]
+
+    def fail(self, device: Device, exc: DeviceError, phase: str) -> None:
+        """Take ``device`` out of rotation (once) and record why."""
+        with self._lock:
+            if id(device) in self._failed:
+                return
+            self._failed.add(id(device))
+            device.healthy = False
+            self.failures.append({"index": device.index, "name": device.name,
+                                  "phase": phase, "error": exc.message})
+        log.error("device %s (%s) failed in the %s phase of a shared build, taken out of "
+                  "rotation: %s", device.index, device.name, phase, exc.message)
+
+    def run(self, phase: str, work: Callable[[Device], _T]) -> tuple[Device, _T]:
+        """``work(device)`` on the first healthy device, then the next ones while they fail."""
+        last: DeviceError | None = None
+        while True:
+            healthy = self.healthy()
+            if not healthy:
+                raise DeviceError(f"no healthy device left for the {phase} phase of a shared "
+                                  f"build: {last.message if last else 'none given'}",
+                                  failures=list(self.failures)) from last
+            device = healthy[0]
+            try:
+                return device, work(device)
+            except cl.Error as exc:
+                last = DeviceError(f"OpenCL error in the {phase} phase of a shared build: "
+                                   f"{exc}", device=device.name)
+            except DeviceError as exc:
+                last = exc
+            self.fail(device, last, phase)
+            log.warning("redoing the %s phase of a shared build on another device", phase)
+
+
 def shared_build(triangles: np.ndarray, options: BuildOptions, devices: list[Device],
                  cancel: threading.Event | None = None) -> BuildResult:
     """Build one BVH with all ``devices`` (see the module docstring)."""
     t_start = time.perf_counter()
     n_tri = int(triangles.shape[0])
-    lead = devices[0]
-    try:
-        top_build = DeviceBuild(triangles, options, lead)
-        top_build.run_levels(level_method(top_build, triangles), cancel,
-                             defer_threshold=share_threshold(n_tri, options))
-        top, deferred, depths = top_build.finish_top()
-    except cl.Error as exc:
-        raise DeviceError(f"OpenCL error in the top levels: {exc}", device=lead.name) from exc
-    scale, root_area = float(top_build.scale), top_build.root_area
+    pool = _Pool(devices)
+
+    def top_phase(device: Device) -> tuple[BuildResult, np.ndarray, np.ndarray, float, float]:
+        build = DeviceBuild(triangles, options, device)
+        build.run_levels(level_method(build, triangles), cancel,
+                         defer_threshold=share_threshold(n_tri, options))
+        return (*build.finish_top(), float(build.scale), build.root_area)
+
+    lead, (top, deferred, depths, scale, root_area) = pool.run("top", top_phase)
     t_top = time.perf_counter()
 
     task_first = top.first[deferred].astype(np.int64)
     task_count = top.count[deferred].astype(np.int64)
     depth_offset = int(depths.max()) if depths.size else 0
-    groups = [g for g in assign_tasks(task_count, len(devices)) if g]
+    # The lead first: it is the device the caller chose to start on.
+    order = [lead, *(d for d in pool.healthy() if d is not lead)]
+    assignment = [(order[d], g) for d, g in enumerate(assign_tasks(task_count, len(order)))
+                  if g]
 
-    def build_group(device: Device, group: list[int]) -> tuple[list[int], BuildResult]:
-        order = np.concatenate([top.prim_index[task_first[k]:task_first[k] + task_count[k]]
-                                for k in group]).astype(_I32)
+    def build_group(device: Device, group: list[int]) -> BuildResult:
+        if not pool.healthy([device]):  # failed while this group waited behind another
+            raise DeviceError("the device was taken out of rotation", device=device.name)
+        positions = np.concatenate([top.prim_index[task_first[k]:task_first[k] + task_count[k]]
+                                    for k in group]).astype(_I32)
         counts = task_count[group]
         roots = np.stack([np.cumsum(counts) - counts, counts], axis=1).astype(_I32)
-        forest = Forest(order=order, roots=roots, scale=scale, root_area=root_area)
+        forest = Forest(order=positions, roots=roots, scale=scale, root_area=root_area)
         try:
             build = DeviceBuild(triangles, options, device, forest)
             build.run_levels(level_method(build, triangles), cancel, depth_offset=depth_offset)
-            return group, build.finish()
+            return build.finish()
         except cl.Error as exc:
             raise DeviceError(f"OpenCL error in a shared build: {exc}",
                               device=device.name) from exc
 
-    if groups:
-        with ThreadPoolExecutor(max_workers=len(groups)) as pool:
-            futures = [pool.submit(build_group, devices[d], g) for d, g in enumerate(groups)]
-            parts = [f.result() for f in futures]
-    else:
-        parts = []
+    parts = _build_groups(pool, order, assignment, build_group)
     if cancel is not None and cancel.is_set():
         raise BuildCancelled()
     t_forests = time.perf_counter()
 
     result = stitch(top, deferred, task_first, parts)
+    _, sums = pool.run("sums", lambda d: device_cost_sums(result, d, options, scale, root_area))
     result.stats = {
-        "device_sums": device_cost_sums(result, lead, options, scale, root_area),
+        "device_sums": sums,
         "build_seconds": time.perf_counter() - t_start,
         "phase_seconds": {"top": t_top - t_start, "forests": t_forests - t_top,
                           "stitch": time.perf_counter() - t_forests,
                           "top_levels": top.stats["phase_seconds"]["levels"]},
         "levels": top.stats["levels"],
         "shared_tasks": len(deferred),
-        "devices_used": len(groups),
-        "device": ", ".join(sorted({d.name for d in devices})),
+        "devices_used": len(assignment),
+        "device": ", ".join(sorted({d.name for d in pool.devices})),
+        "device_failures": list(pool.failures),
     }
     return result
+
+
+def _build_groups(pool: _Pool, devices: list[Device],
+                  assignment: list[tuple[Device, list[int]]],
+                  build_group: Callable[[Device, list[int]], BuildResult]
+                  ) -> list[tuple[list[int], BuildResult]]:
+    """Each group on its device, one thread per device (a device's groups run one after
+    another); a group whose device fails goes to the healthy device of ``devices`` with the
+    fewest groups outstanding."""
+    if not assignment:
+        return []
+    groups = [group for _, group in assignment]
+    executors = {id(d): ThreadPoolExecutor(max_workers=1,
+                                           thread_name_prefix=f"clbvh-forest-{d.index}")
+                 for d in devices}
+    outstanding = {id(d): 0 for d in devices}
+    running: dict[Future, tuple[int, Device]] = {}
+    results: list[BuildResult | None] = [None] * len(groups)
+
+    def submit(slot: int, device: Device) -> None:
+        outstanding[id(device)] += 1
+        running[executors[id(device)].submit(build_group, device, groups[slot])] = (slot, device)
+
+    try:
+        for slot, (device, _) in enumerate(assignment):
+            submit(slot, device)
+        while running:
+            done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for future in done:
+                slot, device = running.pop(future)
+                outstanding[id(device)] -= 1
+                try:
+                    results[slot] = future.result()
+                    continue
+                except DeviceError as exc:
+                    pool.fail(device, exc, "forest")
+                    error = exc
+                healthy = pool.healthy(devices)
+                if not healthy:
+                    raise DeviceError(f"no healthy device left for a shared build: "
+                                      f"{error.message}",
+                                      failures=list(pool.failures)) from error
+                target = min(healthy, key=lambda d: outstanding[id(d)])
+                log.warning("rebuilding forest group %d (%d tasks) of device %s on device %s",
+                            slot, len(groups[slot]), device.index, target.index)
+                submit(slot, target)
+    finally:
+        for executor in executors.values():
+            executor.shutdown(wait=True, cancel_futures=True)
+    assert all(r is not None for r in results)
+    return list(zip(groups, results, strict=True))  # type: ignore[arg-type]
 
 
 def stitch(top: BuildResult, deferred: np.ndarray, task_first: np.ndarray,

@@ -7,11 +7,20 @@ per device keeps each device's context and queue on one thread and needs no pick
 Flow of one job::
 
     submit() --admission (bounded: queue_size × devices, else Busy)--> least-loaded healthy
-    device's queue --its worker--> engine.build(triangles, options, device, cancel=event)
-    --> concurrent Future --> awaited by the request
+    device's queue --its worker--> engine.build(triangles, options, device, cancel=event
+    [, devices=every healthy device, for a large mesh]) --> concurrent Future --> awaited
+    by the request
 
 * **Least loaded**: a job goes to the healthy device with the fewest builds running
   (``Device.in_flight``) plus waiting in its queue; ties go to the lowest index.
+* **Shared builds**: a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` triangles
+  (``shared_min_triangles``) is built by every healthy device at once:
+  ``engine.build(..., devices=[its device, *the other healthy devices])``. Its device's
+  worker waits until the other devices are idle (and warmed up), and no other job starts
+  until it is done, so no device runs two builds at a time (pyopencl kernel objects are
+  shared per device and not thread-safe); every device of the pool counts the build in
+  ``in_flight``. Smaller meshes build on one device. A pool of one (one healthy device)
+  still takes the shared path, so the output never depends on how many devices are up.
 * **Cancellation**: when the awaiting request is cancelled (the client went away), a job
   still queued is removed at once, and a running job has its ``cancel`` event set. The
   engine convention: ``engine.build(..., cancel: threading.Event | None = None)`` checks
@@ -21,7 +30,10 @@ Flow of one job::
 * **Device failure**: a :class:`DeviceError` marks the device unhealthy (counted in
   metrics), its queued jobs move to other healthy devices, and the failed job is retried
   once on each healthy device it has not yet tried. With no device left the job fails
-  with :class:`DeviceError` (503).
+  with :class:`DeviceError` (503). Inside a shared build, ``multidevice.shared_build``
+  itself redoes a failed device's share on another device of the pool (the output is the
+  same) and marks the device unhealthy; the scheduler then takes it out of rotation here
+  too (log, metrics, its queue moved), whether the build succeeded or not.
 """
 
 from __future__ import annotations
@@ -79,6 +91,19 @@ class _Job:
     #: True while the job holds an admission slot (queued, never started).
     admitted: bool = True
     device: int | None = None
+    #: Built by every healthy device (a large mesh), decided when it starts.
+    shared: bool = False
+    #: The devices the running job holds (counted in their ``in_flight``).
+    pool: list[Device] = field(default_factory=list)
+
+
+def triangle_count(triangles: object) -> int:
+    """Triangles of a job's input (``meshio.Triangles``, an array; 0 if unknown)."""
+    count = getattr(triangles, "count", None)
+    if isinstance(count, int):
+        return count
+    shape = getattr(getattr(triangles, "array", triangles), "shape", None)
+    return int(shape[0]) if shape else 0
 
 
 class Scheduler:
@@ -86,7 +111,8 @@ class Scheduler:
 
     def __init__(self, devices: Sequence[Device], queue_size: int = 8, *,
                  retry_after: float = 2.0, metrics: Any = None,
-                 build: BuildFn | None = None) -> None:
+                 build: BuildFn | None = None,
+                 shared_min_triangles: int | None = None) -> None:
         if not devices:
             raise DeviceError("the scheduler needs at least one device")
         self.devices = list(devices)
@@ -96,6 +122,12 @@ class Scheduler:
         self.metrics = metrics
         self._build = build
         self._accepts_cancel: bool | None = None
+        self._accepts_devices: bool | None = None
+        #: Meshes this large are built by all devices (``None``: the engine's
+        #: ``multidevice.SHARED_MIN_TRIANGLES``, read when a job starts).
+        self.shared_min_triangles = shared_min_triangles
+        #: The shared job that holds (or waits for) every device, if any.
+        self._exclusive: _Job | None = None
         self._lock = threading.Condition()
         self._queues: dict[int, collections.deque[_Job]] = {
             d.index: collections.deque() for d in self.devices}
@@ -199,6 +231,7 @@ class Scheduler:
                 if job.admitted:
                     job.admitted = False
                     self._pending -= 1
+            self._lock.notify_all()  # a shared job waiting for the devices
         if removed:
             _fail(job, Cancelled("the build was cancelled before it started"))
         self._update_queue_metric()
@@ -232,10 +265,12 @@ class Scheduler:
 
     def _worker(self, device: Device) -> None:
         self._warm_up(device)
+        self._build_fn()  # resolve the build function (and what it accepts) once
         queue = self._queues[device.index]
         while True:
             with self._lock:
-                while not queue and not self._stopping:
+                # A shared build holds every device: start nothing while one runs or waits.
+                while not self._stopping and (not queue or self._exclusive is not None):
                     self._lock.wait()
                 if self._stopping:
                     return
@@ -253,9 +288,39 @@ class Scheduler:
                 # cancelled while it waited.
                 if not (job.future.running() or job.future.set_running_or_notify_cancel()):
                     continue
-                device.in_flight += 1
+                job.shared = self._is_shared(job)
+                if job.shared and not self._hold_all_devices(job, device):
+                    continue
+                job.pool = ([device, *(d for d in self.devices if d.healthy and d is not device)]
+                            if job.shared else [device])
+                for held in job.pool:
+                    held.in_flight += 1
             self._update_queue_metric()
             self._run(job, device)
+
+    def _is_shared(self, job: _Job) -> bool:
+        """Whether the job is built by every device (a large mesh, a pool-aware build)."""
+        if not self._accepts_devices:
+            return False
+        threshold = self.shared_min_triangles
+        if threshold is None:
+            from .multidevice import SHARED_MIN_TRIANGLES as threshold
+        return triangle_count(job.triangles) >= threshold
+
+    def _hold_all_devices(self, job: _Job, device: Device) -> bool:
+        """Reserve every device for a shared job: wait (lock held) until all are warm and
+        idle. False if the job was cancelled or the scheduler stops meanwhile."""
+        self._exclusive = job
+        while not (self._stopping or job.cancel.is_set()) and (
+                len(self._warm) < len(self.devices) or any(d.in_flight for d in self.devices)):
+            self._lock.wait()
+        if self._stopping or job.cancel.is_set():
+            self._exclusive = None
+            self._lock.notify_all()
+            _fail(job, ShuttingDown("the service is shutting down", retry_after=self.retry_after)
+                  if self._stopping else Cancelled("the build was cancelled before it started"))
+            return False
+        return True
 
     def _release(self, job: _Job) -> None:
         """Give back the job's admission slot once it leaves the queue (lock held)."""
@@ -263,22 +328,43 @@ class Scheduler:
             job.admitted = False
             self._pending -= 1
 
+    def _let_go(self, job: _Job) -> list[Device]:
+        """The running job gives back its devices (lock held); returns them."""
+        pool, job.pool = job.pool, []
+        for held in pool:
+            held.in_flight -= 1
+        if self._exclusive is job:
+            self._exclusive = None
+        self._lock.notify_all()
+        return pool
+
     def _run(self, job: _Job, device: Device) -> None:
-        self._set_in_flight_metric(device)
+        for held in job.pool:
+            self._set_in_flight_metric(held)
+        if job.shared and self.metrics is not None:
+            self.metrics.shared_builds.inc()
         job.tried.add(device.index)
+        pool = list(job.pool)
         try:
             result = self._call_build(job, device)
         except DeviceError as exc:
             if job.cancel.is_set():
                 self._finish(job, device, error=Cancelled("the build was cancelled"))
                 return
-            self._mark_unhealthy(device, exc)
+            # A shared build marks the devices it lost; a single build loses its device.
+            failed = [d for d in pool if not d.healthy] if job.shared else [device]
+            for lost in failed or [device]:
+                self._mark_unhealthy(lost, exc)
+                job.tried.add(lost.index)
             with self._lock:
-                device.in_flight -= 1
+                self._let_go(job)
                 retried = self._reroute(job)
-            self._set_in_flight_metric(device)
+            for held in pool:
+                self._set_in_flight_metric(held)
             if retried:
                 log.warning("retrying a build on another device after %s", exc)
+                if self.metrics is not None:
+                    self.metrics.retries.labels("build").inc()
             else:
                 _fail(job, exc)
             return
@@ -287,16 +373,32 @@ class Scheduler:
             self._finish(job, device,
                          error=Cancelled("the build was cancelled") if cancelled else exc)
             return
+        if job.shared:
+            self._after_shared(result, pool)
         if job.cancel.is_set():
             self._finish(job, device, error=Cancelled("the build was cancelled"))
             return
         self._finish(job, device, result=result)
 
+    def _after_shared(self, result: BuildResult, pool: list[Device]) -> None:
+        """Devices a successful shared build lost (its share redone elsewhere): out of
+        rotation here too."""
+        stats = getattr(result, "stats", None)
+        failures = stats.get("device_failures", []) if isinstance(stats, dict) else []
+        for lost in (d for d in pool if not d.healthy):
+            why = next((f.get("error") for f in failures if f.get("index") == lost.index),
+                       "failed during a shared build")
+            self._mark_unhealthy(lost, DeviceError(f"{why} (its share was rebuilt on another "
+                                                   "device)", device=lost.name))
+            if self.metrics is not None:
+                self.metrics.retries.labels("shared").inc()
+
     def _finish(self, job: _Job, device: Device, *, result: BuildResult | None = None,
                 error: BaseException | None = None) -> None:
         with self._lock:
-            device.in_flight -= 1
-        self._set_in_flight_metric(device)
+            pool = self._let_go(job)
+        for held in pool:
+            self._set_in_flight_metric(held)
         if error is not None:
             _fail(job, error)
         else:
@@ -305,9 +407,12 @@ class Scheduler:
 
     def _call_build(self, job: _Job, device: Device) -> BuildResult:
         build = self._build_fn()
+        kwargs: dict[str, Any] = {}
         if self._accepts_cancel:
-            return build(job.triangles, job.options, device, cancel=job.cancel)
-        return build(job.triangles, job.options, device)
+            kwargs["cancel"] = job.cancel
+        if job.shared:
+            kwargs["devices"] = list(job.pool)
+        return build(job.triangles, job.options, device, **kwargs)
 
     def _build_fn(self) -> BuildFn:
         if self._build is None:
@@ -319,10 +424,13 @@ class Scheduler:
         if self._accepts_cancel is None:
             try:
                 params = inspect.signature(self._build).parameters
-                self._accepts_cancel = "cancel" in params or any(
-                    p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+                var_kw = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+                cancel, devices = "cancel" in params or var_kw, "devices" in params or var_kw
             except (TypeError, ValueError):
-                self._accepts_cancel = False
+                cancel = devices = False
+            # ``_accepts_cancel`` last: the other workers take it as "both are known".
+            self._accepts_devices = devices
+            self._accepts_cancel = cancel
         return self._build
 
     def _warm_up(self, device: Device) -> None:
@@ -337,6 +445,7 @@ class Scheduler:
         finally:
             with self._lock:
                 self._warm[device.index] = True
+                self._lock.notify_all()  # a shared job waits for every warm-up
 
     def _mark_unhealthy(self, device: Device, exc: BaseException | None) -> None:
         log.error("device %s (%s) taken out of rotation: %s", device.index, device.name, exc)
