@@ -254,17 +254,25 @@ def refit_on_device(topology: Topology, triangles: np.ndarray, device: Device) -
         with target.lock:
             queue, ctx, mf = target.queue, device.context, cl.mem_flags
             started = time.perf_counter()
+            # CL_MEM_USE_HOST_PTR: a CPU device works on the host arrays in place, so there
+            # is no upload copy (PoCL: ~25 ms for a 1M-triangle refit) and no download copy;
+            # the boxes are read through a map, which makes them coherent by the spec.
+            keep: list[np.ndarray] = []
+
+            def wrap(array: np.ndarray, flags: int) -> cl.Buffer:
+                host = array if array.nbytes else np.zeros(4, _I32)
+                keep.append(host)
+                return cl.Buffer(ctx, flags | mf.USE_HOST_PTR, hostbuf=host)
 
             def upload(array: np.ndarray) -> cl.Buffer:
-                return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                                 hostbuf=array if array.nbytes else np.zeros(1, _I32))
+                return wrap(array, mf.READ_ONLY)
 
             tri_buf = upload(tri)
             prim_buf, first_buf = upload(topology.prim_index), upload(topology.first)
             count_buf, left_buf = upload(topology.count), upload(topology.left)
             leaves_buf, order_buf = upload(plan.leaves), upload(plan.order)
-            lo_buf = cl.Buffer(ctx, mf.READ_WRITE, max(node_lo.nbytes, 16))
-            hi_buf = cl.Buffer(ctx, mf.READ_WRITE, max(node_hi.nbytes, 16))
+            lo_buf = wrap(node_lo, mf.READ_WRITE)
+            hi_buf = wrap(node_hi, mf.READ_WRITE)
             queue.finish()
             uploaded = time.perf_counter()
 
@@ -279,14 +287,19 @@ def refit_on_device(topology: Topology, triangles: np.ndarray, device: Device) -
             queue.finish()
             interior_done = time.perf_counter()
 
-            cl.enqueue_copy(queue, node_lo, lo_buf, is_blocking=False)
-            cl.enqueue_copy(queue, node_hi, hi_buf, is_blocking=True)
+            maps = [cl.enqueue_map_buffer(queue, buf, cl.map_flags.READ, 0, host.shape,
+                                          host.dtype, is_blocking=True)[0]
+                    for buf, host in ((lo_buf, node_lo), (hi_buf, node_hi))]
             finished = time.perf_counter()
+            node_min, node_max = (from_order_keys(m) for m in maps)  # new arrays
+            for mapped in maps:
+                mapped.base.release(queue)
+            queue.finish()
     except cl.Error as exc:
         raise DeviceError(f"OpenCL error during the refit: {exc}", device=device.name) from exc
     phases = {"upload": uploaded - started, "leaves": leaves_done - uploaded,
               "interior": interior_done - leaves_done, "download": finished - interior_done}
-    return RefitOutput(node_min=from_order_keys(node_lo), node_max=from_order_keys(node_hi),
+    return RefitOutput(node_min=node_min, node_max=node_max,
                        seconds=finished - started, phase_seconds=phases, device=device.name,
                        launches=int(plan.levels.shape[0]))
 
