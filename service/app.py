@@ -79,7 +79,7 @@ CONTENT_TYPES: dict[str, str | None] = {
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
                  "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
-_KNOWN_QUERY = {*_OPTION_NAMES, "format", "stats_only"}
+_KNOWN_QUERY = {*_OPTION_NAMES, "format", "stats_only", "instancing", "dedupe"}
 
 
 class BodyTooLarge(ClbvhError):
@@ -337,6 +337,13 @@ def create_app(settings: Settings | None = None, *,
         max_cost_overhead: float | None = Query(
             None, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
             "fastest preset within it"),
+        instancing: Literal["auto", "keep", "flatten"] = Query(
+            "auto", description="glb/gltf scenes: keep instances as a two-level BVH "
+            "(application/x-clbvh-instanced), flatten them, or auto: keep when a mesh is "
+            "placed more than once and Accept allows it (service/instancing.py)"),
+        dedupe: Literal["name", "content"] = Query(
+            "name", description="Kept scenes: meshes are distinct by geometry name, or "
+            "also by content"),
     ) -> Response:
         unknown = sorted(set(request.query_params) - _KNOWN_QUERY)
         if unknown:
@@ -355,6 +362,10 @@ def create_app(settings: Settings | None = None, *,
         body_hash = response_cache.hasher() if state.cache.enabled else None
         body = await _read_body(request, settings.max_body_bytes, body_hash)
         received = time.perf_counter()
+        scene, answer = await _instanced(request, state, body, fmt, options, instancing,
+                                         dedupe, as_json, received)
+        if answer is not None:  # a scene kept as two levels (never cached)
+            return answer
         body_digest = body_hash.digest() if body_hash is not None else None
         key = response_cache.body_key(body_digest, fmt, options) if body_digest else None
         cached = state.cache.get(key, "body")
@@ -362,8 +373,8 @@ def create_app(settings: Settings | None = None, *,
             return await _answer(request, state, cached, as_json, "hit", received)
         try:
             triangles = await run_in_threadpool(
-                load_triangles, body, fmt, drop_invalid=options.drop_invalid,
-                max_triangles=settings.max_triangles)
+                load_triangles, body if scene is None else scene, fmt,
+                drop_invalid=options.drop_invalid, max_triangles=settings.max_triangles)
         except ClbvhError:
             raise
         except Exception as exc:  # meshio converts everything; this is a bug if reached
@@ -665,6 +676,66 @@ def _refit_answer(tree: StoredTree, output: Any, encode: bool) -> tuple[dict, by
     result.stats["tree_id"] = tree.tree_id
     stats = _jsonable(result.stats)
     return stats, _encode(result, tree.topology.triangle_count) if encode else b""
+
+
+# ------------------------------------------------------------------------------ instanced scenes
+
+
+def _accepts_instanced(accept: str, as_json: bool) -> bool:
+    from clbvh.client.wire import INSTANCED_MEDIA_TYPE
+
+    return as_json or not accept.strip() or any(
+        kind in accept for kind in (INSTANCED_MEDIA_TYPE, "*/*", "application/*"))
+
+
+async def _instanced(request: Request, state: ServiceState, body: bytes, fmt: str | None,
+                     options: BuildOptions, mode: str, dedupe: str, as_json: bool,
+                     received: float) -> tuple[Any, Response | None]:
+    """A glb/gltf scene built as two levels (``service/instancing.py``): ``(scene, answer)``.
+
+    ``(None, None)``: not a scene, ``instancing=flatten``, or ``auto`` for a client whose
+    ``Accept`` does not take the instanced type (the usual path runs, untouched).
+    ``(scene, None)``: a scene ``auto`` flattens (no repeated geometry); the parsed scene
+    is handed on so it is not parsed twice. ``keep`` with an ``Accept`` that excludes the
+    instanced type is a 406.
+    """
+    from clbvh.client.wire import INSTANCED_MEDIA_TYPE
+
+    from .instancing import SCENE_FORMATS, build_instanced_async, keep_instanced, scene_instances
+    from .meshio import load_scene, sniff_format
+
+    accept = request.headers.get("accept", "")
+    accepted = _accepts_instanced(accept, as_json)
+    if mode == "flatten" or (mode == "auto" and not accepted):
+        return None, None
+    scene_format = fmt or sniff_format(body)
+    if scene_format not in SCENE_FORMATS:
+        return None, None
+    if not accepted:
+        raise HTTPProblem(f"instancing=keep answers {INSTANCED_MEDIA_TYPE}, which the Accept "
+                          f"header {accept!r} does not allow", 406)
+    scene = await run_in_threadpool(load_scene, body, scene_format)
+    instances = await run_in_threadpool(
+        scene_instances, scene, scene_format, dedupe=dedupe,
+        drop_invalid=options.drop_invalid, max_triangles=state.settings.max_triangles)
+    if not keep_instanced(mode, instances):
+        return scene, None
+    request.state.triangles = instances.triangles_stored
+
+    async def schedule(triangles: Any, build_options: BuildOptions) -> Any:
+        return await _schedule(request, state, triangles, build_options)
+
+    result = await build_instanced_async(instances, options, schedule)
+    result.stats["instancing"] = mode
+    state.metrics.builds.labels("ok").inc()
+    state.metrics.triangles.observe(instances.triangles_stored)
+    state.metrics.build_seconds.observe(float(result.stats["build_seconds"]))  # type: ignore[arg-type]
+    if as_json:
+        response: Response = JSONResponse(_jsonable(result.stats))
+    else:
+        blob = await run_in_threadpool(result.to_bytes)
+        response = Response(blob, media_type=INSTANCED_MEDIA_TYPE)
+    return scene, _timed(response, received, None, None)
 
 
 def _install_error_handlers(app: FastAPI, state: ServiceState) -> None:

@@ -14,6 +14,10 @@ Sources (:func:`load_triangles`):
 * a ``(T, 3, 3)`` array, a ``(vertices, faces)`` pair, a ``trimesh.Trimesh`` or a
   ``trimesh.Scene`` (flattened with each instance's transform).
 
+Scenes that should stay instanced (``service/instancing.py``) are read with
+:func:`load_scene`, which returns the trimesh ``Scene`` unflattened; :func:`scene_triangles`
+flattens such a scene exactly as :func:`load_triangles` would have flattened its file.
+
 Formats: ``ply``, ``obj``, ``stl``, ``off``, ``glb``, ``gltf`` (through trimesh, always with
 ``process=False`` so the triangles are exactly those in the file, in file order),
 ``npy`` (a ``(T, 3, 3)`` array, never unpickled) and ``raw`` (little-endian float32,
@@ -148,6 +152,55 @@ def load_triangles(
         f"cannot read triangles from a {type(source).__name__}: pass a path, bytes, a "
         "(T, 3, 3) array, a (vertices, faces) pair or a trimesh mesh/scene",
         source_type=type(source).__name__)
+
+
+def load_scene(source: Any, format: str | None = None) -> Any:
+    """The unflattened ``trimesh.Scene`` of a scene source: glb/gltf bytes or a path (the
+    format from ``format=``, the suffix or the first bytes), or a Scene (returned as is).
+
+    Raises :class:`UnsupportedFormat` for a source that is not a glb/gltf scene and
+    :class:`UnreadableMesh` for one trimesh cannot read.
+    """
+    import trimesh
+
+    if isinstance(source, trimesh.Scene):
+        return source
+    fmt = normalize_format(format) if format is not None else None
+    if isinstance(source, str | os.PathLike):
+        path = Path(source)
+        if fmt is None:
+            suffix = path.suffix.lower().lstrip(".")
+            suffix = _ALIASES.get(suffix, suffix)
+            fmt = suffix if suffix in FORMATS else None
+        if fmt == "gltf":  # sibling buffer files resolve only when trimesh has the path
+            return _trimesh_load(lambda t: t.load_scene(str(path), file_type="gltf",
+                                                        process=False), "gltf")
+        try:
+            source = path.read_bytes()
+        except OSError as exc:
+            raise UnreadableMesh(f"cannot read {str(path)!r}: {exc.strerror or exc}",
+                                 path=str(path)) from exc
+    if not isinstance(source, bytes | bytearray | memoryview):
+        raise UnsupportedFormat(f"cannot read a scene from a {type(source).__name__}",
+                                source_type=type(source).__name__)
+    data = bytes(source)
+    if not data:
+        raise EmptyMesh(f"the {fmt or 'scene'} input is empty (0 bytes): no triangles",
+                        format=fmt, triangles_in_source=0)
+    fmt = fmt or sniff_format(data)
+    if fmt not in ("glb", "gltf"):
+        raise UnsupportedFormat(f"a scene is glb or gltf, not {fmt or 'unrecognised data'}",
+                                format=fmt, supported=["glb", "gltf"])
+    return _trimesh_load(
+        lambda t: t.load_scene(io.BytesIO(data), file_type=fmt, process=False), fmt)
+
+
+def scene_triangles(scene: Any, format: str | None = None, *, drop_invalid: bool = False,
+                    max_triangles: int | None = None) -> Triangles:
+    """A scene read by :func:`load_scene`, flattened and validated exactly as
+    :func:`load_triangles` flattens and validates the file it came from."""
+    vertices, faces = _flatten(scene, max_triangles, from_file=True, fmt=format)
+    return _from_indexed(vertices, faces, drop_invalid, max_triangles, format)
 
 
 def normalize_format(format: str) -> str:
