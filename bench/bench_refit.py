@@ -1,0 +1,265 @@
+"""Refit benchmark: refitting a built tree to moved vertices against building it.
+
+On the default device, in-process (the engine the service runs): the mesh is built once
+untimed (compiles the programs), then ``--repeats`` interleaved rounds of one build
+(``stats["build_seconds"]``) and one refit of that build's topology to the moved positions
+(``RefitOutput.seconds``). Both are device wall times measured the same way, upload to
+download (the refit uploads the moved triangles and the topology, runs one leaf launch and
+one launch per level, downloads the boxes); host work around them (the build's float64
+statistics, the refit plan, the wire encoding) is outside both. The motion is a random
+rotation and translation plus Gaussian noise of 1e-3 of the mesh size per vertex.
+
+Checked on the way: the device refit equals its numpy twin bit for bit, the original
+positions give exactly the built boxes, the moved tree passes ``tests/invariants.check_tree``.
+Also reported: the SAH cost of the refit tree against the build's and a rebuild's over
+the moved positions, and a round trip through a real ``clbvh serve`` (``Client.build`` then
+``Client.refit``) with the server-side times (``--no-service`` skips it).
+
+Target (issue "Skip what a scene doesn't need", item 6): refit of ``igea_loop1.ply`` at
+least 5x faster than its build (device time).
+
+    python bench/bench_refit.py [--mesh igea_loop1.ply] [--repeats 3] [--no-service]
+                                [--code REV] [--out bench/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np
+from common import (
+    REPO,
+    Timing,
+    code_snapshot,
+    git_state,
+    load_mesh,
+    machine_load,
+    markdown_table,
+    resolve_meshes,
+    write_json,
+    write_report,
+)
+
+TARGET = 5.0
+NOISE = 1e-3
+
+
+def _code_argument(argv: Sequence[str]) -> str | None:
+    for i, item in enumerate(argv):
+        if item == "--code" and i + 1 < len(argv):
+            return argv[i + 1]
+        if item.startswith("--code="):
+            return item.split("=", 1)[1]
+    return None
+
+
+CODE_REV = _code_argument(sys.argv[1:]) if __name__ == "__main__" else None
+CODE_ROOT, CODE_SHA = code_snapshot(CODE_REV) if CODE_REV else (None, None)
+if CODE_ROOT is not None:
+    sys.path.insert(0, str(CODE_ROOT))
+sys.path.insert(1, str(REPO / "tests"))  # invariants.check_tree
+
+
+def motion(triangles: np.ndarray, seed: int = 1) -> np.ndarray:
+    """A random rigid motion plus per-vertex noise of NOISE × the mesh's extent."""
+    rng = np.random.default_rng(seed)
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    rotation = q * np.sign(np.diag(r))
+    if np.linalg.det(rotation) < 0:
+        rotation[:, 0] = -rotation[:, 0]
+    points = triangles.astype(np.float64)
+    extent = float(np.max(points.max(axis=(0, 1)) - points.min(axis=(0, 1))))
+    moved = points @ rotation.T + rng.uniform(-1, 1, 3) * extent
+    moved += NOISE * extent * rng.standard_normal(moved.shape)
+    return moved.astype(np.float32)
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--mesh", default="igea_loop1.ply")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-service", action="store_true")
+    parser.add_argument("--code", metavar="REV")
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    return parser.parse_args(argv)
+
+
+def service_round_trip(triangles: np.ndarray, moved: np.ndarray, repeats: int
+                       ) -> dict[str, object]:
+    """Client.build then Client.refit on a real server (the bench_cache server helper)."""
+    import httpx
+    from bench_cache import serve
+    from clbvh.client import Client
+
+    out: dict[str, object] = {"refits": []}
+    with tempfile.TemporaryDirectory() as folder, \
+            serve(CODE_ROOT, Path(folder) / "serve.log") as url, \
+            Client(url, timeout=600.0) as client:
+        started = time.perf_counter()
+        built = client.build(triangles)
+        out["build_wall"] = time.perf_counter() - started
+        out["build_seconds"] = built.stats["build_seconds"]
+        for _ in range(repeats):
+            started = time.perf_counter()
+            response = httpx.post(f"{url}/v1/bvh/{built.tree_id}/refit",
+                                  content=moved.tobytes(), timeout=600,
+                                  headers={"Content-Type": "application/x-clbvh-triangles"})
+            wall = time.perf_counter() - started
+            response.raise_for_status()
+            from clbvh.client.wire import decode
+
+            stats = decode(response.content)[1]
+            out["refits"].append({"wall": wall, "refit_seconds": stats["refit_seconds"],
+                                  "server_seconds": float(
+                                      response.headers["X-Clbvh-Server-Seconds"]),
+                                  "sah_cost_ratio": stats["sah_cost_ratio"]})
+        refit = client.refit(built, moved)
+        out["client_refit_tree_id_kept"] = refit.tree_id == built.tree_id
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    from clbvh.service.device import default_device
+    from clbvh.service.engine import build
+    from clbvh.service.options import BuildOptions
+    from clbvh.service.refit import Topology, refit_numpy, refit_on_device, refit_statistics
+    from invariants import check_tree
+
+    path = resolve_meshes(args.mesh)[0]
+    mesh = load_mesh(path)
+    triangles = mesh.triangles
+    moved = motion(triangles)
+    device = default_device()
+    options = BuildOptions()
+    meta: dict[str, object] = {
+        "mesh": path.name, "triangles": mesh.triangle_count, "device": device.name,
+        "repeats": args.repeats, "noise": NOISE, "code": CODE_SHA or "working tree",
+        "git": git_state(["service", "kernels"]), "load_start": machine_load()}
+    print(f"bench_refit: {path.name}, {mesh.triangle_count:,} triangles on {device.name}; "
+          f"load {meta['load_start']['uptime']}", flush=True)
+
+    warm = build(triangles, options)  # compiles the build programs
+    topology = Topology.of(warm)
+    started = time.perf_counter()
+    plan = topology.plan
+    plan_seconds = time.perf_counter() - started
+    refit_on_device(topology, moved, device)  # compiles refit.cl
+
+    builds: Timing = Timing()
+    refits: Timing = Timing()
+    for r in range(args.repeats):
+        order = ("build", "refit") if r % 2 == 0 else ("refit", "build")
+        for what in order:
+            if what == "build":
+                result = build(triangles, options)
+                builds.add(float(result.stats["build_seconds"]), result)
+            else:
+                out = refit_on_device(topology, moved, device)
+                refits.add(out.seconds, out)
+        print(f"round {r}: build {builds.samples[-1]:.3f} s, refit {refits.samples[-1]:.4f} s",
+              flush=True)
+    best_build, best_refit = builds.result, refits.result
+    ratio_best = builds.best / refits.best
+    ratio_median = builds.median / refits.median
+
+    # Correctness on the way.
+    lo, hi = refit_numpy(topology, moved)
+    twin_equal = (lo.tobytes() == best_refit.node_min.tobytes()
+                  and hi.tobytes() == best_refit.node_max.tobytes())
+    same = refit_on_device(topology, triangles, device)
+    original_equal = (same.node_min.tobytes() == warm.node_min.tobytes()
+                      and same.node_max.tobytes() == warm.node_max.tobytes())
+    refit_tree = topology.result(best_refit.node_min, best_refit.node_max)
+    refit_tree.stats = refit_statistics(refit_tree, options, warm.stats, best_refit)
+    started = time.perf_counter()
+    check_tree(refit_tree, moved, options)
+    check_seconds = time.perf_counter() - started
+    rebuilt = build(moved, options)
+    costs = {"build": warm.stats["sah_cost"], "refit": refit_tree.stats["sah_cost"],
+             "rebuild_of_moved": rebuilt.stats["sah_cost"],
+             "ratio": refit_tree.stats["sah_cost_ratio"]}
+    service = None if args.no_service else service_round_trip(triangles, moved, args.repeats)
+    meta["load_end"] = machine_load()
+
+    verdict = "PASS" if ratio_best >= TARGET and twin_equal and original_equal else "FAIL"
+    target_line = (f"{verdict}  {path.name} refit >= {TARGET:g}x faster than its build "
+                   f"(device time): best {refits.best * 1e3:.1f} ms vs {builds.best * 1e3:.0f} "
+                   f"ms = {ratio_best:.1f}x (medians: {ratio_median:.1f}x); kernel = numpy "
+                   f"twin bit for bit: {twin_equal}; original positions = built boxes: "
+                   f"{original_equal}; check_tree on the moved tree: passed")
+    print(target_line)
+
+    times = markdown_table(
+        ["", "best ms", "median ms", "samples ms"],
+        [["build (`build_seconds`)", f"{builds.best * 1e3:.0f}", f"{builds.median * 1e3:.0f}",
+          ", ".join(f"{s * 1e3:.0f}" for s in builds.samples)],
+         ["refit (device)", f"{refits.best * 1e3:.1f}", f"{refits.median * 1e3:.1f}",
+          ", ".join(f"{s * 1e3:.1f}" for s in refits.samples)],
+         ["build / refit", f"**{ratio_best:.1f}×**", f"{ratio_median:.1f}×", ""]])
+    phases = markdown_table(
+        ["phase", "ms"],
+        [[name, f"{seconds * 1e3:.1f}"] for name, seconds in best_refit.phase_seconds.items()]
+        + [["launches", str(best_refit.launches)]])
+    cost_table = markdown_table(
+        ["tree", "SAH cost", "× build"],
+        [["build (original positions)", f"{costs['build']:.4f}", "1.000"],
+         ["refit (moved)", f"{costs['refit']:.4f}", f"{costs['ratio']:.4f}"],
+         ["rebuild (moved)", f"{costs['rebuild_of_moved']:.4f}",
+          f"{costs['rebuild_of_moved'] / costs['build']:.4f}"]])
+    sections = [("Target", f"```\n{target_line}\n```"), ("Device time", times),
+                ("Refit phases (best run)", phases), ("SAH cost", cost_table)]
+    if service is not None:
+        rows = [[i, f"{r['refit_seconds'] * 1e3:.1f}", f"{r['server_seconds'] * 1e3:.0f}",
+                 f"{r['wall'] * 1e3:.0f}"] for i, r in enumerate(service["refits"])]
+        sections.append(("Through the service", (
+            f"`Client.build` (device {service['build_seconds']:.3f} s, client wall "
+            f"{service['build_wall']:.3f} s), then `POST /v1/bvh/{{id}}/refit` with the moved "
+            "triangles as raw float32 (38.7 MB per request):\n\n" + markdown_table(
+                ["refit", "refit_seconds (device) ms", "server ms (body → answer)",
+                 "client wall ms"], rows) +
+            "\nThe server time adds to the device time the validation of the body, the "
+            "statistics of the refit tree (the box-dependent ones; topology figures are the "
+            "build's) and encoding the wire blob; the client wall time adds the upload and "
+            "the download of the blob. `Client.refit` kept the tree id: "
+            f"{service['client_refit_tree_id_kept']}.")))
+    notes = (
+        f"* Motion: random rotation and translation, then Gaussian noise of {NOISE:g} × the "
+        "mesh extent per vertex.\n"
+        f"* Refit plan (leaves, interior nodes by level, deepest first): computed once per "
+        f"stored tree on first use, {plan_seconds * 1e3:.0f} ms here, outside the device "
+        f"time; {int(plan.levels.size) - 1} levels, {plan.leaves.size:,} leaves, "
+        f"{topology.node_count:,} nodes.\n"
+        f"* Checks: the refit equals `refit_numpy` bit for bit: {twin_equal}; the original "
+        f"positions give the built boxes byte for byte: {original_equal}; `check_tree` on the "
+        f"refit tree over the moved positions ({check_seconds:.1f} s): passed.\n"
+        f"* load: start `{meta['load_start']['uptime']}`, end `{meta['load_end']['uptime']}` "
+        "(2 CPUs, shared with other work).\n")
+    sections.append(("Notes", notes))
+    preamble = (
+        f"Generated by `python bench/bench_refit.py{' --code ' + args.code if args.code else ''}`"
+        f" on {time.strftime('%Y-%m-%d %H:%M %Z')}.\n\n"
+        f"* code: {CODE_SHA or 'the working tree'} (HEAD {meta['git']['commit'][:12]})\n"
+        f"* mesh: `{path.name}`, {mesh.triangle_count:,} triangles; device: {device.name}\n"
+        f"* {args.repeats} interleaved rounds of one build and one refit after an untimed "
+        "warm-up of each; device wall times, upload to download\n")
+    write_report(args.out / "refit.md", "clbvh refit benchmark", sections, preamble)
+    write_json(args.out / "refit.json", {
+        "meta": meta, "build_samples": builds.samples, "refit_samples": refits.samples,
+        "refit_phases": best_refit.phase_seconds, "costs": costs, "service": service,
+        "twin_equal": twin_equal, "original_equal": original_equal,
+        "ratio_best": ratio_best, "ratio_median": ratio_median,
+        "best_build_stats": {k: v for k, v in best_build.stats.items()}})
+    print(f"wrote {args.out / 'refit.md'}")
+    return 0 if verdict == "PASS" else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
