@@ -13,14 +13,17 @@ Flow of one job::
 
 * **Least loaded**: a job goes to the healthy device with the fewest builds running
   (``Device.in_flight``) plus waiting in its queue; ties go to the lowest index.
-* **Shared builds**: a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` triangles
-  (``shared_min_triangles``) is built by every healthy device at once:
+* **Shared builds**: with two or more devices configured, a mesh of at least
+  ``multidevice.SHARED_MIN_TRIANGLES`` triangles (``shared_min_triangles``) is built by
+  every healthy device at once:
   ``engine.build(..., devices=[its device, *the other healthy devices])``. Its device's
   worker waits until the other devices are idle (and warmed up), and no other job starts
   until it is done, so no device runs two builds at a time (pyopencl kernel objects are
   shared per device and not thread-safe); every device of the pool counts the build in
-  ``in_flight``. Smaller meshes build on one device. A pool of one (one healthy device)
-  still takes the shared path, so the output never depends on how many devices are up.
+  ``in_flight``. Smaller meshes build on one device. A pool of one (one device still
+  healthy) still takes the shared path, so the output never depends on how many devices
+  are up; a scheduler of one device never shares (its builds equal
+  ``engine.build(tri, device=...)``, and the unshared build is the faster one there).
 * **Cancellation**: when the awaiting request is cancelled (the client went away), a job
   still queued is removed at once, and a running job has its ``cancel`` event set. The
   engine convention: ``engine.build(..., cancel: threading.Event | None = None)`` checks
@@ -299,8 +302,9 @@ class Scheduler:
             self._run(job, device)
 
     def _is_shared(self, job: _Job) -> bool:
-        """Whether the job is built by every device (a large mesh, a pool-aware build)."""
-        if not self._accepts_devices:
+        """Whether the job is built by every device (a large mesh, a pool-aware build, more
+        than one device configured)."""
+        if not self._accepts_devices or len(self.devices) < 2:
             return False
         threshold = self.shared_min_triangles
         if threshold is None:

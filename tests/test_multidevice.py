@@ -415,6 +415,20 @@ def test_scheduler_takes_a_device_failed_in_a_shared_build_out_of_rotation(
         scheduler.close()
 
 
+def test_a_scheduler_of_one_device_never_shares(shrunk: None, one: list[Device]) -> None:
+    from clbvh.service.scheduler import Scheduler
+
+    recorder = Recorder()
+    scheduler = Scheduler(one, build=recorder)
+    scheduler.start()
+    try:
+        result = _run(scheduler.submit(MESH))
+    finally:
+        scheduler.close()
+    assert recorder.calls[0]["pool"] == [0] and "shared_tasks" not in result.stats
+    assert_same_arrays(result, engine.build(MESH, BuildOptions(), device=one[0]))
+
+
 # ------------------------------------------------------------------------------ service
 
 
