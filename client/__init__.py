@@ -26,6 +26,7 @@ from .errors import (
     TreeNotFound,
     Unauthorized,
 )
+from .instanced import InstancedBVH
 from .sync import Client
 from .wire import decode, encode
 
@@ -35,6 +36,7 @@ __all__ = [
     "ClbvhClientError",
     "Client",
     "FormatError",
+    "InstancedBVH",
     "MeshInputError",
     "MeshRejected",
     "OptionRejected",

@@ -16,7 +16,6 @@ import numpy as np
 
 from . import wire
 from .bvh import BVH
-from .intersect import _prepare_rays, _slab_test, closest_hit
 
 
 class InstancedBVH:
@@ -130,6 +129,8 @@ class InstancedBVH:
         triangle in the instance's mesh; -1 for a miss), ``node_visits`` and ``tri_tests``
         (TLAS and BLAS together). Among equal distances the instance tested first wins.
         """
+        from .intersect import _prepare_rays, closest_hit  # lazy, as in BVH.intersect
+
         triangles = self._mesh_list(meshes)
         rays = _prepare_rays(np.asarray(origins), np.asarray(directions))
         o, d = rays["o"], rays["d"]
@@ -179,6 +180,8 @@ class InstancedBVH:
                     visits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ray, instance, entry distance) of every instance world box a ray enters before
         ``t_far``, by a breadth-first walk of the TLAS over (ray, node) pairs."""
+        from .intersect import _slab_test
+
         o, inv_d, zero = rays["o"], rays["inv_d"], rays["zero"]
         tlas, records = self.tlas, self.instances
         lo_all = tlas.node_min.astype(np.float64)

@@ -525,7 +525,7 @@ INSTANCE_DTYPE = np.dtype(
 offset  size  field      type     meaning
 ======  ====  =========  =======  ===========================================================
 0       48    transform  3×4 f32  object → world, row-major: ``world = M[:, :3] @ p + M[:, 3]``
-48      48    inverse    3×4 f32  world → object (inverse of the float64 transform, rounded)
+48      48    inverse    3×4 f32  world → object (float64 inverse of ``transform``, rounded)
 96      12    min        3×f32    lower corner of the instance's world box
 108     12    max        3×f32    upper corner of the instance's world box
 120     4     blas       i32      index of the bottom-level tree (0 ≤ blas < B)
