@@ -126,8 +126,11 @@ class InstancedBVH:
         instance's space with its inverse transform (``t`` is the same parameter in both
         spaces, the transform being affine), and the BLAS is traversed with the closest hit
         so far as ``t_max``. Returns ``t`` (inf for a miss), ``instance`` and ``prim`` (the
-        triangle in the instance's mesh; -1 for a miss), ``node_visits`` and ``tri_tests``
-        (TLAS and BLAS together). Among equal distances the instance tested first wins.
+        triangle in the instance's mesh; -1 for a miss), ``node_visits`` (box tests: TLAS
+        nodes, instance world boxes, BLAS nodes) and ``tri_tests``. Among equal distances
+        the instance entered first wins. The TLAS walk collects every instance a ray enters
+        (not nearest first); instances are then taken in order of their nearest entry and
+        skipped for rays whose closest hit is already nearer.
         """
         from .intersect import _prepare_rays, closest_hit  # lazy, as in BVH.intersect
 
@@ -206,6 +209,7 @@ class InstancedBVH:
                 + np.arange(pr.size)
             inst = tlas.prim_index[slots].astype(np.int64)
             if pr.size:
+                np.add.at(visits, pr, 1)  # each instance's world box is a box test too
                 ok, t_enter = _slab_test(o[pr], inv_d[pr], zero[pr], box_lo[inst],
                                          box_hi[inst], t_far[pr])
                 out_ray.append(pr[ok])

@@ -24,10 +24,11 @@ structure instead of being flattened into every copy:
    centre. One triangle rather than two keeps ``prim_index`` an instance index (no /2) and
    the SAH counting one primitive per instance; no dedicated box path is needed, so the
    TLAS gets every property of the engine (determinism, statistics, devices). The TLAS is
-   built with the request's options except ``c_isect``, which is set to the mean SAH cost
-   of an instance's BLAS (instance-weighted, in the build's units): entering an instance
-   costs a BLAS traversal, not a triangle test, and that is what the TLAS's leaf decisions
-   must weigh (it gives leaves of about one instance).
+   built with the request's options except ``c_isect``, which is set to the mean cost of
+   entering an instance (two box tests and, with the probability that a ray through its
+   world box enters its BLAS root, its BLAS's SAH cost; :func:`tlas_options`): entering an
+   instance costs a BLAS traversal, not a triangle test, and that is what the TLAS's leaf
+   decisions must weigh (it gives leaves of about one instance).
 
 Instances whose 3×3 part is singular or badly conditioned (condition number above
 :data:`MAX_CONDITION`, e.g. a zero scale that squashes a mesh flat) cannot map rays into
@@ -326,12 +327,45 @@ def _checked_boxes(instances: SceneInstances, blas: Sequence[BuildResult]
     return lo, hi
 
 
-def tlas_options(options: BuildOptions, instances: SceneInstances,
-                 blas: Sequence[BuildResult]) -> BuildOptions:
-    """The TLAS's options: ``options`` with ``c_isect`` = the mean (over instances) SAH cost
-    of an instance's BLAS."""
+def instance_areas(instances: SceneInstances, blas: Sequence[BuildResult], lo: np.ndarray,
+                   hi: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Half surface areas, per instance, of its world box ``[lo, hi]`` and of its BLAS root
+    box's image under its transform (a parallelepiped inside the world box), scaled by
+    ``scale`` (both times ``scale**2``). Their ratio is the probability that a uniformly
+    random ray through the world box also enters the BLAS root (Cauchy's formula for
+    nested convex bodies), the SAH's own assumption."""
+    from .twin import half_area
+
+    roots_lo = np.stack([b.node_min[0] for b in blas]).astype(np.float64)[instances.mesh_of]
+    roots_hi = np.stack([b.node_max[0] for b in blas]).astype(np.float64)[instances.mesh_of]
+    edges = instances.transforms[:, :3, :3] * ((roots_hi - roots_lo) * scale)[:, None, :]
+    a, b, c = edges[:, :, 0], edges[:, :, 1], edges[:, :, 2]
+    image = sum(np.linalg.norm(np.cross(u, v), axis=1) for u, v in ((a, b), (b, c), (c, a)))
+    box = half_area(np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), scale)
+    return box, np.minimum(image, box)
+
+
+def _entry_costs(instances: SceneInstances, blas: Sequence[BuildResult], lo: np.ndarray,
+                 hi: np.ndarray, options: BuildOptions, scale: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Per instance: SA(world box) and SA(world box)·c_trav + SA(root image)·C_BLAS, the
+    area-weighted cost of an instance once its TLAS leaf is reached, less the leaf's
+    own ``c_trav``·SA(leaf) for testing its world box."""
     costs = np.array([float(b.stats["sah_cost"]) for b in blas])  # type: ignore[arg-type]
-    mean = float(costs[instances.mesh_of].mean())
+    box, image = instance_areas(instances, blas, lo, hi, scale)
+    return box, options.c_trav * box + image * costs[instances.mesh_of]
+
+
+def tlas_options(options: BuildOptions, instances: SceneInstances,
+                 blas: Sequence[BuildResult], lo: np.ndarray, hi: np.ndarray) -> BuildOptions:
+    """The TLAS's options: ``options`` with ``c_isect`` = the mean over instances of what an
+    instance costs in a leaf of its own: ``c_trav`` (its world box test) + ``c_trav`` (its
+    BLAS root test) + P(root | world box) · its BLAS's SAH cost. Entering an instance costs
+    a BLAS traversal, not a triangle test; that is what the TLAS's leaf decisions weigh."""
+    box, weighted = _entry_costs(instances, blas, lo, hi, options, 1.0)
+    per = options.c_trav + np.divide(weighted, box, out=np.full_like(box, options.c_trav),
+                                     where=box > 0)
+    mean = float(per.mean())
     if not 0.0 < mean < 1e5:  # cannot happen for finite trees; keep the options valid
         return options
     return options.replace(c_isect=mean)
@@ -416,27 +450,33 @@ def instance_records(instances: SceneInstances, lo: np.ndarray, hi: np.ndarray) 
 
 
 def two_level_cost(tlas: BuildResult, instances: SceneInstances,
-                   blas: Sequence[BuildResult], options: BuildOptions) -> float:
-    """SAH cost of the two-level tree, relative to the TLAS root's area: ``c_trav`` per
-    TLAS interior node, and at a TLAS leaf each of its instances charged its BLAS's SAH
-    cost (its expected cost once the ray reaches the BLAS root). Comparable with the
-    flattened tree's ``sah_cost`` (both count traversal steps and triangle tests of a ray
-    through the world root box); an estimate, since an instance's world box under rotation
-    or non-uniform scale is not the image of its BLAS's areas."""
+                   blas: Sequence[BuildResult], lo: np.ndarray, hi: np.ndarray,
+                   options: BuildOptions) -> float:
+    """SAH cost of the two-level tree, relative to the TLAS root's area, in the model of
+    ``stats.tree_statistics``: ``c_trav``·SA(n) for every TLAS interior node, and for each
+    instance i of a TLAS leaf l: ``c_trav``·SA(l) (its world box test) + ``c_trav``·SA(box_i)
+    (its BLAS root test) + SA(root image_i)·C_i (C_i its BLAS's ``sah_cost``, the expected
+    cost once the root is entered). Comparable with a flattened tree's ``sah_cost``; exact
+    under the SAH's assumptions for rotations and uniform scales, an estimate under
+    non-uniform scales (which change the BLAS's area ratios)."""
     from .twin import area_scale, half_area
 
-    lo = tlas.node_min.astype(np.float64)
-    hi = tlas.node_max.astype(np.float64)
-    area = half_area(lo, hi, area_scale(lo[0], hi[0]))
-    if area[0] == 0.0:
-        area = np.ones_like(area)
-    costs = np.array([float(b.stats["sah_cost"]) for b in blas])  # type: ignore[arg-type]
-    per_slot = costs[instances.mesh_of][tlas.prim_index]
+    tlo = tlas.node_min.astype(np.float64)
+    thi = tlas.node_max.astype(np.float64)
+    scale = area_scale(tlo[0], thi[0])
+    area = half_area(tlo, thi, scale)
+    if area[0] == 0.0:  # all instances on one line or point: count tests, as stats.py does
+        costs = np.array([float(b.stats["sah_cost"]) for b in blas])  # type: ignore[arg-type]
+        return float(options.c_trav * (tlas.left >= 0).sum()
+                     + (2 * options.c_trav + costs[instances.mesh_of]).sum())
+    _, weighted = _entry_costs(instances, blas, lo, hi, options, scale)
     leaf = tlas.left < 0
-    prefix = np.concatenate([[0.0], np.cumsum(per_slot)])
+    slot_cost = weighted[tlas.prim_index]
+    prefix = np.concatenate([[0.0], np.cumsum(slot_cost)])
     first = tlas.first[leaf].astype(np.int64)
-    leaf_cost = prefix[first + tlas.count[leaf]] - prefix[first]
-    total = options.c_trav * area[~leaf].sum() + (area[leaf] * leaf_cost).sum()
+    count = tlas.count[leaf].astype(np.int64)
+    leaf_cost = prefix[first + count] - prefix[first] + options.c_trav * count * area[leaf]
+    total = options.c_trav * area[~leaf].sum() + leaf_cost.sum()
     return float(total / area[0])
 
 
@@ -461,7 +501,7 @@ def assemble(instances: SceneInstances, blas: Sequence[BuildResult], tlas: Build
         "triangles_total": instances.triangles_total,
         "triangles_stored": instances.triangles_stored,
         "dropped_triangles": int(sum(m.dropped for m in instances.meshes)),
-        "sah_cost": two_level_cost(tlas, instances, blas, options),
+        "sah_cost": two_level_cost(tlas, instances, blas, lo, hi, options),
         "tlas_sah_cost": tlas.stats.get("sah_cost"),
         "tlas_c_isect": tlas_opts.c_isect,
         "tlas_node_count": tlas.node_count,
@@ -506,7 +546,7 @@ def build_instanced(source: Any, options: BuildOptions | None = None, device: An
     kwargs: dict[str, Any] = {"devices": devices} if devices else {}
     blas = [build(mesh, options, device, **kwargs) for mesh in instances.meshes]
     lo, hi = _checked_boxes(instances, blas)
-    top_options = tlas_options(options, instances, blas)
+    top_options = tlas_options(options, instances, blas, lo, hi)
     tlas = build(box_triangles(lo, hi), top_options, device, **kwargs)
     return assemble(instances, blas, tlas, lo, hi, options, top_options,
                     time.perf_counter() - started)
@@ -521,7 +561,7 @@ async def build_instanced_async(
     started = time.perf_counter()
     blas = [await schedule(mesh, options) for mesh in instances.meshes]
     lo, hi = _checked_boxes(instances, blas)
-    top_options = tlas_options(options, instances, blas)
+    top_options = tlas_options(options, instances, blas, lo, hi)
     tlas = await schedule(box_triangles(lo, hi), top_options)
     return assemble(instances, blas, tlas, lo, hi, options, top_options,
                     time.perf_counter() - started)

@@ -235,14 +235,51 @@ def test_statistics(built, flat):
     assert stats["triangles_total"] == flat.shape[0]
     assert stats["triangles_stored"] == 332
     assert stats["tlas_sah_cost"] == built.tlas.stats["sah_cost"]
-    # The TLAS weighs an instance as its BLAS's mean cost, not as one triangle.
-    costs = {b["names"][0]: b["sah_cost"] for b in stats["blas"]}
-    mean = (SPHERES * costs["sphere"] + BOXES * costs["box"]) / (SPHERES + BOXES)
-    assert stats["tlas_c_isect"] == pytest.approx(mean, rel=1e-12)
+    # The TLAS weighs an instance as what entering it costs, not as one triangle: two box
+    # tests, then its BLAS's cost times P(a ray through its world box enters the BLAS
+    # root's image, a parallelepiped) = SA(parallelepiped) / SA(world box).
+    records, c_trav = built.instances, 0.5
+    per = []
+    for k in range(len(records)):
+        tree = built.blas[int(records["blas"][k])]
+        edges = records["transform"][k][:, :3].astype(np.float64) * \
+            (tree.node_max[0] - tree.node_min[0]).astype(np.float64)
+        a, b, c = edges.T
+        image = sum(np.linalg.norm(np.cross(u, v)) for u, v in ((a, b), (b, c), (c, a)))
+        d = records["max"][k].astype(np.float64) - records["min"][k]
+        box = d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
+        assert 0 < image <= box * (1 + 1e-6)
+        per.append(2 * c_trav + image / box * tree.stats["sah_cost"])
+    assert stats["tlas_c_isect"] == pytest.approx(np.mean(per), rel=1e-5)
+    assert stats["tlas_c_isect"] > 5 * c_trav
     assert built.tlas.stats["options"]["c_isect"] == stats["tlas_c_isect"]
     assert [b["instances"] for b in stats["blas"]] == [
         int((built.instances["blas"] == j).sum()) for j in range(2)]
     assert stats["sah_cost"] > 0 and len(stats["instance_nodes"]) == SPHERES + BOXES
+
+
+def test_two_level_cost_of_one_instance_is_two_box_tests_plus_its_blas():
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.icosphere(subdivisions=2), geom_name="s",
+                       node_name="s0")
+    result = build_instanced(scene)
+    assert result.tlas.node_count == 1
+    # One leaf whose box is the BLAS root box, widened by the rounding margin (an ulp).
+    lo, hi = result.instances["min"][0], result.instances["max"][0]
+    root_lo, root_hi = result.blas[0].node_min[0], result.blas[0].node_max[0]
+    assert (lo <= root_lo).all() and (hi >= root_hi).all()
+    assert (lo >= np.nextafter(np.nextafter(root_lo, -np.inf), -np.inf)).all()
+    assert (hi <= np.nextafter(np.nextafter(root_hi, np.inf), np.inf)).all()
+    expected = 2 * 0.5 + result.blas[0].stats["sah_cost"]
+    assert result.stats["sah_cost"] == pytest.approx(expected, rel=1e-5)
+    # Rotated by 45 degrees about z, its world box grows while the sphere does not: the
+    # root's image covers a smaller share of the box, so the BLAS cost weighs less.
+    rotated = trimesh.Scene()
+    rotated.add_geometry(trimesh.creation.icosphere(subdivisions=2), geom_name="s",
+                         node_name="s0", transform=trimesh.transformations.rotation_matrix(
+                             np.pi / 4, [0, 0, 1]))
+    turned = build_instanced(rotated)
+    assert turned.stats["sah_cost"] < expected
 
 
 # ------------------------------------------------------------------------------ hits
