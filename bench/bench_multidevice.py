@@ -1,7 +1,7 @@
 """Multi-device benchmark: scheduler throughput and shared-build latency per device setup.
 
-Three configurations, each in its own subprocess (PoCL reads ``POCL_DEVICES`` once, when
-pyopencl first initialises):
+Three configurations, each in its own long-lived worker subprocess (PoCL reads
+``POCL_DEVICES`` once, when pyopencl first initialises):
 
 * ``1 device``: the CPU device whole (``select_devices("1")``, 2 compute units here);
 * ``2 sub-devices``: the same device split by ``clCreateSubDevices`` (``select_devices("2")``,
@@ -23,8 +23,11 @@ In each:
   ``1 device`` configuration also ``engine.build(tri, device=...)`` (the whole tree on one
   device, no sharing) as the reference the shared path is measured against.
 
+The driver asks the workers for one measurement at a time, round by round: round r runs a
+throughput burst and a latency build in every configuration, the order rotated by r, so a
+burst of load from another process hits all configurations alike (the machine is shared).
 Every configuration must give byte-identical arrays for igea_loop1 (a sha1 over the seven
-arrays is compared) and the 16 throughput builds must all equal each other.
+arrays is compared) and identical bunny trees.
 
 Targets (PASS/FAIL lines at the top of ``multidevice.md``):
 
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import hashlib
 import json
 import os
@@ -52,6 +56,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -88,86 +94,70 @@ def _digest(result: Any) -> str:
     return sha.hexdigest()
 
 
-def worker(spec: str, repeats: int) -> dict[str, Any]:
-    """One configuration, in this (fresh) process: the measurements as a JSON-able dict."""
-    from clbvh.service import engine
-    from clbvh.service.device import select_devices
-    from clbvh.service.meshio import load_triangles
-    from clbvh.service.options import BuildOptions
-    from clbvh.service.scheduler import Scheduler
+class Worker:
+    """One configuration, in this (fresh) process: devices, meshes and a running scheduler;
+    each method is one measurement."""
 
-    out: dict[str, Any] = {"load_start": machine_load()}
-    devices = select_devices(spec)
-    out["devices"] = [d.describe() for d in devices]
-    (bunny_path,), (igea_path,) = resolve_meshes(THROUGHPUT_MESH), resolve_meshes(LATENCY_MESH)
-    bunny = load_triangles(bunny_path)
-    igea = load_triangles(igea_path)
-    options = BuildOptions()
+    def __init__(self, spec: str) -> None:
+        from clbvh.service import engine
+        from clbvh.service.device import select_devices
+        from clbvh.service.meshio import load_triangles
+        from clbvh.service.options import BuildOptions
+        from clbvh.service.scheduler import Scheduler
 
-    # Throughput through the scheduler.
-    def warm(device: Any) -> None:
-        engine.build(bunny, options, device)
+        self.engine = engine
+        self.devices = select_devices(spec)
+        (bunny,), (igea,) = resolve_meshes(THROUGHPUT_MESH), resolve_meshes(LATENCY_MESH)
+        self.bunny, self.igea = load_triangles(bunny), load_triangles(igea)
+        self.options = BuildOptions()
+        self.per_device = {d.index: 0 for d in self.devices}
 
-    per_device = {d.index: 0 for d in devices}
+        def warm(device: Any) -> None:
+            engine.build(self.bunny, self.options, device)
 
-    def counted(triangles: Any, options: Any, device: Any, cancel: Any = None,
-                devices: Any = None) -> Any:
-        per_device[device.index] += 1
-        return engine.build(triangles, options, device, cancel=cancel, devices=devices)
+        def counted(triangles: Any, options: Any, device: Any, cancel: Any = None,
+                    devices: Any = None) -> Any:
+            self.per_device[device.index] += 1
+            return engine.build(triangles, options, device, cancel=cancel, devices=devices)
 
-    scheduler = Scheduler(devices, queue_size=CONCURRENT, build=counted)
-    scheduler.start(warmup=warm)
-    deadline = time.monotonic() + 300
-    while not scheduler.ready:
-        if time.monotonic() > deadline:
-            raise RuntimeError("the scheduler's devices did not warm up in 300 s")
-        time.sleep(0.05)
+        self.scheduler = Scheduler(self.devices, queue_size=CONCURRENT, build=counted)
+        self.scheduler.start(warmup=warm)
+        deadline = time.monotonic() + 300
+        while not self.scheduler.ready:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the scheduler's devices did not warm up in 300 s")
+            time.sleep(0.05)
 
-    async def burst() -> tuple[float, list[Any]]:
-        start = time.perf_counter()
-        results = await asyncio.gather(*(scheduler.submit(bunny, options)
-                                         for _ in range(CONCURRENT)))
-        return time.perf_counter() - start, results
+    def setup(self) -> dict[str, Any]:
+        return {"devices": [d.describe() for d in self.devices],
+                "triangles": {THROUGHPUT_MESH: self.bunny.count, LATENCY_MESH: self.igea.count}}
 
-    rounds: list[float] = []
-    digests: set[str] = set()
-    try:
-        for r in range(repeats + 1):
-            seconds, results = asyncio.run(burst())
-            digests.update(_digest(x) for x in results)
-            if r:  # round 0 is the untimed one
-                rounds.append(seconds)
-    finally:
-        scheduler.close()
-    out["throughput"] = {"mesh": THROUGHPUT_MESH, "triangles": bunny.count,
-                         "builds": CONCURRENT, "round_seconds": rounds,
-                         "best_seconds": min(rounds),
-                         "builds_per_second": CONCURRENT / min(rounds),
-                         "median_builds_per_second": CONCURRENT / sorted(rounds)[len(rounds) // 2],
-                         "identical": len(digests) == 1,
-                         "builds_per_device": {str(k): v for k, v in per_device.items()}}
+    def throughput(self) -> dict[str, Any]:
+        """16 concurrent builds through the scheduler: wall seconds, distinct trees."""
 
-    # Latency of one large shared build.
-    def timed(**where: Any) -> dict[str, Any]:
-        engine.build(igea, options, **where)  # warm-up (compiles forests' programs too)
-        samples, best = [], None
-        for _ in range(repeats):
+        async def burst() -> tuple[float, list[Any]]:
             start = time.perf_counter()
-            result = engine.build(igea, options, **where)
-            wall = time.perf_counter() - start
-            samples.append(wall)
-            if best is None or wall <= min(samples):
-                best = result
-        assert best is not None
-        stats = best.stats
-        phases = stats["phase_seconds"]
-        record = {"samples": samples, "best_seconds": min(samples),
-                  "build_seconds": stats["build_seconds"], "sah_cost": stats["sah_cost"],
-                  "node_count": stats["node_count"], "digest": _digest(best)}
+            results = await asyncio.gather(*(self.scheduler.submit(self.bunny, self.options)
+                                             for _ in range(CONCURRENT)))
+            return time.perf_counter() - start, results
+
+        seconds, results = asyncio.run(burst())
+        return {"seconds": seconds, "digests": sorted({_digest(r) for r in results}),
+                "builds_per_device": {str(k): v for k, v in self.per_device.items()}}
+
+    def latency(self, shared: bool = True) -> dict[str, Any]:
+        """One igea_loop1 build: ``engine.build(devices=pool)`` (or ``device=`` the first)."""
+        where = {"devices": self.devices} if shared else {"device": self.devices[0]}
+        start = time.perf_counter()
+        result = self.engine.build(self.igea, self.options, **where)
+        wall = time.perf_counter() - start
+        stats, phases = result.stats, result.stats["phase_seconds"]
+        record = {"seconds": wall, "build_seconds": stats["build_seconds"],
+                  "sah_cost": stats["sah_cost"], "node_count": stats["node_count"],
+                  "digest": _digest(result)}
         if "shared_tasks" in stats:
             record.update({"top": phases["top"], "forests": phases["forests"],
-                           "stitch": phases["stitch"],
-                           "top_levels": len(phases["top_levels"]),
+                           "stitch": phases["stitch"], "top_levels": len(phases["top_levels"]),
                            "shared_tasks": stats["shared_tasks"],
                            "devices_used": stats["devices_used"],
                            "device_failures": stats["device_failures"]})
@@ -176,33 +166,112 @@ def worker(spec: str, repeats: int) -> dict[str, Any]:
             record["levels"] = sum(phases["levels"])
         return record
 
-    out["latency"] = {"mesh": LATENCY_MESH, "triangles": igea.count,
-                      "shared": timed(devices=devices)}
-    if len(devices) == 1:
-        out["latency"]["unshared"] = timed(device=devices[0])
-    out["load_end"] = machine_load()
-    return out
+    def serve(self) -> None:
+        """Answer one JSON line per command line on stdin: setup, throughput, latency,
+        unshared, quit."""
+        for line in sys.stdin:
+            command = line.strip()
+            if command == "quit":
+                break
+            answer = {"setup": self.setup, "throughput": self.throughput,
+                      "latency": self.latency,
+                      "unshared": lambda: self.latency(shared=False)}[command]()
+            print(json.dumps(answer), flush=True)
+        self.scheduler.close()
 
 
 # --------------------------------------------------------------------------- driver
 
 
-def run_config(name: str, repeats: int, code_root: Path | None) -> dict[str, Any]:
-    pocl, spec = CONFIGS[name]
-    env = dict(os.environ)
-    env.pop("POCL_DEVICES", None)
-    if pocl:
-        env["POCL_DEVICES"] = pocl
-    if code_root is not None:
-        env["PYTHONPATH"] = os.pathsep.join([str(code_root), env.get("PYTHONPATH", "")])
-    print(f"[{time.strftime('%H:%M:%S')}] {name}: POCL_DEVICES={pocl or '(default)'} "
-          f"--devices {spec}", flush=True)
-    done = subprocess.run([sys.executable, __file__, "--worker", spec, "--repeats",
-                           str(repeats)], env=env, capture_output=True, text=True,
-                          timeout=1200, stdin=subprocess.DEVNULL)
-    if done.returncode != 0:
-        raise RuntimeError(f"{name} failed ({done.returncode}):\n{done.stderr[-4000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+class Config:
+    """A configuration's worker subprocess (started once, asked one measurement at a time)."""
+
+    def __init__(self, name: str, code_root: Path | None) -> None:
+        pocl, spec = CONFIGS[name]
+        env = dict(os.environ)
+        env.pop("POCL_DEVICES", None)
+        if pocl:
+            env["POCL_DEVICES"] = pocl
+        if code_root is not None:
+            env["PYTHONPATH"] = os.pathsep.join([str(code_root), env.get("PYTHONPATH", "")])
+        self.name = name
+        self.process = subprocess.Popen([sys.executable, __file__, "--worker", spec], env=env,
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        text=True)
+        self.samples: dict[str, list[dict[str, Any]]] = {"throughput": [], "latency": [],
+                                                          "unshared": []}
+
+    def ask(self, command: str) -> dict[str, Any]:
+        assert self.process.stdin is not None and self.process.stdout is not None
+        self.process.stdin.write(command + "\n")
+        self.process.stdin.flush()
+        line = self.process.stdout.readline()
+        if not line:
+            raise RuntimeError(f"{self.name}: the worker exited ({self.process.wait()})")
+        return json.loads(line)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            assert self.process.stdin is not None
+            self.process.stdin.write("quit\n")
+            self.process.stdin.close()
+        try:
+            self.process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+def measure(names: list[str], repeats: int, code_root: Path | None) -> dict[str, Any]:
+    """Warm-ups, then ``repeats`` interleaved rounds: round r asks every configuration for
+    one throughput burst and one latency build (the order rotated by r), so a burst of load
+    from another process hits all configurations alike."""
+    configs = [Config(name, code_root) for name in names]
+    runs: dict[str, dict[str, Any]] = {}
+    uptimes: list[str] = []
+    try:
+        for config in configs:
+            print(f"[{time.strftime('%H:%M:%S')}] {config.name}: POCL_DEVICES="
+                  f"{CONFIGS[config.name][0] or '(default)'} --devices "
+                  f"{CONFIGS[config.name][1]}", flush=True)
+            runs[config.name] = {**config.ask("setup"), "load_start": machine_load()}
+            config.ask("throughput")  # untimed rounds
+            config.ask("latency")
+            if config.name == "1 device":
+                config.ask("unshared")
+        for r in range(repeats):
+            load = machine_load()
+            uptimes.append(load["uptime"])
+            print(f"[{time.strftime('%H:%M:%S')}] round {r + 1}/{repeats}, {load['uptime']}",
+                  flush=True)
+            for config in configs[r % len(configs):] + configs[:r % len(configs)]:
+                config.samples["throughput"].append(config.ask("throughput"))
+                config.samples["latency"].append(config.ask("latency"))
+                if config.name == "1 device":
+                    config.samples["unshared"].append(config.ask("unshared"))
+    finally:
+        for config in configs:
+            config.close()
+    for config in configs:
+        run = runs[config.name]
+        rounds = [x["seconds"] for x in config.samples["throughput"]]
+        digests = {d for x in config.samples["throughput"] for d in x["digests"]}
+        run["throughput"] = {
+            "mesh": THROUGHPUT_MESH, "builds": CONCURRENT, "round_seconds": rounds,
+            "best_seconds": min(rounds), "builds_per_second": CONCURRENT / min(rounds),
+            "median_builds_per_second": CONCURRENT / float(np.median(rounds)),
+            "identical": len(digests) == 1, "digests": sorted(digests),
+            "builds_per_device": config.samples["throughput"][-1]["builds_per_device"]}
+        run["latency"] = {"mesh": LATENCY_MESH}
+        for kind in ("latency", "unshared"):
+            samples = config.samples[kind]
+            if samples:
+                best = min(samples, key=lambda x: x["seconds"])
+                run["latency"]["shared" if kind == "latency" else kind] = {
+                    **best, "samples": [x["seconds"] for x in samples],
+                    "best_seconds": best["seconds"],
+                    "digests": sorted({x["digest"] for x in samples})}
+        run["round_uptimes"] = uptimes
+    return runs
 
 
 def _ms(seconds: float) -> str:
@@ -226,10 +295,13 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
         verdicts.append(f"{'PASS' if lat <= base_lat else 'FAIL'}: {LATENCY_MESH} shared build "
                         f"with {name} {_ms(lat)} ms vs {_ms(base_lat)} ms with 1 device "
                         f"({lat / base_lat:.2f}×); target ≤ 1.00×")
-    digests = {r["latency"]["shared"]["digest"] for r in runs.values()}
-    same = len(digests) == 1 and all(r["throughput"]["identical"] for r in runs.values())
-    verdicts.append(f"{'PASS' if same else 'FAIL'}: byte-identical {LATENCY_MESH} arrays in "
-                    "every configuration, and 16 identical trees in every throughput round")
+    shared = {d for r in runs.values() for d in r["latency"]["shared"]["digests"]}
+    small = {d for r in runs.values() for d in r["throughput"]["digests"]}
+    same = len(shared) == 1 and len(small) == 1
+    verdicts.append(f"{'PASS' if same else 'FAIL'}: byte-identical {LATENCY_MESH} shared "
+                    f"builds in every configuration and sample ({len(shared)} distinct), and "
+                    f"identical {THROUGHPUT_MESH} trees in every throughput build "
+                    f"({len(small)} distinct)")
 
     rows = []
     for name, r in runs.items():
@@ -240,11 +312,11 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
                      _ms(lat["best_seconds"]), f"{lat['best_seconds'] / base_lat:.2f}×",
                      _ms(lat["top"]), _ms(lat["forests"]), _ms(lat["stitch"]),
                      f"{lat['devices_used']}",
-                     r["load_start"]["uptime"].split("load average:")[-1].strip()])
+                     "/".join(str(v) for v in r["throughput"]["builds_per_device"].values())])
     table = markdown_table(
         ["configuration", "devices", "compute units", "builds/s (16× bunny)", "vs 1 device",
          "igea_loop1 ms", "vs 1 device", "top ms", "forests ms", "stitch ms",
-         "devices used", "load at start (1, 5, 15 min)"], rows)
+         "devices used", "bunny builds per device"], rows)
     unshared = one["latency"].get("unshared")
     ref_line = ""
     if unshared:
@@ -258,6 +330,12 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
         [[name, ", ".join(f"{s:.3f}" for s in r["throughput"]["round_seconds"]),
           ", ".join(f"{s:.3f}" for s in r["latency"]["shared"]["samples"])]
          for name, r in runs.items()])
+    if unshared:
+        samples += ("\nUnshared reference samples (s): "
+                    + ", ".join(f"{s:.3f}" for s in unshared["samples"]) + "\n")
+    uptimes = next(iter(runs.values()))["round_uptimes"]
+    samples += "\n`uptime` before each round:\n\n" + "\n".join(
+        f"{i + 1}. `{u}`" for i, u in enumerate(uptimes)) + "\n"
 
     sections = [
         ("Targets", "\n".join(f"- {v}" for v in verdicts) + "\n"),
@@ -329,7 +407,9 @@ def analysis(runs: dict[str, dict[str, Any]]) -> str:
 def method_text(meta: dict[str, Any]) -> str:
     return (
         f"`python bench/bench_multidevice.py{' --code ' + meta['code'] if meta['code'] else ''}"
-        f" --repeats {meta['repeats']}`. Each configuration runs in its own subprocess. "
+        f" --repeats {meta['repeats']}`. Each configuration runs in its own worker "
+        "subprocess; after the warm-ups, the repeats are interleaved rounds (each round "
+        "measures every configuration once, the order rotated). "
         f"Throughput: {CONCURRENT} concurrent `Scheduler.submit` of {THROUGHPUT_MESH} "
         "(default options) on an in-process scheduler over the real devices, after each "
         "device's warm-up build and one untimed round; builds/s = 16 / wall time of the "
@@ -383,7 +463,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.repeats)))
+        Worker(args.worker).serve()
         return 0
     code_root, code_sha = (code_snapshot(args.code) if args.code else (None, ""))
     names = [n.strip() for n in args.configs.split(",")] if args.configs else list(CONFIGS)
@@ -392,7 +472,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             "time": time.strftime("%Y-%m-%d %H:%M:%S %z"),
                             "load_start": machine_load()}
     meta["code_sha"] = code_sha or meta["git"]["commit"]
-    runs = {name: run_config(name, args.repeats, code_root) for name in names}
+    runs = measure(names, args.repeats, code_root)
     meta["load_end"] = machine_load()
     if set(names) != set(CONFIGS):
         print(json.dumps(runs, indent=1))
