@@ -28,6 +28,27 @@ Robustness, in the order a ray meets the tests:
   point is inside when all three have the same sign (zero included). Two triangles sharing
   an edge evaluate that edge's function from the same two sheared vertices with opposite
   signs, so a ray through the edge is never lost between them.
+* **Zero-area triangles never hit.** For a ray through the supporting line of a collinear
+  (or point-like) triangle, U, V and W are rounding noise around 0 that may share a sign,
+  and ``t = T / det`` with a noise ``det`` lands anywhere on the ray, far off the triangle.
+  A triangle whose edge cross product is exactly zero has no area and cannot be hit, so a
+  hit the sign test accepts is dropped when :func:`zero_area` holds for the triangle as
+  given (before any translation or scaling). :func:`zero_area` is an exact predicate (see
+  there), so the kernel, the float32 mode and the float64 paths agree on it whatever their
+  arithmetic; it runs only on hits the sign test accepted, so rejected tests pay nothing.
+  A triangle with a tiny but non-zero area (a vertex one ulp off the line) is a real
+  triangle and keeps the usual float rounding of the test, noise included.
+* **A power-of-two frame** (float32 mode and the kernel). The edge functions are products of
+  two coordinates relative to the origin: float32 overflows them beyond ~2^64 (meshio
+  accepts coordinates up to 2^100) and loses their sign below ~1e-19 (products under
+  FLT_MIN). Triangles, node boxes, origins and ``t_max`` are therefore multiplied by
+  ``s = frame_scale(root box)``, a power of two that brings the root box's largest extent
+  into [0.5, 1); directions are left alone, so every distance is ``s * t`` in that frame and
+  the result is divided by ``s`` in float64 (exact). Multiplying by a power of two is exact
+  unless a value leaves the float32 range, and bringing the scene to unit size is precisely
+  what keeps the products inside it; a mesh scaled by 2^k gives the same frame, hence the
+  same hits, visits and tests, with ``t`` scaled by exactly 2^k. float64 needs no frame: the
+  products of float32 coordinates (2^-298 .. 2^256) are far inside its range.
 
 Traversal (identical in the kernel): the root box is tested first; at an interior node both
 children's boxes are tested (``node_visits += 2``), the nearer hit child is visited next
@@ -39,9 +60,12 @@ equal distances the first one tested wins).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["GAMMA3_F32", "GAMMA3_F64", "brute_force_closest_hit", "closest_hit"]
+__all__ = ["GAMMA3_F32", "GAMMA3_F64", "brute_force_closest_hit", "closest_hit",
+           "frame_scale", "zero_area"]
 
 #: pbrt-v4's gamma(3) = 3u / (1 - 3u), u the unit roundoff of the arithmetic.
 GAMMA3_F64 = 3.0 * 2.0**-53 / (1.0 - 3.0 * 2.0**-53)
@@ -50,13 +74,126 @@ GAMMA3_F32 = 3.0 * 2.0**-24 / (1.0 - 3.0 * 2.0**-24)
 #: Direction components below this magnitude are treated as exactly 0 (float32 FLT_MIN).
 _FLT_MIN = float(np.finfo(np.float32).tiny)
 
+#: Bounds of the frame scale's exponent: 2^±126 are normal float32 values (the kernel
+#: receives the scale as a float).
+FRAME_SCALE_EXPONENT = 126
+
+
+# --------------------------------------------------------------------------- the frame
+
+
+def frame_scale(root_lo: np.ndarray, root_hi: np.ndarray) -> float:
+    """The power of two the float32 query multiplies positions by: ``2^-e`` for the root
+    box's largest extent ``m * 2^e`` (0.5 <= m < 1), so the scaled extent is in [0.5, 1).
+
+    The rule of ``clbvh.service.twin.area_scale`` (the builder's area scale), clamped to
+    ``2^±126`` on both sides (area_scale caps only the upside; extents beyond 2^126 are
+    outside meshio's range anyway). 1 for an empty, flat-to-a-point or non-finite box.
+    """
+    lo = np.asarray(root_lo, dtype=np.float64)
+    hi = np.asarray(root_hi, dtype=np.float64)
+    extent = float(np.max(hi - lo)) if lo.size else 0.0
+    if not extent > 0.0 or not math.isfinite(extent):
+        return 1.0
+    _, exponent = math.frexp(extent)
+    return math.ldexp(1.0, max(-FRAME_SCALE_EXPONENT, min(-exponent, FRAME_SCALE_EXPONENT)))
+
+
+# --------------------------------------------------------------------------- zero area
+
+_U64 = 2.0**-53
+_SPLITTER = 134217729.0  # 2^27 + 1, Dekker's split of a double into two 26-bit halves
+
+
+def _two_sum(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Knuth's TwoSum: s = fl(a + b) and the exact error, a + b = s + e."""
+    s = a + b
+    bv = s - a
+    av = s - bv
+    return s, (a - av) + (b - bv)
+
+
+def _two_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Dekker's TwoProduct: p = fl(a * b) and the exact error (0 for float32 inputs, whose
+    products are exact in double; exact for doubles too unless |a|, |b| > 2^996 or the
+    product is near double's underflow)."""
+    p = a * b
+    c = _SPLITTER * a
+    ah = c - (c - a)
+    al = a - ah
+    c = _SPLITTER * b
+    bh = c - (c - b)
+    bl = b - bh
+    return p, ((ah * bh - p) + ah * bl + al * bh) + al * bl
+
+
+def _sum_is_zero(terms: list[np.ndarray]) -> np.ndarray:
+    """Whether the exact sum of the terms is 0, elementwise: Shewchuk's Grow-Expansion keeps
+    the running sum as a non-overlapping expansion, which is 0 iff every component is
+    (its largest non-zero component outweighs all the smaller ones together)."""
+    h: list[np.ndarray] = []
+    for q in terms:
+        for j in range(len(h)):
+            q, h[j] = _two_sum(q, h[j])
+        h.append(q)
+    return np.logical_and.reduce([x == 0 for x in h])
+
+
+def _orientation_is_zero(tri: np.ndarray, i: int, j: int) -> np.ndarray:
+    """Whether the triangles' projections onto the (i, j) plane have exactly zero signed
+    area: a_i b_j - a_j b_i + b_i c_j - b_j c_i + c_i a_j - c_j a_i == 0 (the cross product
+    component of the third axis, written without differences, which would round)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    pairs = ((a[:, i], b[:, j]), (b[:, i], c[:, j]), (c[:, i], a[:, j]),
+             (-a[:, j], b[:, i]), (-b[:, j], c[:, i]), (-c[:, j], a[:, i]))
+    products = [x * y for x, y in pairs]
+    # A cheap filter: the double sum is within 8u sum|p| (+ underflow) of the exact one, so
+    # a larger value is certainly non-zero; the rest goes through the exact expansion.
+    approx = products[0] + products[1] + products[2] + products[3] + products[4] + products[5]
+    magnitude = sum(np.abs(p) for p in products)
+    zero = np.abs(approx) <= 16.0 * _U64 * magnitude + 2.0**-1060
+    unsure = np.flatnonzero(zero)
+    if unsure.size:
+        terms = []
+        for x, y in pairs:
+            p, e = _two_product(x[unsure], y[unsure])
+            terms += [p, e]
+        zero[unsure] = _sum_is_zero(terms)
+    return zero
+
+
+def zero_area(triangles: np.ndarray) -> np.ndarray:
+    """Whether each triangle (..., 3, 3) has exactly zero area: its edge cross product
+    (b - a) x (c - a) is the zero vector (coincident or collinear vertices), decided exactly.
+
+    The cross product's components are the signed areas of the three axis-plane projections;
+    each is evaluated as a sum of six products of coordinates, made exact with TwoProduct
+    and summed exactly (:func:`_sum_is_zero`). Exact for float32 coordinates (the kernel's
+    ``zero_area`` computes the same predicate in double), so every implementation agrees.
+    """
+    tri = np.asarray(triangles, dtype=np.float64)
+    shape = tri.shape[:-2]
+    tri = tri.reshape(-1, 3, 3)
+    flat = np.ones(tri.shape[0], dtype=bool)
+    for i, j in ((1, 2), (2, 0), (0, 1)):  # x, y, z components of the cross product
+        todo = np.flatnonzero(flat)
+        if todo.size == 0:
+            break
+        flat[todo] = _orientation_is_zero(tri[todo], i, j)
+    return flat.reshape(shape)
+
 
 # --------------------------------------------------------------------------- ray setup
 
 
 def _prepare_rays(origins: np.ndarray, directions: np.ndarray,
-                  dtype: type = np.float64) -> dict[str, np.ndarray]:
+                  dtype: type = np.float64, scale: float = 1.0) -> dict[str, np.ndarray]:
     """Per-ray constants of both tests: flushed direction, slab reciprocals, shear.
+
+    ``scale`` (a power of two, see :func:`frame_scale`) multiplies the origins after their
+    rounding to ``dtype``, in ``dtype`` as the kernel does; an origin that overflows there
+    makes the ray invalid (it lies 2^24 scene sizes or more away: float32 cannot resolve the
+    scene from it anyway).
 
     The watertight test's permutation: ``kz`` is the axis of the largest |d| (first one on
     ties, like ``np.argmax`` and the kernel), ``kx``, ``ky`` follow cyclically and are
@@ -66,6 +203,9 @@ def _prepare_rays(origins: np.ndarray, directions: np.ndarray,
     d = np.array(directions, dtype=dtype, copy=True).reshape(-1, 3)
     if o.shape != d.shape:
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
+    if scale != 1.0:
+        with np.errstate(over="ignore"):
+            o = o * o.dtype.type(scale)
     d[np.abs(d) < _FLT_MIN] = 0
     one = d.dtype.type(1)
     rays = np.arange(o.shape[0])
@@ -113,13 +253,15 @@ def _slab_test(o: np.ndarray, inv_d: np.ndarray, zero: np.ndarray, lo: np.ndarra
     return t_near <= t_far_box, t_near
 
 
-def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray
-                ) -> np.ndarray:
+def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray,
+                triangles: np.ndarray) -> np.ndarray:
     """Woop-Benthin-Wald watertight test; ``t`` of the plane hit, ``inf`` for a miss.
 
     ``rel`` is (..., 3, 3): the triangle's vertices minus the ray origin, coordinates already
     permuted into the ray's (kx, ky, kz) frame; ``sx``, ``sy``, ``sz`` broadcast against
-    ``rel[..., 0, 0]``. No t-range check here: callers keep ``0 < t < t_far``.
+    ``rel[..., 0, 0]``. ``triangles`` are the same triangles as given (not translated, not
+    scaled; broadcastable to ``rel``): a hit on one of zero area (:func:`zero_area`) is a
+    miss. No t-range check here: callers keep ``0 < t < t_far``.
     """
     ax, ay, az = rel[..., 0, 0], rel[..., 0, 1], rel[..., 0, 2]
     bx, by, bz = rel[..., 1, 0], rel[..., 1, 1], rel[..., 1, 2]
@@ -150,9 +292,17 @@ def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray
     det = u + v + w
     # Step 4: the hit distance, interpolating the scaled z of the vertices.
     t_scaled = u * (sz * az) + v * (sz * bz) + w * (sz * cz)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t = t_scaled / det
-    return np.where(outside | (det == 0) | ~np.isfinite(t), np.inf, t)
+    t = np.where(outside | (det == 0) | ~np.isfinite(t), np.inf, t)
+    # Step 5: zero-area triangles have no inside; noise U, V, W of one sign are not a hit.
+    # Decided only for the (few) hits left, on the triangles as given.
+    hit = np.isfinite(t)
+    if hit.any():
+        flat = zero_area(np.broadcast_to(triangles, rel.shape)[hit])
+        if flat.any():
+            t[hit] = np.where(flat, np.inf, t[hit])
+    return t
 
 
 def _relative_vertices(triangles: np.ndarray, o: np.ndarray, perm: np.ndarray) -> np.ndarray:
@@ -190,8 +340,8 @@ def brute_force_closest_hit(triangles: np.ndarray, origins: np.ndarray,
     sx, sy, sz = (rays[k][live][:, None] for k in ("sx", "sy", "sz"))
     step = max(1, chunk_elements // live.size)
     for start in range(0, tris.shape[0], step):
-        rel = _relative_vertices(tris[None, start:start + step], o, perm)
-        t = _watertight(rel, sx, sy, sz)
+        chunk = tris[None, start:start + step]
+        t = _watertight(_relative_vertices(chunk, o, perm), sx, sy, sz, chunk)
         t = np.where(t > 0, t, np.inf)
         # argmin returns the first minimum: the lowest index wins ties within the chunk,
         # and the strict < below keeps the earlier chunk on ties across chunks.
@@ -220,8 +370,9 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
     ``tri_tests`` (triangle tests), both int64.
 
     ``dtype=np.float32`` runs every operation in float32 in the kernel's order (with its
-    double fallback for zero edge functions): the result is then the device's bit for bit,
-    which separates precision effects from traversal bugs in tests.
+    double fallback for zero edge functions), in the kernel's frame scaled by
+    :func:`frame_scale` of the root box: the result is then the device's bit for bit, which
+    separates precision effects from traversal bugs in tests.
     """
     dtype = np.dtype(dtype).type
     if dtype not in (np.float32, np.float64):
@@ -234,13 +385,23 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
     first = np.asarray(first, dtype=np.int64)
     count = np.asarray(count, dtype=np.int64)
     prim_index = np.asarray(prim_index, dtype=np.int64)
-    tris = np.asarray(triangles, dtype=dtype).reshape(-1, 3, 3)
+    tris = np.asarray(triangles, dtype=dtype).reshape(-1, 3, 3)  # as given: zero_area
+    # The kernel's frame (float32 only): positions times a power of two from the root box,
+    # in float32 like the kernel; distances in the frame are scale * t.
+    scale = frame_scale(lo_all[0], hi_all[0]) if dtype is np.float32 and left.size else 1.0
+    frame_tris = tris
+    if scale != 1.0:
+        s32 = np.float32(scale)
+        lo_all, hi_all, frame_tris = lo_all * s32, hi_all * s32, tris * s32
 
-    rays = _prepare_rays(origins, directions, dtype)
+    rays = _prepare_rays(origins, directions, dtype, scale)
     o, inv_d, zero, perm = rays["o"], rays["inv_d"], rays["zero"], rays["perm"]
     sx, sy, sz = rays["sx"], rays["sy"], rays["sz"]
     n_rays = o.shape[0]
     best_t = np.broadcast_to(np.asarray(t_max, dtype=dtype), (n_rays,)).copy()
+    if scale != 1.0:
+        with np.errstate(over="ignore"):
+            best_t *= dtype(scale)
     best_prim = np.full(n_rays, -1, dtype=np.int32)
     visits = np.zeros(n_rays, dtype=np.int64)
     tests = np.zeros(n_rays, dtype=np.int64)
@@ -298,9 +459,9 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
             seg_start = np.cumsum(n_tri) - n_tri
             slot = np.repeat(first[node_l] - seg_start, n_tri) + np.arange(pair_ray.size)
             prim = prim_index[slot]
-            rel = _relative_vertices(tris[prim], o[pair_ray][:, None, :],
+            rel = _relative_vertices(frame_tris[prim], o[pair_ray][:, None, :],
                                      perm[pair_ray][:, None, :])
-            t = _watertight(rel, sx[pair_ray], sy[pair_ray], sz[pair_ray])
+            t = _watertight(rel, sx[pair_ray], sy[pair_ray], sz[pair_ray], tris[prim])
             t = np.where((t > 0) & (t < best_t[pair_ray]), t, np.inf)
             seg_min = np.minimum.reduceat(t, seg_start) if t.size else t
             winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
@@ -322,7 +483,8 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
         live = live[node[live] >= 0]
 
     return {
-        "t": np.where(best_prim >= 0, best_t.astype(np.float64), np.inf),
+        # Back from the frame: dividing by a power of two is exact in float64.
+        "t": np.where(best_prim >= 0, best_t.astype(np.float64) / scale, np.inf),
         "prim": best_prim,
         "node_visits": visits,
         "tri_tests": tests,

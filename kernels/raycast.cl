@@ -32,6 +32,31 @@
 //    of defence the interval updates are written "a > b ? a : b", which keep the old bound
 //    when the new one is NaN (a NaN-propagating max would turn such a box into a miss).
 //
+//  * Zero-area triangles: for a ray through the supporting line of a collinear (or
+//    point-like) triangle, U, V, W are rounding noise around 0 that may share a sign, det
+//    is noise too and t = T / det lands anywhere on the ray. A triangle whose edge cross
+//    product is exactly zero has no area and is never hit: a hit the sign test accepts is
+//    dropped when zero_area() holds. zero_area() is an EXACT predicate on the triangle as
+//    given (double TwoSum expansions; see there), so the twin, which evaluates the same
+//    predicate differently, agrees with it. It runs only on accepted hits, not per test.
+//
+//  * Frame: the edge functions are products of two coordinates relative to the origin; in
+//    float32 they overflow beyond ~2^64 (meshio accepts coordinates up to 2^100) and lose
+//    their sign below ~1e-19 (products under FLT_MIN). So the query runs in a frame where
+//    positions (triangle vertices, node boxes, ray origins) and t_max are multiplied by
+//    `scale`, a power of two from the root box (client/intersect.py frame_scale: the root
+//    box's largest extent becomes [0.5, 1)). Directions are not scaled, so every distance
+//    in the frame is scale * t: out_t is in the frame and the host divides by scale in
+//    double (exact). Multiplying by a power of two is exact unless a value leaves the float32
+//    range, and keeping the products of scene-sized coordinates near 1 is what prevents
+//    that. The node boxes are scaled like the triangles (rather than running the slab test
+//    unscaled on the ray and converting best_t and the entry distances between frames at
+//    every box): then all distances -- slab entries on the stack, triangle t, best_t --
+//    live in one frame and compare directly, for 6 multiplies per box. Where a tiny bound
+//    of a large scene rounds into the subnormals, the rounding is monotone, so a scaled box
+//    still contains its scaled triangles (x <= y implies fl(x*s) <= fl(y*s)): the slab
+//    test stays conservative.
+//
 // Build with -cl-fp32-correctly-rounded-divide-sqrt (service/raycast.py does): the gamma
 // bound assumes correctly rounded 1/d, and OpenCL otherwise allows 2.5 ulp for division.
 //
@@ -66,23 +91,24 @@
 
 // Per-ray constants of both tests.
 typedef struct {
-    float o[3];      // origin
+    float o[3];      // origin, times the frame scale
     float d[3];      // direction, components below FLT_MIN flushed to 0
     float inv_d[3];  // 1/d (unused where d == 0)
     int kx, ky, kz;  // watertight permutation: kz = axis of max |d|
     float sx, sy, sz;  // watertight shear constants
+    float scale;     // the frame's power of two
 } Ray;
 
-// Conservative slab test of one node; returns whether the segment [0, t_far] touches the
-// box and writes the (clamped) entry distance.
+// Conservative slab test of one node (its box scaled into the frame); returns whether the
+// segment [0, t_far] touches the box and writes the (clamped) entry distance.
 static bool box_hit(__global const float* node_min, __global const float* node_max,
                     int node, const Ray* ray, float t_far, float* t_entry)
 {
     float t0 = 0.0f;
     float t1 = t_far;
     for (int a = 0; a < 3; ++a) {
-        const float lo = node_min[3 * node + a];
-        const float hi = node_max[3 * node + a];
+        const float lo = node_min[3 * node + a] * ray->scale;
+        const float hi = node_max[3 * node + a] * ray->scale;
         if (ray->d[a] == 0.0f) {
             // Parallel to this slab: in it for every t, or never.
             if (ray->o[a] < lo || ray->o[a] > hi)
@@ -107,16 +133,82 @@ static bool box_hit(__global const float* node_min, __global const float* node_m
     return true;
 }
 
-// Watertight ray-triangle test; returns t of the hit or INFINITY (no t-range check).
+#ifdef RAYCAST_HAS_FP64
+// Knuth's TwoSum: *s = fl(a + b), *e the exact error (a + b == *s + *e).
+static void two_sum(const double a, const double b, double* s, double* e)
+{
+    const double x = a + b;
+    const double bv = x - a;
+    const double av = x - bv;
+    *e = (a - av) + (b - bv);
+    *s = x;
+}
+
+// Whether p[0] + ... + p[5] == 0 exactly: Shewchuk's Grow-Expansion keeps the running sum as
+// a non-overlapping expansion h, which is 0 iff every component is (its largest non-zero
+// component outweighs all the smaller ones together).
+static bool sum6_is_zero(const double* p)
+{
+    double h[6];
+    for (int i = 0; i < 6; ++i) {
+        double q = p[i];
+        for (int j = 0; j < i; ++j)
+            two_sum(q, h[j], &q, &h[j]);
+        h[i] = q;
+    }
+    for (int i = 0; i < 6; ++i)
+        if (h[i] != 0.0)
+            return false;
+    return true;
+}
+#endif
+
+// Whether the triangle (as given, unscaled) has exactly zero area: (b - a) x (c - a) == 0.
+// Each cross product component is the signed area of a projection onto an axis plane,
+// a_i b_j - a_j b_i + b_i c_j - b_j c_i + c_i a_j - c_j a_i (no differences, which would
+// round); a product of two floats is exact in double, and the sum of the six is tested for
+// zero exactly. Without fp64, an approximation: the float cross product of the edges is
+// exactly zero (coincident vertices, collinear along an axis; not every collinear triangle).
+static bool zero_area(__global const float* tri)
+{
+    for (int k = 0; k < 3; ++k) {
+        const int i = k + 1 == 3 ? 0 : k + 1;
+        const int j = i + 1 == 3 ? 0 : i + 1;
+#ifdef RAYCAST_HAS_FP64
+        const double ai = tri[i], aj = tri[j], bi = tri[3 + i], bj = tri[3 + j],
+                     ci = tri[6 + i], cj = tri[6 + j];
+        double p[6];
+        p[0] = ai * bj;
+        p[1] = bi * cj;
+        p[2] = ci * aj;
+        p[3] = -(aj * bi);
+        p[4] = -(bj * ci);
+        p[5] = -(cj * ai);
+        if (!sum6_is_zero(p))
+            return false;
+#else
+        const float e1i = tri[3 + i] - tri[i], e1j = tri[3 + j] - tri[j];
+        const float e2i = tri[6 + i] - tri[i], e2j = tri[6 + j] - tri[j];
+        if (e1i * e2j - e1j * e2i != 0.0f)
+            return false;
+#endif
+    }
+    return true;
+}
+
+// Watertight ray-triangle test in the frame; returns t of the hit (scaled like every
+// distance in the frame) or INFINITY (no t-range check).
 static float triangle_hit(__global const float* tri, const Ray* ray)
 {
     const int kx = ray->kx, ky = ray->ky, kz = ray->kz;
-    // Step 1: vertices relative to the origin, in the ray's permuted frame.
-    const float a_x = tri[kx] - ray->o[kx], a_y = tri[ky] - ray->o[ky], a_z = tri[kz] - ray->o[kz];
-    const float b_x = tri[3 + kx] - ray->o[kx], b_y = tri[3 + ky] - ray->o[ky],
-                b_z = tri[3 + kz] - ray->o[kz];
-    const float c_x = tri[6 + kx] - ray->o[kx], c_y = tri[6 + ky] - ray->o[ky],
-                c_z = tri[6 + kz] - ray->o[kz];
+    const float s = ray->scale;
+    // Step 1: vertices in the frame relative to the origin, in the ray's permuted axes.
+    const float a_x = tri[kx] * s - ray->o[kx], a_y = tri[ky] * s - ray->o[ky],
+                a_z = tri[kz] * s - ray->o[kz];
+    const float b_x = tri[3 + kx] * s - ray->o[kx], b_y = tri[3 + ky] * s - ray->o[ky],
+                b_z = tri[3 + kz] * s - ray->o[kz];
+    const float c_x = tri[6 + kx] * s - ray->o[kx], c_y = tri[6 + ky] * s - ray->o[ky],
+                c_z = tri[6 + kz] * s - ray->o[kz];
     // Step 2: shear so the ray runs along +z through the 2D origin.
     const float ax = a_x - ray->sx * a_z, ay = a_y - ray->sy * a_z;
     const float bx = b_x - ray->sx * b_z, by = b_y - ray->sy * b_z;
@@ -142,7 +234,10 @@ static float triangle_hit(__global const float* tri, const Ray* ray)
     // Step 5: interpolate the scaled z of the vertices; t = T / det.
     const float t_scaled = u * (ray->sz * a_z) + v * (ray->sz * b_z) + w * (ray->sz * c_z);
     const float t = t_scaled / det;
-    return isfinite(t) ? t : INFINITY;
+    if (!isfinite(t))
+        return INFINITY;
+    // Step 6: a zero-area triangle has no inside, whatever the noise in U, V, W says.
+    return zero_area(tri) ? INFINITY : t;
 }
 
 __kernel void closest_hit(__global const float* node_min,
@@ -156,6 +251,7 @@ __kernel void closest_hit(__global const float* node_min,
                           __global const float* origins,
                           __global const float* directions,
                           __global const float* t_max,
+                          const float scale,
                           const int ray_count,
                           __global float* out_t,
                           __global int* out_prim,
@@ -170,8 +266,9 @@ __kernel void closest_hit(__global const float* node_min,
     // Step 1: ray setup (flush tiny components, reciprocals, watertight permutation/shear).
     Ray ray;
     bool valid = true;
+    ray.scale = scale;
     for (int a = 0; a < 3; ++a) {
-        ray.o[a] = origins[3 * r + a];
+        ray.o[a] = origins[3 * r + a] * scale;  // inf if it overflows: an invalid ray
         float d = directions[3 * r + a];
         d = fabs(d) < FLT_MIN ? 0.0f : d;
         ray.d[a] = d;
@@ -196,7 +293,7 @@ __kernel void closest_hit(__global const float* node_min,
     ray.sy = ray.d[ky] / ray.d[kz];
     ray.sz = 1.0f / ray.d[kz];
 
-    float best_t = t_max[r];
+    float best_t = t_max[r] * scale;  // in the frame, like every distance below
     int best_prim = -1;
     int visits = 0;
     int tests = 0;
@@ -261,7 +358,7 @@ __kernel void closest_hit(__global const float* node_min,
         }
     }
 
-    out_t[r] = best_prim >= 0 ? best_t : INFINITY;
+    out_t[r] = best_prim >= 0 ? best_t : INFINITY;  // in the frame: the host divides by scale
     out_prim[r] = best_prim;
     out_visits[r] = visits;
     out_tests[r] = tests;

@@ -9,7 +9,9 @@ The float64 twin of the kernel, and the brute-force reference, live in
 
 The device works in float32: origins and directions are rounded to float32 before the
 launch (the float64 twin sees the unrounded rays, so feed float32-representable rays when
-comparing the two ray by ray).
+comparing the two ray by ray). It traces in a frame scaled by a power of two from the root
+box (``frame_scale``, see kernels/raycast.cl), so 1e-25 and 2^99 scenes keep the edge
+functions inside float32's range; ``t`` comes back divided by that power of two, exactly.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..client.intersect import brute_force_closest_hit
+from ..client.intersect import brute_force_closest_hit, frame_scale
 from .device import Device, cl, default_device
 from .errors import DeviceError
 from .options import MAX_DEPTH
@@ -68,6 +70,10 @@ def closest_hit_device(result_or_arrays: object, triangles: np.ndarray, origins:
     if arrays["prim_index"].size and int(arrays["prim_index"].max()) >= tris.shape[0]:
         raise ValueError("prim_index refers to more triangles than were given")
     t_max_arr = np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, np.float32), (n_rays,)))
+    # The kernel's frame: positions times this power of two (the float32 twin's, from the
+    # same float32 root box).
+    scale = frame_scale(np.asarray(arrays["node_min"], np.float32).reshape(-1, 3)[0],
+                        np.asarray(arrays["node_max"], np.float32).reshape(-1, 3)[0])
 
     # Step 2: upload the tree, the triangles and the rays.
     mf = cl.mem_flags
@@ -96,7 +102,8 @@ def closest_hit_device(result_or_arrays: object, triangles: np.ndarray, origins:
     # A fresh kernel object per call: kernel arguments are state, calls may be concurrent.
     kernel = cl.Kernel(program, "closest_hit")
     try:
-        kernel(queue, (n_rays,), None, *inputs, np.int32(n_rays), *out_bufs)
+        kernel(queue, (n_rays,), None, *inputs, np.float32(scale), np.int32(n_rays),
+               *out_bufs)
         for host, buf in zip(outputs, out_bufs, strict=True):
             cl.enqueue_copy(queue, host, buf)
         queue.finish()
@@ -106,5 +113,6 @@ def closest_hit_device(result_or_arrays: object, triangles: np.ndarray, origins:
     if status.any():
         raise DeviceError(f"BVH deeper than the ray stack ({MAX_DEPTH} entries) for "
                           f"{int(np.count_nonzero(status))} rays", device=device.name)
-    out["t"] = t32.astype(np.float64)
+    # Out of the frame: a division by a power of two, exact in float64.
+    out["t"] = t32.astype(np.float64) / scale
     return out

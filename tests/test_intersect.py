@@ -17,6 +17,8 @@ from clbvh.client.intersect import (
     _watertight,
     brute_force_closest_hit,
     closest_hit,
+    frame_scale,
+    zero_area,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -225,6 +227,49 @@ def tangent_rays(triangles: np.ndarray, n: int = 200, seed: int = 3
     return v - 2.0 * tangent, tangent
 
 
+def zero_area_scene(n: int = 150, seed: int = 3) -> np.ndarray:
+    """Triangles without area, of every kind: segments on the x axis (the stress suite's
+    collinear line), exactly collinear lattice triangles in general directions
+    (a, a + e, a - 2e), coincident vertex pairs and single points."""
+    rng = np.random.default_rng(seed)
+    line = np.zeros((n, 3, 3))
+    line[:, :, 0] = np.sort(rng.uniform(-10, 10, (n, 3)), axis=1)
+    a = rng.integers(-50, 50, (n, 3)).astype(np.float64)
+    e = rng.integers(-6, 7, (n, 3)).astype(np.float64)
+    lattice = np.stack([a, a + e, a - 2 * e], axis=1) / 4
+    pair = rng.uniform(-10, 10, (n, 3, 3))
+    pair[:, 2] = pair[:, 0]
+    point = np.repeat(rng.uniform(-10, 10, (n // 4, 1, 3)), 3, axis=1)
+    return np.concatenate([line, lattice, pair, point]).astype(np.float32)
+
+
+def centroid_rays(triangles: np.ndarray, n: int, seed: int = 0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """float32-representable rays aimed from random directions at random triangles'
+    centroids: on a zero-area triangle they cross its supporting line (up to rounding),
+    where the sign test alone sees noise."""
+    rng = np.random.default_rng(seed)
+    target = triangles[rng.integers(0, len(triangles), n)].astype(np.float64).mean(axis=1)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = (target - u * rng.uniform(1, 30, (n, 1))).astype(np.float32).astype(np.float64)
+    d = (target - o).astype(np.float32).astype(np.float64)
+    return o, d
+
+
+def with_zero_area_third(triangles: np.ndarray, seed: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """A copy of a mesh with a third of its triangles made exactly zero-area (a repeated
+    vertex, or all three at one point); returns (triangles, mask of the degenerate ones)."""
+    rng = np.random.default_rng(seed)
+    tri = np.array(triangles, dtype=np.float32)
+    chosen = rng.permutation(len(tri))[: len(tri) // 3]
+    tri[chosen[::2], 1] = tri[chosen[::2], 0]
+    tri[chosen[1::2], 1:] = tri[chosen[1::2], :1]
+    flat = np.zeros(len(tri), dtype=bool)
+    flat[chosen] = True
+    return tri, flat
+
+
 # --------------------------------------------------------------------------- comparisons
 
 
@@ -238,7 +283,8 @@ def hits_within(triangles: np.ndarray, origins: np.ndarray, directions: np.ndarr
     for s in range(0, len(tris), step):
         rel = _relative_vertices(tris[None, s:s + step], rays["o"][:, None, None],
                                  rays["perm"][:, None, None])
-        t = _watertight(rel, rays["sx"][:, None], rays["sy"][:, None], rays["sz"][:, None])
+        t = _watertight(rel, rays["sx"][:, None], rays["sy"][:, None], rays["sz"][:, None],
+                        tris[None, s:s + step])
         counts += ((t > 0) & (t <= t_limit[:, None])).sum(axis=1)
     return np.where(rays["valid"], counts, 0)
 
@@ -541,3 +587,143 @@ def test_float32_mode_is_float32_and_close_to_float64() -> None:
     assert t_close(f32["t"][both], f64["t"][both], d[both], diameter_of(tris), 1e-5).all()
     with pytest.raises(ValueError, match="dtype"):
         twin(bvh, tris, o, d, dtype=np.float16)
+
+
+# --------------------------------------------------------------------------- zero-area triangles
+
+
+def exact_zero_area(tri: np.ndarray) -> bool:
+    """The reference: (b - a) x (c - a) == 0 in rational arithmetic."""
+    from fractions import Fraction
+
+    a, b, c = ([Fraction(float(x)) for x in v] for v in tri)
+    e1 = [b[i] - a[i] for i in range(3)]
+    e2 = [c[i] - a[i] for i in range(3)]
+    return all(e1[i] * e2[j] - e1[j] * e2[i] == 0 for i, j in ((1, 2), (2, 0), (0, 1)))
+
+
+def test_zero_area_is_exact() -> None:
+    """``zero_area`` against rational arithmetic: coincident and collinear vertices at every
+    exponent (each axis its own, 2^-140 .. 2^100), the same triangles nudged by one ulp
+    (tiny but non-zero area), random triangles, and float64 coordinates beyond float32."""
+    rng = np.random.default_rng(11)
+    n = 120
+    # Exactly collinear: a + k e with per-axis exponents far apart (a, e, c exact in float32).
+    exp = rng.integers(-140, 100, (n, 1, 3)).astype(np.float64)
+    m = rng.integers(-1000, 1000, (n, 1, 3))
+    step = rng.integers(-1000, 1000, (n, 1, 3))
+    k = np.array([0.0, 1.0, -3.0])[None, :, None]
+    collinear = ((m + k * step) * 2.0**exp).astype(np.float32)
+    nudged = collinear.copy()
+    axis = rng.integers(0, 3, n)
+    nudged[np.arange(n), 2, axis] = np.nextafter(nudged[np.arange(n), 2, axis], np.float32(1e30))
+    random = rng.normal(size=(n, 3, 3)).astype(np.float32) * np.float32(2.0**rng.integers(-60, 60))
+    sets = {"zero_area_scene": zero_area_scene(40), "collinear": collinear, "nudged": nudged,
+            "random": random}
+    # float64 coordinates (the float64 paths take them): 50-bit lattices and their nudges.
+    m64 = rng.integers(-(2**45), 2**45, (n, 1, 3))
+    step64 = rng.integers(-(2**45), 2**45, (n, 1, 3))
+    c64 = (m64 + k * step64) * 2.0**exp
+    n64 = c64.copy()
+    n64[np.arange(n), 1, axis] = np.nextafter(n64[np.arange(n), 1, axis], np.inf)
+    sets |= {"collinear64": c64, "nudged64": n64, "random64": rng.normal(size=(n, 3, 3))}
+    for name, tris in sets.items():
+        expected = np.array([exact_zero_area(t) for t in tris])
+        np.testing.assert_array_equal(zero_area(tris), expected, err_msg=name)
+    assert zero_area(collinear).all() and zero_area(c64).all()
+    # One ulp gives area (except where a = b already): the predicate is not a tolerance.
+    assert not zero_area(random).any() and zero_area(nudged).mean() < 0.1
+    assert zero_area(zero_area_scene(10)).all()
+    assert zero_area(np.stack([collinear[:6], nudged[:6]])).shape == (2, 6)
+
+
+def test_zero_area_triangles_never_hit() -> None:
+    """Rays through the supporting lines of zero-area triangles: the sign test alone sees
+    noise of one sign on hundreds of (ray, triangle) pairs; no traversal, no mode and no
+    brute force reports a hit."""
+    tris = zero_area_scene()
+    o, d = centroid_rays(tris, 400)
+    # Without the zero-area test (a stand-in triangle of area 1/2), noise passes the test.
+    for dtype in (np.float64, np.float32):
+        rays = _prepare_rays(o, d, dtype)
+        rel = _relative_vertices(tris[None].astype(dtype), rays["o"][:, None, None],
+                                 rays["perm"][:, None, None])
+        sx, sy, sz = (rays[key][:, None] for key in ("sx", "sy", "sz"))
+        stand_in = np.broadcast_to(single_triangle()[0], (1, len(tris), 3, 3))
+        noise = _watertight(rel, sx, sy, sz, stand_in)
+        assert (np.isfinite(noise) & (noise > 0)).sum() > 300, dtype
+        assert not np.isfinite(_watertight(rel, sx, sy, sz, tris[None])).any(), dtype
+    assert (brute_force_closest_hit(tris, o, d)["prim"] == -1).all()
+    bvh = median_bvh(tris)
+    for dtype in (np.float64, np.float32):
+        got = twin(bvh, tris, o, d, dtype=dtype)
+        assert (got["prim"] == -1).all() and not np.isfinite(got["t"]).any(), dtype
+        assert got["tri_tests"].sum() > len(o)  # the leaves were reached and tested
+
+
+def test_zero_area_third_of_a_sphere() -> None:
+    """A closed sphere with a third of its triangles collapsed (a repeated vertex or a
+    point; the mesh now has holes). Rays at the collapsed triangles' centroids (on the rims
+    of the holes) and at the others': hits land only on triangles with area, the twin equals
+    the brute force, and the float32 mode agrees with it on the rays at proper triangles."""
+    tris, flat = with_zero_area_third(icosphere())
+    np.testing.assert_array_equal(zero_area(tris), flat)
+    bvh = median_bvh(tris)
+    for rays_at in (flat, ~flat):
+        o, d = centroid_rays(tris[rays_at], 300, seed=2)
+        ref = brute_force_closest_hit(tris, o, d)
+        f64 = twin(bvh, tris, o, d)
+        f32 = twin(bvh, tris, o, d, dtype=np.float32)
+        for got in (ref, f64, f32):
+            hit = got["prim"] >= 0
+            assert hit.mean() > 0.3 and not flat[got["prim"][hit]].any()
+        hit = np.isfinite(ref["t"])
+        np.testing.assert_array_equal(f64["prim"] >= 0, hit)
+        np.testing.assert_allclose(f64["t"][hit], ref["t"][hit], rtol=1e-9)
+    close = t_close(f32["t"], ref["t"], d, diameter_of(tris), 1e-5)
+    assert hit.all() and close.mean() > 0.99
+
+
+# --------------------------------------------------------------------------- the float32 frame
+
+
+def test_frame_scale_is_the_area_scale() -> None:
+    """The frame's power of two is the builder's area scale (``twin.area_scale``) over
+    meshio's whole range, and clamps at 2^±126 beyond it."""
+    from clbvh.service.twin import area_scale
+
+    for extent in [2.0**-149, 1e-40, 1e-25, 2.0**-83, 0.75, 1.0, 3.0, 1e18, 2.0**99, 2.0**101]:
+        lo, hi = np.array([0.0, -extent / 4, 5.0]), np.array([extent, extent / 3, 5.0])
+        s = frame_scale(lo, hi)
+        assert s == area_scale(lo, hi), extent
+        assert 0.5 <= extent * s < 1.0 or extent < 2.0**-126
+    assert frame_scale(np.zeros(3), np.full(3, 2.0**127)) == 2.0**-126
+    assert frame_scale(np.zeros(3), np.zeros(3)) == 1.0
+    assert frame_scale(np.zeros(3), np.array([np.inf, 0, 0])) == 1.0
+
+
+@pytest.mark.parametrize("exponent", [-83, -60, 60, 99])
+def test_float32_mode_is_scale_free(exponent: int) -> None:
+    """The soup scaled by 2^k (k = -83: ~1e-25, where float32 products of coordinates fall
+    under FLT_MIN; k = 99: ~6e29, where they overflow), origins too, directions not: the
+    float32 mode traces the same frame, so prims and counters are those at unit scale and t
+    is scaled by exactly 2^k; the float64 mode scales exactly too (its range suffices)."""
+    k = 2.0**exponent
+    tris = soup(300)
+    big = (tris.astype(np.float64) * k).astype(np.float32)
+    np.testing.assert_array_equal(big.astype(np.float64), tris.astype(np.float64) * k)
+    bvh, big_bvh = median_bvh(tris), median_bvh(big)
+    for key in ("left", "first", "count", "prim_index"):
+        np.testing.assert_array_equal(big_bvh[key], bvh[key])
+    np.testing.assert_array_equal(big_bvh["node_min"], bvh["node_min"] * np.float32(k))
+    o, d = ray_set(tris, n=200, seed=8)
+    for dtype in (np.float32, np.float64):
+        for t_max in (np.inf, 1.5):
+            unit = twin(bvh, tris, o, d, dtype=dtype, t_max=t_max)
+            got = twin(big_bvh, big, o * k, d, dtype=dtype, t_max=t_max * k)
+            assert (unit["prim"] >= 0).sum() > 100
+            for key in ("prim", "node_visits", "tri_tests"):
+                np.testing.assert_array_equal(got[key], unit[key], err_msg=f"{dtype} {key}")
+            np.testing.assert_array_equal(got["t"], unit["t"] * k)
+    ref = brute_force_closest_hit(big, o * k, d)
+    np.testing.assert_array_equal(ref["prim"], brute_force_closest_hit(tris, o, d)["prim"])

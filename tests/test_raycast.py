@@ -263,6 +263,82 @@ def test_device_accepts_build_results_and_validates(device: object) -> None:
         closest_hit_device(bvh, tris, o, d[:-1], device=device)
 
 
+def test_device_zero_area_triangles_never_hit(device: object) -> None:
+    """Segments, collinear lattice triangles, repeated vertices and points, with rays
+    through their supporting lines (the sign test alone takes hundreds of the float32 noise
+    pairs for hits, see test_intersect): the device hits nothing, and is the float32 twin."""
+    tris = H.zero_area_scene()
+    o, d = H.centroid_rays(tris, 400)
+    bvh = H.median_bvh(tris)
+    got = closest_hit_device(bvh, tris, o, d, device=device)
+    assert (got["prim"] == -1).all() and not np.isfinite(got["t"]).any()
+    assert got["tri_tests"].sum() > len(o)
+    assert_bitwise_equal(got, H.twin(bvh, tris, o, d, dtype=np.float32))
+
+
+def test_device_zero_area_third_of_a_sphere(device: object) -> None:
+    """A third of a sphere's triangles collapsed, rays at every kind of centroid: hits only
+    on triangles with area, the brute force's up to grazing ties, bit for bit the twin."""
+    tris, flat = H.with_zero_area_third(H.icosphere())
+    bvh = H.median_bvh(tris)
+    for rays_at in (flat, ~flat):
+        o, d = H.centroid_rays(tris[rays_at], 300, seed=2)
+        got = closest_hit_device(bvh, tris, o, d, device=device)
+        hit = got["prim"] >= 0
+        assert hit.mean() > 0.3 and not flat[got["prim"][hit]].any()
+        assert_bitwise_equal(got, H.twin(bvh, tris, o, d, dtype=np.float32))
+    compare_hits(tris, o, d, got, brute_force_closest_hit(tris, o, d), rtol=1e-5)
+
+
+@pytest.mark.parametrize("exponent", [-83, 99])
+def test_device_is_scale_free(device: object, exponent: int) -> None:
+    """The soup and the sphere scaled by 2^-83 (~1e-25: float32 products of coordinates
+    under FLT_MIN) and 2^99 (~6e29, meshio's limit is 2^100: they overflow), origins too,
+    directions not: the same prims, node visits and triangle tests as at unit scale, t
+    scaled by exactly 2^k, with and without t_max; bit for bit the float32 twin; and the
+    float64 brute force's hits up to grazing ties."""
+    k = 2.0**exponent
+    for tris in (H.soup(300), H.icosphere()):
+        big = (tris.astype(np.float64) * k).astype(np.float32)
+        np.testing.assert_array_equal(big.astype(np.float64), tris.astype(np.float64) * k)
+        bvh, big_bvh = H.median_bvh(tris), H.median_bvh(big)
+        o, d = H.ray_set(tris, n=200, seed=8)
+        for t_max in (np.inf, 1.5):
+            unit = closest_hit_device(bvh, tris, o, d, device=device, t_max=t_max)
+            got = closest_hit_device(big_bvh, big, o * k, d, device=device, t_max=t_max * k)
+            assert (unit["prim"] >= 0).sum() > 100
+            for key in ("prim", "node_visits", "tri_tests"):
+                np.testing.assert_array_equal(got[key], unit[key], err_msg=key)
+            np.testing.assert_array_equal(got["t"], unit["t"] * k)
+            assert_bitwise_equal(got, H.twin(big_bvh, big, o * k, d, dtype=np.float32,
+                                             t_max=t_max * k))
+            ref = brute_force_closest_hit(big, o * k, d, t_max=t_max * k)
+            compare_hits(big, o * k, d, got, ref, rtol=1e-5)
+
+
+def test_device_at_1e_minus_25_and_far_origins(device: object) -> None:
+    """The sphere scaled by 1e-25 (not a power of two: a different mesh, so compared with
+    the brute force), rays of scene size; and rays whose origin is so far from a tiny
+    scene that it overflows in the frame: they miss without visits, like the twin."""
+    unit_tris = H.icosphere()
+    tris = (unit_tris.astype(np.float64) * 1e-25).astype(np.float32)
+    bvh = H.median_bvh(tris)
+    o, d = H.ray_set(unit_tris, n=300, seed=3)  # ray_set's sizes bottom out at 1e-3
+    o, d = (o * 1e-25).astype(np.float32).astype(np.float64), d * 1e-25
+    got = closest_hit_device(bvh, tris, o, d, device=device)
+    ref = brute_force_closest_hit(tris, o, d)
+    assert np.isfinite(ref["t"]).mean() > 0.3
+    ties = compare_hits(tris, o, d, got, ref, rtol=1e-5)
+    assert (ties["lost"] | ties["extra"] | ties["far"]).mean() < 0.01
+    assert_bitwise_equal(got, H.twin(bvh, tris, o, d, dtype=np.float32))
+    far_o = np.array([[1e20, 0.0, 0.0], [0.0, -3e-25, 0.0]])
+    far_d = np.array([[-1.0, 0.0, 0.0], [0.0, 1e-25, 0.0]])
+    got = closest_hit_device(bvh, tris, far_o, far_d, device=device)
+    assert got["node_visits"][0] == 0 and got["prim"][0] == -1
+    assert got["node_visits"][1] >= 1 and got["prim"][1] >= 0  # the same scene, near origin
+    assert_bitwise_equal(got, H.twin(bvh, tris, far_o, far_d, dtype=np.float32))
+
+
 # --------------------------------------------------------------------------- the engine's trees
 
 

@@ -156,9 +156,7 @@ def test_float64_traversal_of_the_tree_equals_brute_force(name: str, config: tup
     assert not bad.any(), f"{int(bad.sum())} rays differ: {cmp.describe(twin)}"
 
 
-DEVICE_MARKS = {name: pytest.mark.xfail(strict=True, reason=scene.reason)
-                for name, scene in SCENES.items() if not scene.ray_query_in_range}
-DEVICE_MARKS["collinear_line"] = pytest.mark.xfail(strict=True, reason=ZERO_AREA_REASON)
+DEVICE_MARKS = {"collinear_line": pytest.mark.xfail(strict=True, reason=ZERO_AREA_REASON)}
 
 
 @pytest.mark.parametrize(("name", "config"), scene_config_params(sorted(SCENES), DEVICE_MARKS))
@@ -178,7 +176,7 @@ def test_device_rays_match_brute_force(name: str, config: tuple[str, int]) -> No
     assert cmp.ambiguous.sum() <= 0.25 * cmp.rays, f"{int(cmp.ambiguous.sum())} ambiguous"
 
 
-BRUTE_MARKS = {"collinear_line": pytest.mark.xfail(strict=True, reason=ZERO_AREA_REASON)}
+BRUTE_MARKS: dict[str, pytest.MarkDecorator] = {}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[BRUTE_MARKS[n]] if n in BRUTE_MARKS
