@@ -59,7 +59,11 @@ def compile_options(bins: int) -> str:
 
 @dataclass
 class _Kernels:
-    """The build's kernels for one (device, bins) pair, built once and cached."""
+    """The build's kernels for one (device, bins) pair.
+
+    Programs are built once per device (``Device.program`` caches them); kernel objects are
+    made per thread, because a pyopencl launch sets the arguments and enqueues in two steps:
+    two threads sharing a kernel object would swap each other's buffers."""
 
     device: Device
     bins: int
@@ -70,7 +74,7 @@ class _Kernels:
         for source, names in _SOURCES.items():
             program = self.device.program(source, options)
             for name in names:
-                self.k[name] = getattr(program, name)
+                self.k[name] = cl.Kernel(program, name)
 
     def __getattr__(self, name: str) -> cl.Kernel:
         try:
@@ -91,18 +95,20 @@ _SOURCES = {
                  "sweep_mark", "sweep_count", "sweep_emit", "sweep_scatter", "sweep_copy_back"),
 }
 
-_kernel_cache: dict[tuple[int, int], _Kernels] = {}
-_kernel_cache_lock = threading.Lock()
+#: Per-thread kernel sets (entries die with their thread), keyed by (device, bins).
+_thread_kernels = threading.local()
 
 
 def kernels_for(device: Device, bins: int) -> _Kernels:
+    """This thread's kernels for ``device`` and ``bins`` (programs shared, built once)."""
+    cache: dict[tuple[int, int], _Kernels] = getattr(_thread_kernels, "cache", None) or {}
+    _thread_kernels.cache = cache
     key = (id(device), bins)
-    with _kernel_cache_lock:
-        kernels = _kernel_cache.get(key)
-        if kernels is None or kernels.device is not device:
-            kernels = _Kernels(device, bins)
-            _kernel_cache[key] = kernels
-        return kernels
+    kernels = cache.get(key)
+    if kernels is None or kernels.device is not device:
+        kernels = _Kernels(device, bins)
+        cache[key] = kernels
+    return kernels
 
 
 #: Work-group size of every parallel launch. PoCL compiles a kernel once per local size, so
