@@ -309,8 +309,8 @@ def render(data: dict[str, Any]) -> str:
                        "comparison uses the smaller meshes above instead.")
     notes = f"""* command: `{data['command']}`
 * clbvh code: {data['code']}
-* device: {data['device']}; default options (`BuildOptions()`) for every build, the TLAS with
-  `c_isect` = the BLAS's SAH cost (service/instancing.py)
+* device: {data['device']}; default options (`BuildOptions()`) for every build; the TLAS
+  with `c_isect` = the mean cost of entering an instance (`instancing.tlas_options`)
 * scene: the mesh once, {data['instances']:,} nodes sharing it, on a jittered
   {round(data['instances'] ** (1 / 3) + 0.5)}³ grid (spacing 1.5 mesh diagonals), random
   rotations, scales 0.6–1.4 (every 4th non-uniform); one GLB in memory, read by both modes
@@ -323,10 +323,16 @@ def render(data: dict[str, Any]) -> str:
 * **blob** = the wire answer (bvh2, or the "inst" container); **arrays** = node arrays,
   prim indices and instance records held; **peak RSS** = the child's `ru_maxrss` (parse,
   build and encode included), **over base** = minus its RSS after imports and warm-up
-* **SAH cost**: flattened, the tree's `sah_cost`; instanced, the two-level estimate (each
-  instance in a TLAS leaf charged its BLAS's cost), same constants — comparable, not equal
-  (the TLAS cannot split inside an instance, so overlapping instances cost more than a tree
-  over their triangles)
+* **SAH cost**: flattened, the tree's `sah_cost`; instanced, the two-level `sah_cost`
+  (`instancing.two_level_cost`: TLAS interior nodes at `c_trav`, each instance in a TLAS
+  leaf two box tests plus its BLAS's cost weighted by the chance that a ray through its
+  world box enters the BLAS root), same constants and the same uniform-ray model —
+  comparable (exact in that model for rotations and uniform scales, an estimate for the
+  non-uniformly scaled quarter)
+* **build (wall)** of a flattened mesh also holds the host work outside the device timer,
+  notably the engine's float64 statistics recomputation over every node
+  (`engine.finish_statistics`), so for millions of triangles it is well above the device
+  time (not broken down here)
 * machine load: start `{data['load_start']['uptime']}`, end `{data['load_end']['uptime']}`
   (2 cores shared with other engineers)
 """
@@ -344,7 +350,11 @@ def ray_note(data: dict[str, Any]) -> str:
             "`InstancedBVH.intersect` (TLAS, then each entered instance's BLAS) over the "
             "decoded container. Node visits count box tests (TLAS and BLAS). This measures "
             "the work the SAH costs above predict, and checks that both modes hit the same "
-            "rays at the same distances.\n\n")
+            "rays at the same distances. Two cautions: these are closest-hit queries that "
+            "stop early on rays that are not the SAH's uniform rays, so visits per ray need "
+            "not track the SAH cost; and the numpy query time of the instanced mode is "
+            "dominated by its Python loop over entered instances (one `closest_hit` call "
+            "each), not by traversal work.\n\n")
 
 
 def main() -> None:
@@ -358,6 +368,8 @@ def main() -> None:
     parser.add_argument("--code", default=None)
     parser.add_argument("--out", default=None)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--rerender", metavar="JSON",
+                        help="rewrite the .md next to this instancing.json, no builds")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--mesh", help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
@@ -367,6 +379,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.child:
         child(args)
+        return
+    if args.rerender:
+        source = Path(args.rerender)
+        data = json.loads(source.read_text())
+        title = "clbvh instanced vs flattened scenes"
+        report = write_report(source.with_suffix(".md"), title, [], preamble=render(data))
+        print(f"rewrote {report}")
         return
     if args.quick:
         args.repeats = 1

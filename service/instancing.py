@@ -209,13 +209,18 @@ def scene_instances(source: Any, format: str | None = None, *, dedupe: str = DEF
         baked.append(is_baked)
         return len(meshes) - 1
 
-    for node, name, transform, geometry in entries:
-        if not np.isfinite(transform).all():
-            raise NonFiniteCoordinates(f"the transform of node {node!r} is not finite",
-                                       format=format, node=node)
+    stack = np.stack([entry[2] for entry in entries])
+    finite = np.isfinite(stack).all(axis=(1, 2))
+    if not finite.all():  # refused even with drop_invalid: no triangle of it is usable
+        node = entries[int(np.flatnonzero(~finite)[0])][0]
+        raise NonFiniteCoordinates(f"the transform of node {node!r} is not finite",
+                                   format=format, node=node, instances=int((~finite).sum()))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.linalg.cond(stack[:, :3, :3])
+    invertible = np.isfinite(condition) & (condition <= MAX_CONDITION)
+    for (node, name, transform, geometry), keep in zip(entries, invertible, strict=True):
         linear = transform[:3, :3]
-        condition = float(np.linalg.cond(linear))
-        if math.isfinite(condition) and condition <= MAX_CONDITION:
+        if keep:
             if name not in by_name:
                 by_name[name] = add(_validated(geometry.vertices, geometry.faces, name, format,
                                                drop_invalid, max_triangles), name, False)
