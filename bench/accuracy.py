@@ -3,6 +3,10 @@
 For every mesh (default: the whole corpus) and every configuration, bins 2, 4, 8, 16, 32,
 64, 128, 256 (``method="binned"``) and ``method="sweep"`` (the exact greedy SAH):
 
+Bins are fixed (``adaptive_bins=False``: every node gets exactly ``bins``); the engine's
+default options (``bins=16`` as a per-node maximum, ``adaptive_bins=True``) are measured as
+one more point, "default".
+
 * build time: the engine's ``stats["build_seconds"]``, best of ``--repeats`` (3) after one
   untimed build (which compiles the configuration's programs);
 * error (1), the cost of binning: SAH cost (``stats["sah_cost"]``, float64) above the
@@ -107,7 +111,7 @@ def measure(mesh_name: str, tri: np.ndarray, config: str, options: Any, repeats:
     hits = closest_hit_device(result, tri, rays[0], rays[1], device=device)
     stats = result.stats
     return Point(mesh=mesh_name, triangles=int(tri.shape[0]), config=config,
-                 bins=options.bins if options.method == "binned" else None,
+                 bins=options.bins if config.startswith("bins=") else None,
                  build_seconds=timing.best, build_samples=timing.samples,
                  sah_cost=float(stats["sah_cost"]),
                  cost_error=float(stats["sah_cost_relative_error"]),
@@ -145,7 +149,8 @@ def plot(per_mesh: dict[str, list[Point]], baseline: str, out_dir: Path, repeats
     paths = []
     fig, ax = plt.subplots(figsize=(10, 6.5))
     for name, points in per_mesh.items():
-        ordered = sorted(points, key=lambda p: (p.bins is None, p.bins or 0))  # bins, sweep
+        ordered = sorted((p for p in points if p.config != "default"),
+                         key=lambda p: (p.bins is None, p.bins or 0))  # bins, then sweep
         x = [p.build_seconds * 1e3 for p in ordered]
         y = [p.cost_above * 100 for p in ordered]
         (line,) = ax.plot(x, y, "-", lw=1, alpha=0.7, label=name)
@@ -155,13 +160,18 @@ def plot(per_mesh: dict[str, list[Point]], baseline: str, out_dir: Path, repeats
             if p.bins in (2, 16, 256) or p.bins is None:
                 ax.annotate(p.config.replace("bins=", ""), (xi, yi), fontsize=6,
                             xytext=(3, 3), textcoords="offset points")
+        for p in points:
+            if p.config == "default":
+                ax.plot(p.build_seconds * 1e3, p.cost_above * 100, "*", ms=10,
+                        color=line.get_color(), mfc=line.get_color() if p.pareto else "white")
     ax.plot([], [], "ko", mfc="k", label="Pareto-optimal (per mesh)")
     ax.plot([], [], "ko", mfc="white", label="dominated")
     ax.plot([], [], "ks", mfc="white", label="exact sweep")
+    ax.plot([], [], "k*", ms=10, mfc="white", label="default options (adaptive bins ≤ 16)")
     ax.set_xscale("log")
     ax.set_xlabel(f"build time, ms (best of {repeats}, stats['build_seconds'])")
     ax.set_ylabel(f"SAH cost above {baseline}, %")
-    ax.set_title("clbvh: build time against the cost of binning (bins 2 … 256, then the sweep)")
+    ax.set_title("clbvh: build time against the cost of binning (fixed bins 2 … 256, sweep)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -283,11 +293,14 @@ def main(argv: list[str] | None = None) -> int:
     device = default_device()
     sweep = have_sweep()
     baseline = "sweep" if sweep else f"bins={FALLBACK_BINS}"
-    configs = [(f"bins={b}", BuildOptions(bins=b)) for b in bins]
+    # Fixed bin counts (adaptive_bins off: every node gets exactly ``bins``), the engine's
+    # default options (bins=16 as a per-node maximum, adaptive) for reference, the sweep.
+    configs = [(f"bins={b}", BuildOptions(bins=b, adaptive_bins=False)) for b in bins]
+    configs.append(("default", BuildOptions()))
     if sweep:
         configs.append(("sweep", BuildOptions(method="sweep")))
     elif FALLBACK_BINS not in bins:
-        configs.append((baseline, BuildOptions(bins=FALLBACK_BINS)))
+        configs.append((baseline, BuildOptions(bins=FALLBACK_BINS, adaptive_bins=False)))
     start = time.perf_counter()
     per_mesh: dict[str, list[Point]] = {}
     for path in meshes:

@@ -84,10 +84,9 @@ class Scene:
     #: Name of the scene this one is a scaled or shifted copy of: the SAH cost must match
     #: it within SCALE_COST_RTOL (only for exact-shape copies, i.e. scalings).
     same_cost_as: str | None = None
-    #: False when the float32 ray query is known to fail here (coordinate products outside
-    #: float32's range); the reason says why. The build is still checked in full.
-    ray_query_in_range: bool = True
-    reason: str = ""
+    #: The ray set must hit at least this fraction of its rays (a sanity check that the
+    #: comparison compared something); 0 where nothing can be hit.
+    min_hit_fraction: float = 0.1
 
 
 def icosphere(subdivisions: int) -> np.ndarray:
@@ -227,21 +226,11 @@ SIZES: dict[str, dict[str, int]] = {
               "line": 20_000, "thin": 20_000, "sphere": 5, "span": 2000, "tiny_sub": 5},
 }
 
-_OVERFLOW = ("raycast.cl forms products of two coordinates relative to the ray origin "
-             "(U = cx*by - cy*bx) in float32; beyond ~2^64 they overflow to inf and every "
-             "edge test fails, although meshio accepts coordinates up to 2^100")
-_UNDERFLOW = ("raycast.cl forms products of two coordinates relative to the ray origin in "
-              "float32; below ~1e-19 they fall under FLT_MIN (denormal or flushed), the "
-              "edge functions lose their sign and hits are lost or misplaced")
 
-
-def stress_scenes(size: str = "test", *, corpus_mesh: str = "bunny.ply",
-                  beyond_range: bool = True) -> list[Scene]:
-    """The stress scenes at ``size`` ("test" for CI, "bench" for the report).
-
-    ``beyond_range`` adds the scenes at scales where the float32 ray query is known to fail
-    (see :class:`Scene` ``ray_query_in_range``).
-    """
+def stress_scenes(size: str = "test", *, corpus_mesh: str = "bunny.ply") -> list[Scene]:
+    """The stress scenes at ``size`` ("test" for CI, "bench" for the report). The scales
+    1e-19, 1e-25 and 2^99 are beyond the brief's 1e-18 .. 1e18: they are where the float32
+    ray query used to fail (docs/ACCURACY.md, Findings)."""
     n = SIZES[size]
     base = icosphere(n["sphere"])
     tri1 = np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]]], dtype=np.float32)
@@ -257,7 +246,7 @@ def stress_scenes(size: str = "test", *, corpus_mesh: str = "bunny.ply",
         Scene("flat", flat_scene(n["grid"], n["loose"], seed=1),
               "a grid and random triangles, every z equal"),
         Scene("collinear_line", collinear_line(n["line"], seed=2),
-              "zero-area triangles, every vertex on the x axis"),
+              "zero-area triangles, every vertex on the x axis", min_hit_fraction=0.0),
         Scene("centroid_row", centroid_row(n["line"], seed=3),
               "proper triangles whose centroids all lie on one line"),
         Scene("needles", needles(n["thin"], seed=4),
@@ -271,11 +260,10 @@ def stress_scenes(size: str = "test", *, corpus_mesh: str = "bunny.ply",
                             f"the icosphere scaled by {label}", same_cost_as="unit_sphere"))
     scenes.append(Scene("sphere_x2^99", _scaled(base, 2.0**99),
                         "the icosphere scaled by 2^99 (meshio's limit is 2^100)",
-                        same_cost_as="unit_sphere", ray_query_in_range=False, reason=_OVERFLOW))
-    if beyond_range:
-        scenes.append(Scene("sphere_x1e-25", _scaled(base, 1e-25),
-                            "the icosphere scaled by 1e-25", same_cost_as="unit_sphere",
-                            ray_query_in_range=False, reason=_UNDERFLOW))
+                        same_cost_as="unit_sphere"))
+    for scale, label in ((1e-19, "1e-19"), (1e-25, "1e-25")):
+        scenes.append(Scene(f"sphere_x{label}", _scaled(base, scale),
+                            f"the icosphere scaled by {label}", same_cost_as="unit_sphere"))
     for shift, label in ((1e4, "1e4"), (1e5, "1e5"), (1e6, "1e6"), (1e7, "1e7")):
         scenes.append(Scene(f"sphere_at_{label}", _scaled(base, 1.0, shift),
                             f"the unit icosphere moved to ({label}, {label}, {label})"))
@@ -652,7 +640,8 @@ class SceneReport:
 
 
 def run_scene(scene: Scene, n_rays: int | None, device: Any, embree: bool,
-              unit_costs: dict[str, float]) -> SceneReport:
+              unit_costs: dict[str, float], budget: float = 1.2e7, most: int = 500,
+              least: int = 150) -> SceneReport:
     from clbvh.client.intersect import brute_force_closest_hit
     from clbvh.service.engine import build
     from clbvh.service.options import BuildOptions
@@ -661,7 +650,7 @@ def run_scene(scene: Scene, n_rays: int | None, device: Any, embree: bool,
     start = time.perf_counter()
     tri = scene.triangles
     report = SceneReport(scene)
-    count = n_rays if n_rays is not None else ray_count(tri.shape[0])
+    count = n_rays if n_rays is not None else ray_count(tri.shape[0], budget, most, least)
     o, d = make_rays(tri, count - count * 2 // 5, count * 2 // 5)
     ref = correct_reference(tri, o, d, brute_force_closest_hit(tri, o, d))
     report.rays, report.hits = int(o.shape[0]), int(np.isfinite(ref["t"]).sum())
@@ -710,6 +699,53 @@ def run_scene(scene: Scene, n_rays: int | None, device: Any, embree: bool,
     return report
 
 
+#: Scales of the range probe: the unit icosphere times each.
+PROBE_SCALES: tuple[tuple[float, str], ...] = (
+    (1e-25, "1e-25"), (1e-21, "1e-21"), (1e-20, "1e-20"), (1e-19, "1e-19"), (1e-18, "1e-18"),
+    (1e-15, "1e-15"), (1e-12, "1e-12"), (1e-9, "1e-9"), (1.0, "1"), (1e9, "1e9"),
+    (1e12, "1e12"), (1e13, "1e13"), (1e14, "1e14"), (1e15, "1e15"), (1e18, "1e18"),
+    (2.0**64, "2^64"), (2.0**66, "2^66"), (2.0**80, "2^80"), (2.0**99, "2^99"))
+
+
+def range_probe(device: Any, embree: bool, subdivisions: int = 3, n_rays: int = 300
+                ) -> str:
+    """Where each ray query works: the icosphere at every scale of PROBE_SCALES, rays aimed
+    at centroids (direction length ~ the scene's size), for the clbvh device query and for
+    Embree (also with unit-length directions, which Embree needs at small scales)."""
+    from clbvh.client.intersect import brute_force_closest_hit
+    from clbvh.service.engine import build
+    from clbvh.service.raycast import closest_hit_device
+
+    base = icosphere(subdivisions)
+    rows = []
+    for scale, label in PROBE_SCALES:
+        tri = _scaled(base, scale)
+        o, d = make_rays(tri, n_rays, 0, seed=3)
+        ref = correct_reference(tri, o, d, brute_force_closest_hit(tri, o, d))
+        result = build(tri, None, device)
+        ours = compare_hits(tri, o, d, closest_hit_device(result, tri, o, d, device=device), ref)
+        row: list[object] = [label, ours.hits, int(ours.lost.sum()), int(ours.phantom.sum()),
+                             f"{ours.max_rel_t_error:.1e}"]
+        if embree:
+            unit = (d / np.linalg.norm(d.astype(np.float64), axis=1, keepdims=True)
+                    ).astype(np.float32)
+            for dirs in (d, unit):
+                # Rescaling the direction rescales t; compare in the reference's units.
+                factor = np.linalg.norm(dirs.astype(np.float64), axis=1) / np.linalg.norm(
+                    d.astype(np.float64), axis=1)
+                hits = embree_hits(tri, o, dirs)
+                hits = {"t": hits["t"] * factor, "prim": hits["prim"]}
+                theirs = compare_hits(tri, o, d, hits, ref)
+                row += [int(theirs.lost.sum()), int(theirs.phantom.sum())]
+        rows.append(row)
+    header = ["scale", "rays hit (brute force)", "clbvh lost", "clbvh false",
+              "clbvh max rel t error"]
+    if embree:
+        header += ["Embree lost", "Embree false", "Embree lost (unit dirs)",
+                   "Embree false (unit dirs)"]
+    return markdown_table(header, rows)
+
+
 def _fmt(x: float) -> str:
     return "0" if x == 0 else f"{x:.1e}"
 
@@ -721,8 +757,6 @@ def stress_section(reports: list[SceneReport], size: str, elapsed: float) -> str
         sweep = r.cost.get("sweep/st256", math.nan)
         ok = "yes" if not r.invariants else f"**no** ({len(r.invariants)}/{r.builds})"
         misses = f"{r.lost}" if r.lost == 0 else f"**{r.lost}**"
-        if not r.scene.ray_query_in_range:
-            misses += " (known)"
         rows.append([r.scene.name, f"{r.scene.triangles.shape[0]:,}", ok, r.rays, r.hits,
                      misses, r.phantom, r.ambiguous, _fmt(r.max_rel_t_error),
                      f"{binned:.4f}", f"{sweep:.4f}", _fmt(r.cost_error),
@@ -744,8 +778,6 @@ def stress_section(reports: list[SceneReport], size: str, elapsed: float) -> str
         for r in failures:
             for text in r.invariants[:2] + r.examples:
                 lines.append(f"* `{r.scene.name}` {text}")
-            if r.scene.reason:
-                lines.append(f"  Cause: {r.scene.reason}.")
     return "\n".join(lines) + "\n"
 
 
@@ -768,7 +800,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--size", choices=sorted(SIZES), default="bench")
     parser.add_argument("--rays", type=int, default=None,
-                        help="rays per scene (default: by triangle count, 150..500)")
+                        help="rays per scene (default: by triangle count, see --ray-budget)")
+    parser.add_argument("--ray-budget", type=float, default=4e7,
+                        help="brute-force ray x triangle pairs per scene (default 4e7; the "
+                             "rays are clamped to 300..2000)")
+    parser.add_argument("--no-probe", action="store_true", help="skip the range probe")
     parser.add_argument("--no-embree", action="store_true")
     parser.add_argument("--scenes", default="", help="comma-separated scene names")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "ACCURACY.md")
@@ -786,7 +822,8 @@ def main(argv: list[str] | None = None) -> int:
     reports: list[SceneReport] = []
     unit_costs: dict[str, float] = {}
     for scene in scenes:
-        report = run_scene(scene, args.rays, device, not args.no_embree, unit_costs)
+        report = run_scene(scene, args.rays, device, not args.no_embree, unit_costs,
+                           args.ray_budget, 2000, 300)
         reports.append(report)
         print(f"{scene.name:22s} T={scene.triangles.shape[0]:7d} rays={report.rays} "
               f"hits={report.hits} lost={report.lost} false={report.phantom} "
@@ -797,6 +834,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{report.seconds:.1f}s", flush=True)
     section = stress_section(reports, args.size, time.perf_counter() - start)
     replace_section(args.out, "stress", section)
+    if not args.no_probe:
+        probe = range_probe(device, not args.no_embree)
+        print(probe)
+        replace_section(args.out, "range", probe)
     print(f"wrote the stress section of {args.out}")
     return 0
 

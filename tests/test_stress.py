@@ -19,7 +19,8 @@ Then: hypothesis-driven random meshes (invariants, cost sums, float64 traversal)
 outside meshio's range or non-finite (typed errors, ``drop_invalid``), and determinism
 (rebuilds, two fresh processes, two threads building at once on one device).
 
-Known failures are ``xfail(strict=True)`` with the cause; see docs/ACCURACY.md.
+The bugs this suite found (the ray query's float32 range, hits on zero-area triangles,
+concurrent builds on one device) are fixed; docs/ACCURACY.md describes them.
 """
 
 from __future__ import annotations
@@ -69,28 +70,19 @@ SCENES = {scene.name: scene for scene in S.stress_scenes("test")}
 #: (method, subtree_threshold) of the four builds of every scene.
 CONFIGS: list[tuple[str, int]] = list(S.CONFIGS)
 
-ZERO_AREA_REASON = (
-    "raycast.cl triangle_hit (and its float64 twin client/intersect.py _watertight) accept "
-    "zero-area triangles: for a ray crossing the supporting line of a collinear triangle, "
-    "U, V, W are rounding noise around 0 that may share a sign, det = U+V+W is a nonzero "
-    "noise value and t = T/det is arbitrary, so hits are reported at points far off the "
-    "triangle (e.g. at (-9.7, -7.4, -8.7) on a triangle lying on the x axis)")
-
-
 def config_id(config: tuple[str, int]) -> str:
     return f"{config[0]}-st{config[1]}"
 
 
-def scene_config_params(names: list[str], marks: dict[str, pytest.MarkDecorator] | None = None
-                        ) -> list[Any]:
+def scene_config_params(names: list[str]) -> list[Any]:
     params = []
     for name in names:
         for config in CONFIGS:
-            scene_marks = [] if marks is None or name not in marks else [marks[name]]
+            marks = []
             if config[0] == "sweep" and not HAVE_SWEEP:
-                scene_marks.append(pytest.mark.skip(
+                marks.append(pytest.mark.skip(
                     reason="clbvh.service.sweep (the sweep builder) is missing"))
-            params.append(pytest.param(name, config, marks=scene_marks,
+            params.append(pytest.param(name, config, marks=marks,
                                        id=f"{name}-{config_id(config)}"))
     return params
 
@@ -156,10 +148,7 @@ def test_float64_traversal_of_the_tree_equals_brute_force(name: str, config: tup
     assert not bad.any(), f"{int(bad.sum())} rays differ: {cmp.describe(twin)}"
 
 
-DEVICE_MARKS = {"collinear_line": pytest.mark.xfail(strict=True, reason=ZERO_AREA_REASON)}
-
-
-@pytest.mark.parametrize(("name", "config"), scene_config_params(sorted(SCENES), DEVICE_MARKS))
+@pytest.mark.parametrize(("name", "config"), scene_config_params(sorted(SCENES)))
 def test_device_rays_match_brute_force(name: str, config: tuple[str, int]) -> None:
     from clbvh.service.raycast import closest_hit_device
 
@@ -172,15 +161,12 @@ def test_device_rays_match_brute_force(name: str, config: tuple[str, int]) -> No
         f"({int(cmp.off_triangle.sum())} off their triangle) of {cmp.hits}: "
         f"{cmp.describe(got)}")
     # The comparison must have had something to compare, and excuses stay exceptions.
-    assert cmp.hits >= 0.1 * cmp.rays, f"only {cmp.hits} of {cmp.rays} rays hit"
+    assert cmp.hits >= SCENES[name].min_hit_fraction * cmp.rays, (
+        f"only {cmp.hits} of {cmp.rays} rays hit")
     assert cmp.ambiguous.sum() <= 0.25 * cmp.rays, f"{int(cmp.ambiguous.sum())} ambiguous"
 
 
-BRUTE_MARKS: dict[str, pytest.MarkDecorator] = {}
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=[BRUTE_MARKS[n]] if n in BRUTE_MARKS
-                                               else []) for n in sorted(SCENES)])
+@pytest.mark.parametrize("name", sorted(SCENES))
 def test_brute_force_hits_lie_on_their_triangles(name: str) -> None:
     """The float64 reference itself: every hit point on the triangle it names."""
     _, _, ref = rays(name)
@@ -369,7 +355,7 @@ from clbvh.service.result import ARRAY_NAMES
 spec = importlib.util.spec_from_file_location("stress", sys.argv[1])
 stress = importlib.util.module_from_spec(spec); sys.modules["stress"] = stress
 spec.loader.exec_module(stress)
-scenes = {s.name: s for s in stress.stress_scenes("test", beyond_range=False)}
+scenes = {s.name: s for s in stress.stress_scenes("test")}
 out = {}
 for name, method, threshold in json.loads(sys.argv[2]):
     r = build(scenes[name].triangles, BuildOptions(method=method, subtree_threshold=threshold))
@@ -406,7 +392,7 @@ from clbvh.service.result import ARRAY_NAMES
 spec = importlib.util.spec_from_file_location("stress", sys.argv[1])
 stress = importlib.util.module_from_spec(spec); sys.modules["stress"] = stress
 spec.loader.exec_module(stress)
-scenes = {s.name: s for s in stress.stress_scenes("test", beyond_range=False)}
+scenes = {s.name: s for s in stress.stress_scenes("test")}
 meshes = [scenes["size_span"].triangles, scenes["coplanar_copies"].triangles] * 2
 options = BuildOptions(method=sys.argv[2])
 device = default_device()
@@ -418,8 +404,8 @@ def digest(r):
     return h.hexdigest()
 
 expected = [digest(build(m, options, device)) for m in meshes]
-# Switch threads every microsecond: the interleavings a loaded machine produces now and
-# then (about 1 % of 4-thread rounds here) happen in every round.
+# Switch threads every microsecond: interleavings a loaded machine produces now and then
+# happen in every round.
 sys.setswitchinterval(1e-6)
 mismatches, errors = 0, []
 for _ in range(int(sys.argv[3])):
@@ -442,22 +428,13 @@ for _ in range(int(sys.argv[3])):
 print(json.dumps({"mismatches": mismatches, "errors": errors[:3]}))
 """
 
-THREAD_RACE_REASON = (
-    "service/builder.py kernels_for() shares one set of pyopencl Kernel objects per "
-    "(device, bins) between builds, and launch() sets a kernel's arguments and enqueues it "
-    "in two steps (Kernel.__call__); two threads building on the same device interleave "
-    "them, so a launch runs with the other build's buffers: wrong trees (e.g. 639 nodes "
-    "instead of 1035, or child indices past the end: IndexError in stats.node_depths) or a "
-    "crash (segfault, 'double free or corruption'). README promises byte-identical arrays "
-    "across threads; the scheduler avoids the race by running one build per device")
 
-
-@pytest.mark.xfail(strict=True, reason=THREAD_RACE_REASON)
 @pytest.mark.parametrize("method", ["binned", pytest.param("sweep", marks=[] if HAVE_SWEEP
                                     else [pytest.mark.skip(reason="no clbvh.service.sweep")])])
 def test_threads_building_at_once_on_one_device(method: str) -> None:
     """Four threads (two per mesh) build at once on the default device, 20 rounds, in a
-    child process (the race can crash it); every tree must equal the serial build."""
+    child process (a race can crash it); every tree must equal the serial build. With
+    kernel objects shared between threads (before 4351296) this crashed in every run."""
     child = subprocess.run([sys.executable, "-c", _RACE, str(REPO / "bench" / "stress.py"),
                             method, "20"], capture_output=True, text=True, timeout=300,
                            cwd=REPO)
