@@ -14,13 +14,27 @@
  */
 #include "common.h"
 
-inline int goes_left(int mode, int axis, int plane, int position, int first, int n,
-                     float4 lo, float4 hi, float4 c_lo, float4 c_hi, int adaptive) {
-    if (mode == MODE_MEDIAN) return position - first < n / 2;
-    int nb = bins_for(n, adaptive);
-    float lo_c = axis_of(c_lo, axis);
-    float k = bin_scale(axis_of(c_hi, axis) - lo_c, nb);
-    return bin_of(axis_of(box_centroid(lo, hi), axis), lo_c, k, nb) <= plane;
+/* The side test of one node, its loop invariants computed once. */
+typedef struct {
+    int median, first, half_n, axis, plane, nb;
+    float c_lo, k;
+} SideTest;
+
+inline SideTest side_test(int mode, int axis, int plane, int first, int n, float4 c_lo,
+                          float4 c_hi, int adaptive) {
+    SideTest t;
+    t.median = mode == MODE_MEDIAN;
+    t.first = first; t.half_n = n / 2;
+    t.axis = max(axis, 0); t.plane = plane;
+    t.nb = bins_for(n, adaptive);
+    t.c_lo = axis_of(c_lo, t.axis);
+    t.k = bin_scale(axis_of(c_hi, t.axis) - t.c_lo, t.nb);
+    return t;
+}
+
+inline int goes_left(const SideTest *t, int position, float4 centroid) {
+    if (t->median) return position - t->first < t->half_n;
+    return bin_of(axis_of(centroid, t->axis), t->c_lo, t->k, t->nb) <= t->plane;
 }
 
 inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }
@@ -110,12 +124,13 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
     float4 c_lo = node_clo[node], c_hi = node_chi[node];
     int to_left = first + chunk_left[c];
     int to_right = first + n_left + (chunk.y - first - chunk_left[c]);
+    SideTest test = side_test(mode, axis, plane, first, n, c_lo, c_hi, adaptive);
     float4 llo = empty_lo(), lhi = empty_hi(), lclo = empty_lo(), lchi = empty_hi();
     float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
     for (int j = chunk.y; j < chunk.z; ++j) {
         float4 lo = pos_lo[j], hi = pos_hi[j], cen = box_centroid(lo, hi);
         int to;
-        if (goes_left(mode, axis, plane, j, first, n, lo, hi, c_lo, c_hi, adaptive)) {
+        if (goes_left(&test, j, cen)) {
             to = to_left++;
             llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen);
         } else {
