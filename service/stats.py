@@ -35,10 +35,9 @@ def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, obj
     """The float64 statistics (README, "Statistics") of a tree."""
     from .twin import area_scale, half_area
 
-    lo = result.node_min.astype(np.float64)
-    hi = result.node_max.astype(np.float64)
+    lo, hi = result.node_min, result.node_max  # float32, widened inside half_area
     is_leaf = result.left < 0
-    scale = area_scale(lo[0], hi[0])
+    scale = area_scale(lo[0].astype(np.float64), hi[0].astype(np.float64))
     area = half_area(lo, hi, scale)
     root_area = float(area[0])
     if root_area == 0.0:

@@ -58,8 +58,11 @@ def area_scale(root_lo: np.ndarray, root_hi: np.ndarray) -> float:
 
 def half_area(lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
     """Half the surface area of boxes (..., 3) after scaling; empty boxes (lo > hi) give 0."""
-    d = np.maximum((hi - lo) * scale, 0.0)
-    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+    d = np.subtract(hi, lo, dtype=np.float64)
+    d *= scale
+    np.maximum(d, 0.0, out=d)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return x * y + y * z + z * x
 
 
 def bins_for(n: int, bins: int, adaptive: bool) -> int:
