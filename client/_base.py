@@ -310,6 +310,9 @@ class ClientCore:
         body = mesh_body(mesh)
         params = {**body.params, **option_params(options)}
         accept = "application/json" if stats_only else wire.BVH_MEDIA_TYPE
+        if not stats_only and options.get("instancing") in ("keep", "auto"):
+            # Asking for instancing: a scene may come back as a two-level container.
+            accept = f"{wire.INSTANCED_MEDIA_TYPE}, {wire.BVH_MEDIA_TYPE};q=0.9"
         return RequestSpec(
             "POST", "/v1/bvh", params=params,
             headers={"Content-Type": body.content_type, "Accept": accept},
@@ -364,6 +367,10 @@ class ClientCore:
     @staticmethod
     def parse_build(response: httpx.Response) -> BVH:
         media_type = _media_type(response)
+        if media_type == wire.INSTANCED_MEDIA_TYPE:
+            from .instanced import InstancedBVH
+
+            return InstancedBVH.from_bytes(response.content)  # type: ignore[return-value]
         if media_type not in (wire.BVH_MEDIA_TYPE, FILE_MEDIA_TYPE, ""):
             raise FormatError(
                 f"expected {wire.BVH_MEDIA_TYPE} from the service, got {media_type!r}"

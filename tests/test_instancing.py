@@ -24,7 +24,7 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
-from clbvh.client import BVH, FormatError, wire
+from clbvh.client import BVH, Client, FormatError, wire
 from clbvh.client.instanced import InstancedBVH as ClientInstancedBVH
 from clbvh.client.intersect import brute_force_closest_hit
 from clbvh.service.errors import NonFiniteCoordinates, OptionError
@@ -603,6 +603,15 @@ def test_service_end_to_end(built, glb, flat):
         body = stats.json()
         assert body["layout"] == "instanced" and body["instance_count"] == SPHERES + BOXES
         assert body["triangles_total"] == flat.shape[0]
+
+        # clbvh.client asks for the two-level container when instancing is requested.
+        glb_file = Path(tempfile.mkdtemp()) / "scene.glb"
+        glb_file.write_bytes(glb)
+        with Client(url, timeout=120.0) as client:
+            via_client = client.build(glb_file, instancing="keep")
+            assert isinstance(via_client, ClientInstancedBVH)
+            assert_same_arrays(via_client.tlas, built.tlas)
+            assert isinstance(client.build(glb_file, instancing="flatten"), BVH)
 
         refused = post(glb, wire.BVH_MEDIA_TYPE, instancing="keep")
         assert refused.status_code == 406, refused.text
