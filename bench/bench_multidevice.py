@@ -274,6 +274,16 @@ def measure(names: list[str], repeats: int, code_root: Path | None) -> dict[str,
     return runs
 
 
+def busy_processes(limit: int = 4) -> list[str]:
+    """The processes using the most CPU right now (``ps``), to show what else ran."""
+    try:
+        listing = subprocess.run(["ps", "-eo", "pcpu,args", "--sort=-pcpu"],
+                                 capture_output=True, text=True, check=False).stdout
+    except OSError:
+        return []
+    return [line.strip()[:120] for line in listing.splitlines()[1:limit + 1]]
+
+
 def _ms(seconds: float) -> str:
     return f"{1000 * seconds:.0f}"
 
@@ -345,10 +355,14 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
         ("Method", method_text(meta)),
     ]
     code = f" (`--code {meta['code']}`)" if meta["code"] else " (working tree)"
+    busy = "".join(
+        f"\n\nBusiest processes at {when}: " + "; ".join(f"`{p}`" for p in meta[key])
+        for when, key in (("start", "busy_start"), ("end", "busy_end")) if meta.get(key))
+    note = f"\n\n{meta['note']}" if meta.get("note") else ""
     preamble = (f"Commit `{meta['code_sha'][:12]}`{code}, {meta['time']}. Machine: "
                 f"{meta['load_start']['cpus']} CPUs, shared with other engineers.\n\n"
                 f"`uptime` at start: `{meta['load_start']['uptime']}`\n\n"
-                f"`uptime` at end: `{meta['load_end']['uptime']}`\n")
+                f"`uptime` at end: `{meta['load_end']['uptime']}`{busy}{note}\n")
     write_report(out / "multidevice.md", "Multi-device builds", sections, preamble)
     write_json(out / "multidevice.json", {"meta": meta, "runs": runs, "verdicts": verdicts})
     if plot:
@@ -384,6 +398,20 @@ def analysis(runs: dict[str, dict[str, Any]]) -> str:
             "ms) the shared path pays for the decomposition: the top phase stops at "
             "T/64-primitive tasks and downloads, each forest uploads the whole mesh again, "
             "and the stitch remaps every node on the host.")
+    def spread(samples: list[float]) -> float:
+        return max(samples) / min(samples)
+
+    spreads = {name: spread(r["latency"]["shared"]["samples"]) for name, r in runs.items()}
+    tp_spreads = {name: spread(r["throughput"]["round_seconds"]) for name, r in runs.items()}
+    if unshared:
+        spreads["unshared reference"] = spread(unshared["samples"])
+    parts.append(
+        "**Noise.** Slowest/fastest sample of the same build within this run: "
+        + ", ".join(f"{name} {x:.2f}×" for name, x in spreads.items())
+        + " (igea_loop1); " + ", ".join(f"{name} {x:.2f}×" for name, x in tp_spreads.items())
+        + " (throughput rounds). Differences between configurations smaller than that "
+        "spread are not significant; load averages above 2 on this 2-core machine mean "
+        "another process held a core for much of the run (see `uptime` above).")
     fraction = serial / total1
     expect = []
     for n in (4, 8):
@@ -431,7 +459,7 @@ def draw(runs: dict[str, dict[str, Any]], path: Path) -> None:
     left.bar(names, tps, color=["#777", "#2a7", "#27a"])
     left.axhline(tps[0] * THROUGHPUT_TARGET, ls=":", color="k", label="1.3× 1 device")
     left.set_ylabel(f"builds/s ({CONCURRENT}× {THROUGHPUT_MESH})")
-    left.legend()
+    left.legend(loc="lower right", fontsize=8)
     bottom = [0.0] * len(names)
     for phase, colour in (("top", "#c63"), ("forests", "#39c"), ("stitch", "#999")):
         values = [1000 * runs[n]["latency"]["shared"][phase] for n in names]
@@ -440,7 +468,7 @@ def draw(runs: dict[str, dict[str, Any]], path: Path) -> None:
     totals = [1000 * runs[n]["latency"]["shared"]["best_seconds"] for n in names]
     right.scatter(names, totals, color="k", zorder=3, label="wall (best)")
     right.set_ylabel(f"{LATENCY_MESH} shared build, ms")
-    right.legend()
+    right.legend(loc="lower left", fontsize=8, framealpha=0.9)
     for axis in (left, right):
         axis.tick_params(axis="x", labelsize=8)
     fig.tight_layout()
@@ -456,6 +484,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         "revision instead of the working tree")
     parser.add_argument("--configs", help="comma-separated subset of: " + ", ".join(CONFIGS))
     parser.add_argument("--no-plot", action="store_true")
+    parser.add_argument("--rerender", type=Path, metavar="MULTIDEVICE_JSON",
+                        help="rewrite the report (and plot) from a previous run's JSON, "
+                        "measuring nothing")
+    parser.add_argument("--note", help="a paragraph added under the header (e.g. what else "
+                        "ran on the machine)")
     parser.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
@@ -465,15 +498,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.worker is not None:
         Worker(args.worker).serve()
         return 0
+    if args.rerender is not None:
+        saved = json.loads(args.rerender.read_text(encoding="utf-8"))
+        if args.note:
+            saved["meta"]["note"] = args.note
+        for line in report(saved["runs"], saved["meta"], args.out, plot=not args.no_plot):
+            print(line)
+        return 0
     code_root, code_sha = (code_snapshot(args.code) if args.code else (None, ""))
     names = [n.strip() for n in args.configs.split(",")] if args.configs else list(CONFIGS)
     meta: dict[str, Any] = {"code": args.code or "", "repeats": args.repeats,
                             "git": git_state(("service", "kernels")),
                             "time": time.strftime("%Y-%m-%d %H:%M:%S %z"),
-                            "load_start": machine_load()}
+                            "load_start": machine_load(), "busy_start": busy_processes(),
+                            "note": args.note or ""}
     meta["code_sha"] = code_sha or meta["git"]["commit"]
     runs = measure(names, args.repeats, code_root)
-    meta["load_end"] = machine_load()
+    meta["load_end"], meta["busy_end"] = machine_load(), busy_processes()
     if set(names) != set(CONFIGS):
         print(json.dumps(runs, indent=1))
         return 0
