@@ -8,8 +8,9 @@
  *   partition_scatter per chunk: each primitive (index and box) to its side, in order,
  *                     into the tmp arrays, and the chunk's boxes and centroid boxes of
  *                     both sides;
- *   finish_children   per node: the fold of those chunk boxes into the child records;
- *   copy_back         per chunk: the tmp arrays back, for the next level.
+ *   finish_children   per node: the fold of those chunk boxes into the child records.
+ * Levels alternate between two position buffers (the scatter's source and target swap), so
+ * nothing is copied back; gather_index brings the odd buffer's leaves home at the end.
  * The boxes travel with the indices so that every later pass reads them sequentially.
  */
 #include "common.h"
@@ -110,6 +111,7 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
                                 __global const float4 *pos_hi, __global const int *chunk_left,
                                 __global int *idx_tmp, __global float4 *tmp_lo,
                                 __global float4 *tmp_hi, __global float4 *chunk_boxes) {
+    // idx/pos: this level's buffer; idx_tmp/tmp: the next level's.
     int c = get_global_id(0);
     if (c >= n_chunks) return;
     int4 chunk = chunks[c];
@@ -146,15 +148,15 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
     out[4] = rlo; out[5] = rhi; out[6] = rclo; out[7] = rchi;
 }
 
-__kernel void copy_back(__global const int4 *chunks, int n_chunks, __global const int *node_mode,
-                        __global const int *idx_tmp, __global const float4 *tmp_lo,
-                        __global const float4 *tmp_hi, __global int *idx,
-                        __global float4 *pos_lo, __global float4 *pos_hi) {
-    int c = get_global_id(0);
-    if (c >= n_chunks) return;
-    int4 chunk = chunks[c];
-    if (!is_split(node_mode[chunk.x])) return;
-    for (int j = chunk.y; j < chunk.z; ++j) {
-        idx[j] = idx_tmp[j]; pos_lo[j] = tmp_lo[j]; pos_hi[j] = tmp_hi[j];
-    }
+/* After the last level: every node that stopped at an odd depth (a leaf, or a small node
+ * whose subtree kernel worked in the odd buffer) has its primitive indices in buffer 1;
+ * copy them into buffer 0, the one the build downloads. One work-item per level node. */
+__kernel void gather_index(int n_level_nodes, __global const int *node_left,
+                           __global const uchar *node_odd, __global const int *node_first,
+                           __global const int *node_count, __global const int *idx_odd,
+                           __global int *idx_even) {
+    int i = get_global_id(0);
+    if (i >= n_level_nodes || node_left[i] >= 0 || !node_odd[i]) return;
+    int first = node_first[i];
+    for (int j = first; j < first + node_count[i]; ++j) idx_even[j] = idx_odd[j];
 }

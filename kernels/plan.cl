@@ -7,17 +7,22 @@
  * Nodes that will be partitioned get ceil(n / CHUNK) chunks (node, begin, end, bin_slot);
  * the chunks of binned nodes with more than one chunk also get consecutive bin slots
  * (bin_chunks' output rows; -1 elsewhere), so bin storage scales with n / CHUNK.
+ * node_odd[i]: a level's data lives in position buffer `odd` (the parity of the level's
+ * index in this build, which need not be its depth: forests start deeper) -- the partition
+ * scatters from one buffer into the other instead of copying back (see builder.py).
  * level[] = {begin, end, n_chunks, n_small, next_end}: plan_level moves [begin, end) on to
  * the level that allocate_children announced in next_end; the host reads it once per level.
  */
 #include "common.h"
 
-__kernel void plan_level(__global int *level, int depth, int subtree_threshold, int max_leaf,
+__kernel void plan_level(__global int *level, int depth, int odd, int subtree_threshold,
+                         int max_leaf,
                          __global const int *node_first, __global const int *node_count,
                          __global const float4 *node_clo, __global const float4 *node_chi,
                          __global int *node_mode, __global int *node_chunk_begin,
                          __global int *node_chunk_end, __global int4 *chunks,
-                         __global int *small_nodes, __global int *small_depth) {
+                         __global int *small_nodes, __global int *small_depth,
+                         __global uchar *node_odd) {
     int begin = level[1], end = level[4];
     level[0] = begin;
     level[1] = end;
@@ -38,6 +43,7 @@ __kernel void plan_level(__global int *level, int depth, int subtree_threshold, 
             mode = MODE_BIN;
         }
         node_mode[i] = mode;
+        node_odd[i] = odd;  // which of the two position buffers holds the node's data
         node_chunk_begin[i] = n_chunks;
         if (mode == MODE_BIN || mode == MODE_MEDIAN) {
             int first = node_first[i];

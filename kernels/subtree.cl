@@ -13,14 +13,15 @@
 #define STACK_SIZE (MAX_DEPTH + 2)
 
 __kernel void build_subtrees(__global const int *small_nodes, __global const int *small_depth,
+                             __global const uchar *node_odd,
                              int n_small, float area_scale,
                              float c_trav, float c_isect, int max_leaf, int adaptive,
                              __global const int *node_first, __global const int *node_count,
                              __global const float4 *node_lo, __global const float4 *node_hi,
                              __global const float4 *node_clo, __global const float4 *node_chi,
-                             __global int *idx, __global int *idx_tmp,
-                             __global float4 *pos_lo, __global float4 *pos_hi,
-                             __global float4 *tmp_lo, __global float4 *tmp_hi,
+                             __global int *idx_even, __global int *idx_odd,
+                             __global float4 *lo_even, __global float4 *hi_even,
+                             __global float4 *lo_odd, __global float4 *hi_odd,
                              __global float4 *t_lo, __global float4 *t_hi,
                              __global int *t_first, __global int *t_count, __global int *t_left,
                              __global int *subtree_size) {
@@ -28,6 +29,12 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
     if (k >= n_small) return;
     int root = small_nodes[k];
     int root_first = node_first[root];
+    // The node's data is in the buffer its level used (node_odd); the other one is scratch.
+    int odd = node_odd[root];
+    __global int *idx = odd ? idx_odd : idx_even;
+    __global int *idx_tmp = odd ? idx_even : idx_odd;
+    __global float4 *pos_lo = odd ? lo_odd : lo_even, *pos_hi = odd ? hi_odd : hi_even;
+    __global float4 *tmp_lo = odd ? lo_even : lo_odd, *tmp_hi = odd ? hi_even : hi_odd;
     int base = 2 * root_first;  // scratch slots of this subtree
     t_lo[base] = node_lo[root]; t_hi[base] = node_hi[root];
     t_first[base] = root_first; t_count[base] = node_count[root];

@@ -12,7 +12,8 @@ One level (kernels in ``kernels/``, one concern per file):
 4. ``allocate_children`` children numbered in level order (deterministic)
 5. ``emit_offsets``      per-node scan of the chunks' left counts, read off the bins
 6. ``partition_scatter`` the stable partition, with per-chunk child boxes
-7. ``finish_children``   child records from those boxes; ``copy_back`` for the next level
+7. ``finish_children``   child records from those boxes; the next level reads the
+                         scatter's target (two position buffers alternate by depth parity)
 
 After the last level, ``build_subtrees`` finishes every deferred small node in one launch,
 ``place_subtrees``/``relocate_subtrees`` append them, and ``node_sums``/``fold_sums`` reduce
@@ -88,7 +89,7 @@ _SOURCES = {
     "plan.cl": ("plan_level", "allocate_children"),
     "binning.cl": ("bin_chunks",),
     "split.cl": ("evaluate_splits",),
-    "partition.cl": ("emit_offsets", "partition_scatter", "finish_children", "copy_back"),
+    "partition.cl": ("emit_offsets", "partition_scatter", "finish_children", "gather_index"),
     "subtree.cl": ("build_subtrees", "place_subtrees", "relocate_subtrees"),
     "stats.cl": ("node_sums", "fold_sums"),
     "sweep.cl": ("sweep_chunk_boxes", "sweep_node_scan", "sweep_chunk_eval", "sweep_decide",
@@ -222,6 +223,7 @@ class DeviceBuild:
         self.node_axis, self.node_plane = ints(capacity), ints(capacity)
         self.node_chunk_begin, self.node_chunk_end = ints(capacity), ints(capacity)
         self.node_n_left = ints(capacity)
+        self.node_odd = self.buffer(capacity)
         self.small_nodes, self.small_depth = ints(n_tri), ints(n_tri)
         self.level_host = np.array([0, 0, 0, 0, n_roots, 0, 0, 0], dtype=_I32)
         self.level = self.upload(self.level_host)
@@ -252,6 +254,12 @@ class DeviceBuild:
         self.chunk_capacity = 0
         self.chunks: cl.Buffer | None = None
 
+    def position_buffers(self, odd: int) -> tuple[tuple[cl.Buffer, ...], tuple[cl.Buffer, ...]]:
+        """((idx, lo, hi) of position buffer ``odd``, those of the other one)."""
+        even_set = (self.idx, self.prim_lo, self.prim_hi)
+        odd_set = (self.idx_tmp, self.tmp_lo, self.tmp_hi)
+        return (odd_set, even_set) if odd else (even_set, odd_set)
+
     # Buffer helpers.
     def buffer(self, nbytes: int) -> cl.Buffer:
         return cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, max(int(nbytes), 16))
@@ -273,6 +281,7 @@ class DeviceBuild:
         Nodes of at most ``defer_threshold`` primitives (default: the method's subtree
         threshold) are deferred; ``depth_offset`` is the depth of the roots."""
         kern, queue, options = self.kern, self.queue, self.options
+        self.method = method
         threshold = _I32(method.subtree_threshold if defer_threshold is None
                          else defer_threshold)
         max_leaf = _I32(options.max_leaf_size)
@@ -288,10 +297,12 @@ class DeviceBuild:
                 self.chunk_capacity = max(max_next_chunks, 2 * self.chunk_capacity)
                 self.chunks = self.buffer(16 * self.chunk_capacity)
                 method.grow(self.chunk_capacity)
-            launch(kern.plan_level, queue, 1, self.level, _I32(depth), threshold, max_leaf,
+            odd = (depth - depth_offset) & 1  # levels alternate between two position buffers
+            launch(kern.plan_level, queue, 1, self.level, _I32(depth), _I32(odd), threshold,
+                   max_leaf,
                             self.node_first, self.node_count, self.node_clo, self.node_chi,
                             self.node_mode, self.node_chunk_begin, self.node_chunk_end,
-                            self.chunks, self.small_nodes, self.small_depth)
+                            self.chunks, self.small_nodes, self.small_depth, self.node_odd)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             begin, end = int(self.level_host[0]), int(self.level_host[1])
             n_chunks = int(self.level_host[2])
@@ -299,7 +310,7 @@ class DeviceBuild:
                 break
             if depth >= MAX_DEPTH:  # cannot happen: index splits end every branch before this
                 raise DeviceError("tree depth limit exceeded", device=self.device.name)
-            method.split_level(end - begin, n_chunks)
+            method.split_level(end - begin, n_chunks, odd)
             # Next level: two children per splitting node, each at most its parent's chunks + 1.
             max_next_chunks = self.n_bound_chunks + 2 * n_chunks + 1
             depth += 1
@@ -312,6 +323,7 @@ class DeviceBuild:
         leaf holding its whole range until its subtree replaces it."""
         n_level_nodes = int(self.level_host[1])
         n_small = int(self.level_host[3])
+        self.method.finish()
         self.phases["subtrees"] = 0.0
         deferred = np.empty(n_small, dtype=_I32)
         depths = np.empty(n_small, dtype=_I32)
@@ -334,7 +346,8 @@ class DeviceBuild:
             t_first, t_count, t_left = ints(2 * n_tri), ints(2 * n_tri), ints(2 * n_tri)
             subtree_size, subtree_offset = ints(n_small), ints(n_small)
             ns = _I32(n_small)
-            launch(kern.build_subtrees, queue, n_small, self.small_nodes, self.small_depth, ns,
+            launch(kern.build_subtrees, queue, n_small, self.small_nodes, self.small_depth,
+                   self.node_odd, ns,
                                 scale, _F32(options.c_trav), _F32(options.c_isect),
                                 _I32(options.max_leaf_size), _I32(options.adaptive_bins),
                                 self.node_first, self.node_count,
@@ -343,6 +356,7 @@ class DeviceBuild:
                                 self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi, t_lo,
                                 t_hi, t_first, t_count,
                                 t_left, subtree_size)
+            self.method.finish()
             launch(kern.place_subtrees, queue, 1, self.level, ns, _I32(n_level_nodes),
                                 subtree_size, subtree_offset)
             launch(kern.relocate_subtrees, queue, n_small, self.small_nodes, ns, subtree_size,
@@ -351,6 +365,8 @@ class DeviceBuild:
                                    self.node_count, self.node_left)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             n_nodes = int(self.level_host[5])
+        else:
+            self.method.finish()
         self.phases["subtrees"] = time.perf_counter() - t_sub
 
         return self._download(n_nodes, n_small)
@@ -430,8 +446,12 @@ class LevelMethod:
     def grow(self, chunk_capacity: int) -> None:
         """Reallocate per-chunk buffers for ``chunk_capacity`` chunks."""
 
-    def split_level(self, n_level: int, n_chunks: int) -> None:
+    def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
+        """Split the planned level; its data is in position buffer ``odd`` (0 or 1)."""
         raise NotImplementedError
+
+    def finish(self) -> None:
+        """Work after the last level, before the deferred subtrees are relocated."""
 
 
 class BinnedLevels(LevelMethod):
@@ -448,22 +468,23 @@ class BinnedLevels(LevelMethod):
         self.chunk_left = self.b.ints(chunk_capacity)
         self.chunk_boxes = self.b.float4s(8 * chunk_capacity)
 
-    def split_level(self, n_level: int, n_chunks: int) -> None:
+    def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
         b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
         adaptive = _I32(o.adaptive_bins)
+        # This level's data is in buffer `odd`; the scatter fills the other one for the next
+        # level (no copy back).
+        (idx, lo, hi), (to_idx, to_lo, to_hi) = b.position_buffers(odd)
         if n_chunks:
             nc = _I32(n_chunks)
             # 2. Bin counting of nodes spread over several chunks.
             launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_count, adaptive, b.node_clo,
-                   b.node_chi,
-                   b.prim_lo, b.prim_hi, self.chunk_bins, nc)
+                   b.node_chi, lo, hi, self.chunk_bins, nc)
             # 3. Split evaluation: prefix scans, arg-min, leaf decision.
             launch(kern.evaluate_splits, queue, n_level, b.level, b.scale, _F32(o.c_trav),
-                                 _F32(o.c_isect), _I32(o.max_leaf_size), adaptive, b.node_mode,
-                                 b.node_axis, b.node_plane, b.node_chunk_begin,
-                                 b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
-                                 b.node_hi, b.node_clo, b.node_chi, b.prim_lo, b.prim_hi,
-                                 b.chunks, self.chunk_bins, b.node_n_left)
+                   _F32(o.c_isect), _I32(o.max_leaf_size), adaptive, b.node_mode, b.node_axis,
+                   b.node_plane, b.node_chunk_begin, b.node_chunk_end, b.node_first,
+                   b.node_count, b.node_lo, b.node_hi, b.node_clo, b.node_chi, lo, hi, b.chunks,
+                   self.chunk_bins, b.node_n_left)
         # 4. Children numbered in level order.
         launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
         if n_chunks:
@@ -473,13 +494,18 @@ class BinnedLevels(LevelMethod):
                    self.chunk_bins, b.node_first, b.node_count, b.node_n_left, self.chunk_left)
             launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
                    b.node_axis, b.node_plane, b.node_first, b.node_left, b.node_count,
-                   b.node_n_left, b.node_clo, b.node_chi, b.idx, b.prim_lo, b.prim_hi,
-                   self.chunk_left, b.idx_tmp, b.tmp_lo, b.tmp_hi, self.chunk_boxes)
+                   b.node_n_left, b.node_clo, b.node_chi, idx, lo, hi, self.chunk_left,
+                   to_idx, to_lo, to_hi, self.chunk_boxes)
             launch(kern.finish_children, queue, n_level, b.level, b.node_mode, b.node_left,
                    b.node_chunk_begin, b.node_chunk_end, b.node_lo, b.node_hi, b.node_clo,
                    b.node_chi, self.chunk_boxes)
-            launch(kern.copy_back, queue, n_chunks, b.chunks, nc, b.node_mode, b.idx_tmp,
-                   b.tmp_lo, b.tmp_hi, b.idx, b.prim_lo, b.prim_hi)
+
+    def finish(self) -> None:
+        """Bring the indices of nodes that stopped at an odd depth into buffer 0."""
+        b = self.b
+        n_level_nodes = int(b.level_host[1])
+        launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes), b.node_left,
+               b.node_odd, b.node_first, b.node_count, b.idx_tmp, b.idx)
 
 
 def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:

@@ -55,7 +55,7 @@ class SweepLevels(LevelMethod):
         self.chunk_left = b.ints(3 * chunk_capacity)
         self.chunk_boxes = b.float4s(8 * chunk_capacity)
 
-    def split_level(self, n_level: int, n_chunks: int) -> None:
+    def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
         b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
         nt = _I32(b.n_tri)
         if n_chunks:

@@ -110,6 +110,17 @@ def dev(device: Device) -> Dev:
     return Dev(device)
 
 
+def even_odd_buffers(dev: Dev, idx: Any, pos_lo: Any, pos_hi: Any, n_tri: int
+                     ) -> dict[str, Any]:
+    """build_subtrees' two position buffers: the data in the even one (node_odd = 0 for
+    every node), scratch in the odd one."""
+    return {"node_odd": dev.buf(np.zeros(4 * n_tri + 16, np.uint8)), "idx_even": idx,
+            "lo_even": pos_lo, "hi_even": pos_hi,
+            "idx_odd": dev.buf(np.zeros(n_tri, I32)),
+            "lo_odd": dev.buf(np.zeros((n_tri, 4), F32)),
+            "hi_odd": dev.buf(np.zeros((n_tri, 4), F32))}
+
+
 def float4(xyz: np.ndarray) -> np.ndarray:
     out = np.zeros((xyz.shape[0], 4), dtype=F32)
     out[:, :3] = xyz
@@ -782,25 +793,26 @@ def test_finish_children(dev: Dev, partition_case: PartitionCase) -> None:
             assert np.array_equal(got["node_chi"][node], cen[m].max(0))
 
 
-def test_copy_back(dev: Dev, partition_case: PartitionCase) -> None:
-    case, lev = partition_case, partition_case.lev
-    n_chunks, n_tri = len(case.chunks), lev.lo.shape[0]
-    want_idx, want_lo, want_hi = stable_partition(case)
-    # tmp arrays: the partition inside splitting nodes, garbage elsewhere (must not be copied).
-    split = split_positions(case)
-    tmp_idx = np.where(split, want_idx, SENTINEL_INT).astype(I32)
-    tmp_lo = np.where(split[:, None], float4(want_lo), SENTINEL_FLOAT).astype(F32)
-    tmp_hi = np.where(split[:, None], float4(want_hi), SENTINEL_FLOAT).astype(F32)
-    idx = dev.buf(case.idx)
-    pos_lo, pos_hi = dev.buf(float4(lev.lo)), dev.buf(float4(lev.hi))
-    dev.call(case.bins, "copy_back", n_chunks, chunks=dev.buf(case.chunks),
-             n_chunks=I32(n_chunks), node_mode=dev.buf(case.modes), idx_tmp=dev.buf(tmp_idx),
-             tmp_lo=dev.buf(tmp_lo), tmp_hi=dev.buf(tmp_hi), idx=idx, pos_lo=pos_lo,
-             pos_hi=pos_hi)
-    assert np.array_equal(dev.read(idx, case.idx), want_idx)
-    assert np.array_equal(dev.read(pos_lo, np.zeros((n_tri, 4), F32))[:, :3], want_lo)
-    assert np.array_equal(dev.read(pos_hi, np.zeros((n_tri, 4), F32))[:, :3], want_hi)
-    assert not np.array_equal(want_idx, case.idx)  # the partition did move something
+def test_gather_index() -> None:
+    """gather_index copies the odd buffer's indices home for nodes that stopped at an odd
+    level (leaves and small nodes: left = -1), and leaves interior and even nodes alone."""
+    device = default_device()
+    dev = Dev(device)
+    n_tri = 40
+    # Five level nodes: 0 interior (odd), 1 leaf even [0, 10), 2 leaf odd [10, 22),
+    # 3 small odd [22, 40), 4 interior even.
+    node_left = ints([3, -1, -1, -1, 5])
+    node_odd = np.array([1, 0, 1, 1, 0], np.uint8)
+    node_first = ints([0, 0, 10, 22, 0])
+    node_count = ints([0, 10, 12, 18, 0])
+    odd_idx = np.arange(1000, 1000 + n_tri, dtype=I32)
+    even = dev.buf(np.full(n_tri, SENTINEL_INT, I32))
+    dev.call(16, "gather_index", 5, n_level_nodes=I32(5), node_left=dev.buf(node_left),
+             node_odd=dev.buf(node_odd), node_first=dev.buf(node_first),
+             node_count=dev.buf(node_count), idx_odd=dev.buf(odd_idx), idx_even=even)
+    got = dev.read(even, np.zeros(n_tri, I32))
+    assert np.all(got[:10] == SENTINEL_INT)  # even leaf: already home
+    assert np.array_equal(got[10:], odd_idx[10:])  # odd leaf and odd small node
 
 
 # -- plan.cl ------------------------------------------------------------------------------
@@ -829,12 +841,16 @@ def test_plan_level_and_allocate_children(dev: Dev, depth: int) -> None:
     c_begin, c_end = (dev.buf(np.zeros(n_nodes, I32)) for _ in range(2))
     chunks = dev.buf(np.zeros((64, 4), I32))
     small_nodes, small_depth = (dev.buf(np.full(16, SENTINEL_INT, I32)) for _ in range(2))
-    dev.call(16, "plan_level", 1, level=level, depth=I32(depth),
+    node_odd = dev.buf(np.full(n_nodes, 7, np.uint8))
+    dev.call(16, "plan_level", 1, level=level, depth=I32(depth), odd=I32(depth & 1),
              subtree_threshold=I32(threshold), max_leaf=I32(max_leaf),
              node_first=dev.buf(first), node_count=dev.buf(count), node_clo=dev.buf(clo),
              node_chi=dev.buf(chi), node_mode=mode, node_chunk_begin=c_begin,
              node_chunk_end=c_end, chunks=chunks, small_nodes=small_nodes,
-             small_depth=small_depth)
+             small_depth=small_depth, node_odd=node_odd)
+    got_odd = dev.read(node_odd, np.zeros(n_nodes, np.uint8))
+    assert np.all(got_odd[begin:begin + n_level] == (depth & 1))  # the level's buffer
+    assert np.all(got_odd[:begin] == 7) and np.all(got_odd[begin + n_level:] == 7)
     want_mode, want_small = [], []
     for k, (n, is_flat) in enumerate(zip(counts.tolist(), flat, strict=True)):
         if n == 1:
@@ -957,10 +973,8 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
              small_depth=dev.buf(ints(depths)), n_small=n_small, area_scale=F32(scale),
              c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
              max_leaf=I32(options.max_leaf_size), adaptive=I32(options.adaptive_bins),
-             **nodes, **centroid_boxes, idx=idx, idx_tmp=dev.buf(np.zeros(n_tri, I32)),
-             pos_lo=pos_lo,
-             pos_hi=pos_hi, tmp_lo=dev.buf(np.zeros((n_tri, 4), F32)),
-             tmp_hi=dev.buf(np.zeros((n_tri, 4), F32)), **scratch, subtree_size=size)
+             **nodes, **centroid_boxes, **even_odd_buffers(dev, idx, pos_lo, pos_hi, n_tri),
+             **scratch, subtree_size=size)
     level = dev.buf(np.zeros(8, I32))
     dev.call(bins, "place_subtrees", 1, level=level, n_small=n_small,
              n_level_nodes=I32(n_level_nodes), subtree_size=size, subtree_offset=offset)
