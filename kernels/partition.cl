@@ -148,15 +148,19 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
     out[4] = rlo; out[5] = rhi; out[6] = rclo; out[7] = rchi;
 }
 
-/* After the last level: every node that stopped at an odd depth (a leaf, or a small node
- * whose subtree kernel worked in the odd buffer) has its primitive indices in buffer 1;
- * copy them into buffer 0, the one the build downloads. One work-item per level node. */
-__kernel void gather_index(int n_level_nodes, __global const int *node_left,
-                           __global const uchar *node_odd, __global const int *node_first,
-                           __global const int *node_count, __global const int *idx_odd,
-                           __global int *idx_even) {
+/* After the last level: every leaf made at an odd level has its primitive indices in
+ * buffer 1; copy them into buffer 0, the one the build downloads. One work-item per level
+ * node. */
+__kernel void gather_index(int n_level_nodes, int with_small, __global const int *node_left,
+                           __global const int *node_mode, __global const uchar *node_odd,
+                           __global const int *node_first, __global const int *node_count,
+                           __global const int *idx_odd, __global int *idx_even) {
     int i = get_global_id(0);
-    if (i >= n_level_nodes || node_left[i] >= 0 || !node_odd[i]) return;
+    // Small nodes only when asked (a shared build's top levels hand them out unbuilt):
+    // otherwise build_subtrees brings their leaves home itself.
+    if (i >= n_level_nodes || node_left[i] >= 0 || !node_odd[i] ||
+        (node_mode[i] == MODE_SMALL && !with_small))
+        return;
     int first = node_first[i];
     for (int j = first; j < first + node_count[i]; ++j) idx_even[j] = idx_odd[j];
 }

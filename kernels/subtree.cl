@@ -29,36 +29,40 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
     if (k >= n_small) return;
     int root = small_nodes[k];
     int root_first = node_first[root];
-    // The node's data is in the buffer its level used (node_odd); the other one is scratch.
-    int odd = node_odd[root];
-    __global int *idx = odd ? idx_odd : idx_even;
-    __global int *idx_tmp = odd ? idx_even : idx_odd;
-    __global float4 *pos_lo = odd ? lo_odd : lo_even, *pos_hi = odd ? hi_odd : hi_even;
-    __global float4 *tmp_lo = odd ? lo_even : lo_odd, *tmp_hi = odd ? hi_even : hi_odd;
+    // Two position buffers, as in the level loop: a node's data is in buffer `odd`, its
+    // partition writes the children into the other one, so nothing is copied back. The
+    // small node's data is where its level left it (node_odd).
+    __global int *idx_of[2] = {idx_even, idx_odd};
+    __global float4 *lo_of[2] = {lo_even, lo_odd}, *hi_of[2] = {hi_even, hi_odd};
     int base = 2 * root_first;  // scratch slots of this subtree
     t_lo[base] = node_lo[root]; t_hi[base] = node_hi[root];
     t_first[base] = root_first; t_count[base] = node_count[root];
-    // Stack entries: local node, depth, and the node's centroid bounds (computed by the
-    // parent's partition pass, so no node reads its primitives an extra time for them).
+    // Stack entries: local node, depth, buffer, and the node's centroid bounds (computed by
+    // the parent's partition pass, so no node reads its primitives an extra time for them).
     int stack_node[STACK_SIZE], stack_depth[STACK_SIZE];
+    uchar stack_odd[STACK_SIZE];
     float4 stack_clo[STACK_SIZE], stack_chi[STACK_SIZE];
     int top = 0, used = 1;
-    stack_node[top] = 0; stack_depth[top] = small_depth[k];
+    stack_node[top] = 0; stack_depth[top] = small_depth[k]; stack_odd[top] = node_odd[root];
     stack_clo[top] = node_clo[root]; stack_chi[top++] = node_chi[root];
     float4 bin_lo[3 * BINS], bin_hi[3 * BINS];
     int bin_n[3 * BINS];
     while (top > 0) {
         --top;
-        int here = stack_node[top], depth = stack_depth[top];
+        int here = stack_node[top], depth = stack_depth[top], odd = stack_odd[top];
         float4 c_lo = stack_clo[top], c_hi = stack_chi[top];
+        __global int *idx = idx_of[odd];
+        __global const float4 *pos_lo = lo_of[odd], *pos_hi = hi_of[odd];
         int slot = base + here;
         int first = t_first[slot], n = t_count[slot];
         t_left[slot] = -1;
-        if (n == 1) continue;
         float4 extent = c_hi - c_lo;
-        int mode, axis = -1, plane = -1, nb = BINS;
+        int mode = MODE_LEAF, axis = -1, plane = -1, nb = BINS, n_left = n / 2;
         float4 scale = (float4)(0.0f);
-        if (depth >= SAH_DEPTH_LIMIT || !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
+        if (n == 1) {
+            mode = MODE_LEAF;
+        } else if (depth >= SAH_DEPTH_LIMIT ||
+                   !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
             mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
         } else {
             nb = bins_for(n, adaptive);
@@ -70,30 +74,34 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                                         &plane);
             mode = split_decision(n, axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
                                   c_trav, c_isect, max_leaf);
+            if (mode == MODE_SPLIT_BIN) {  // the left count, read off the bins
+                n_left = 0;
+                for (int b = 0; b <= plane; ++b) n_left += bin_n[axis * BINS + b];
+            }
         }
-        if (mode == MODE_LEAF) continue;
-        // Stable partition in one pass: the left side forward from `first`, the right side
-        // backward from the end of the range in tmp; the copy back reverses the right side.
+        if (mode == MODE_LEAF) {
+            // The download reads buffer 0: a leaf in buffer 1 sends its indices home.
+            if (odd)
+                for (int j = first; j < first + n; ++j) idx_even[j] = idx_odd[j];
+            continue;
+        }
+        // Stable partition in one pass into the other buffer: the left count is known, so
+        // both sides are written forward in order.
+        __global int *to_idx = idx_of[!odd];
+        __global float4 *to_lo = lo_of[!odd], *to_hi = hi_of[!odd];
         float4 llo = empty_lo(), lhi = empty_hi(), lclo = empty_lo(), lchi = empty_hi();
         float4 rlo = empty_lo(), rhi = empty_hi(), rclo = empty_lo(), rchi = empty_hi();
-        int n_left = 0, n_right = 0, last = first + n - 1;
+        int to_left = first, to_right = first + n_left;
         float lo_c = axis >= 0 ? axis_of(c_lo, axis) : 0.0f;
         float k_c = axis >= 0 ? axis_of(scale, axis) : 0.0f;
         for (int j = first; j < first + n; ++j) {
             float4 lo = pos_lo[j], hi = pos_hi[j], cen = box_centroid(lo, hi);
-            int left = mode == MODE_MEDIAN ? (j - first < n / 2)
+            int left = mode == MODE_MEDIAN ? (j - first < n_left)
                                            : bin_of(axis_of(cen, axis), lo_c, k_c, nb) <= plane;
-            int out = left ? first + n_left++ : last - n_right++;
-            idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
+            int out = left ? to_left++ : to_right++;
+            to_idx[out] = idx[j]; to_lo[out] = lo; to_hi[out] = hi;
             if (left) { llo = fmin(llo, lo); lhi = fmax(lhi, hi); lclo = fmin(lclo, cen); lchi = fmax(lchi, cen); }
             else { rlo = fmin(rlo, lo); rhi = fmax(rhi, hi); rclo = fmin(rclo, cen); rchi = fmax(rchi, cen); }
-        }
-        for (int j = first; j < first + n_left; ++j) {
-            idx[j] = idx_tmp[j]; pos_lo[j] = tmp_lo[j]; pos_hi[j] = tmp_hi[j];
-        }
-        for (int r = 0; r < n_right; ++r) {
-            int j = first + n_left + r, from = last - r;
-            idx[j] = idx_tmp[from]; pos_lo[j] = tmp_lo[from]; pos_hi[j] = tmp_hi[from];
         }
         // Children: adjacent local slots; push the right one first so the left is next.
         int child = used;
@@ -102,10 +110,10 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         t_count[slot] = 0;
         int ls = base + child, rs = ls + 1;
         t_lo[ls] = llo; t_hi[ls] = lhi; t_first[ls] = first; t_count[ls] = n_left;
-        t_lo[rs] = rlo; t_hi[rs] = rhi; t_first[rs] = first + n_left; t_count[rs] = n_right;
-        stack_node[top] = child + 1; stack_depth[top] = depth + 1;
+        t_lo[rs] = rlo; t_hi[rs] = rhi; t_first[rs] = first + n_left; t_count[rs] = n - n_left;
+        stack_node[top] = child + 1; stack_depth[top] = depth + 1; stack_odd[top] = !odd;
         stack_clo[top] = rclo; stack_chi[top++] = rchi;
-        stack_node[top] = child; stack_depth[top] = depth + 1;
+        stack_node[top] = child; stack_depth[top] = depth + 1; stack_odd[top] = !odd;
         stack_clo[top] = lclo; stack_chi[top++] = lchi;
     }
     subtree_size[k] = used - 1;  // descendants of the small node

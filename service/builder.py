@@ -323,7 +323,7 @@ class DeviceBuild:
         leaf holding its whole range until its subtree replaces it."""
         n_level_nodes = int(self.level_host[1])
         n_small = int(self.level_host[3])
-        self.method.finish()
+        self.method.finish(with_small=True)
         self.phases["subtrees"] = 0.0
         deferred = np.empty(n_small, dtype=_I32)
         depths = np.empty(n_small, dtype=_I32)
@@ -450,7 +450,7 @@ class LevelMethod:
         """Split the planned level; its data is in position buffer ``odd`` (0 or 1)."""
         raise NotImplementedError
 
-    def finish(self) -> None:
+    def finish(self, with_small: bool = False) -> None:
         """Work after the last level, before the deferred subtrees are relocated."""
 
 
@@ -500,12 +500,14 @@ class BinnedLevels(LevelMethod):
                    b.node_chunk_begin, b.node_chunk_end, b.node_lo, b.node_hi, b.node_clo,
                    b.node_chi, self.chunk_boxes)
 
-    def finish(self) -> None:
-        """Bring the indices of nodes that stopped at an odd depth into buffer 0."""
+    def finish(self, with_small: bool = False) -> None:
+        """Bring the indices of leaves made at odd levels (and, ``with_small``, of deferred
+        nodes left unbuilt) into buffer 0."""
         b = self.b
         n_level_nodes = int(b.level_host[1])
-        launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes), b.node_left,
-               b.node_odd, b.node_first, b.node_count, b.idx_tmp, b.idx)
+        launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes),
+               _I32(with_small), b.node_left, b.node_mode, b.node_odd, b.node_first,
+               b.node_count, b.idx_tmp, b.idx)
 
 
 def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:

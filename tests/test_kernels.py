@@ -794,25 +794,37 @@ def test_finish_children(dev: Dev, partition_case: PartitionCase) -> None:
 
 
 def test_gather_index() -> None:
-    """gather_index copies the odd buffer's indices home for nodes that stopped at an odd
-    level (leaves and small nodes: left = -1), and leaves interior and even nodes alone."""
+    """gather_index copies the odd buffer's indices home for leaves made at an odd level,
+    and leaves interior nodes, even nodes and small nodes (build_subtrees brings those
+    home itself) alone."""
     device = default_device()
     dev = Dev(device)
     n_tri = 40
     # Five level nodes: 0 interior (odd), 1 leaf even [0, 10), 2 leaf odd [10, 22),
     # 3 small odd [22, 40), 4 interior even.
     node_left = ints([3, -1, -1, -1, 5])
+    node_mode = ints([MODE_SPLIT_BIN, MODE_LEAF, MODE_LEAF, MODE_SMALL, MODE_SPLIT_BIN])
     node_odd = np.array([1, 0, 1, 1, 0], np.uint8)
     node_first = ints([0, 0, 10, 22, 0])
     node_count = ints([0, 10, 12, 18, 0])
     odd_idx = np.arange(1000, 1000 + n_tri, dtype=I32)
     even = dev.buf(np.full(n_tri, SENTINEL_INT, I32))
-    dev.call(16, "gather_index", 5, n_level_nodes=I32(5), node_left=dev.buf(node_left),
+    dev.call(16, "gather_index", 5, n_level_nodes=I32(5), with_small=I32(0),
+             node_left=dev.buf(node_left),
+             node_mode=dev.buf(node_mode),
              node_odd=dev.buf(node_odd), node_first=dev.buf(node_first),
              node_count=dev.buf(node_count), idx_odd=dev.buf(odd_idx), idx_even=even)
     got = dev.read(even, np.zeros(n_tri, I32))
     assert np.all(got[:10] == SENTINEL_INT)  # even leaf: already home
-    assert np.array_equal(got[10:], odd_idx[10:])  # odd leaf and odd small node
+    assert np.array_equal(got[10:22], odd_idx[10:22])  # odd leaf
+    assert np.all(got[22:] == SENTINEL_INT)  # small node: build_subtrees' business
+    # A shared build's top levels hand small nodes out unbuilt: with_small brings them too.
+    dev.call(16, "gather_index", 5, n_level_nodes=I32(5), with_small=I32(1),
+             node_left=dev.buf(node_left), node_mode=dev.buf(node_mode),
+             node_odd=dev.buf(node_odd), node_first=dev.buf(node_first),
+             node_count=dev.buf(node_count), idx_odd=dev.buf(odd_idx), idx_even=even)
+    got = dev.read(even, np.zeros(n_tri, I32))
+    assert np.all(got[:10] == SENTINEL_INT) and np.array_equal(got[10:], odd_idx[10:])
 
 
 # -- plan.cl ------------------------------------------------------------------------------
@@ -1022,9 +1034,16 @@ def exact_lattice(n: int = 5) -> np.ndarray:
 
 
 def assert_boxes_follow(run: SubtreeRun, tri: np.ndarray) -> None:
-    """The kernel moved the position-order boxes together with the indices."""
-    lo, hi = prim_boxes(tri[run.tree.prim_index])
-    assert np.array_equal(run.pos_lo, lo) and np.array_equal(run.pos_hi, hi)
+    """The indices came home to buffer 0 as a permutation, leaf by leaf. (The boxes travel
+    between the two buffers with the indices while the subtree is built; afterwards they
+    are scratch, so buffer 0's boxes are no longer checked.)"""
+    index = run.tree.prim_index
+    assert np.array_equal(np.sort(index), np.arange(tri.shape[0]))
+    leaves = np.flatnonzero(run.tree.left < 0)
+    for leaf in leaves:
+        ids = index[run.tree.first[leaf]:run.tree.first[leaf] + run.tree.count[leaf]]
+        verts = tri[ids].reshape(-1, 3)
+        assert np.all(verts >= run.tree.node_min[leaf]) and np.all(verts <= run.tree.node_max[leaf])
 
 
 @pytest.mark.parametrize("bins", [4, 16])
