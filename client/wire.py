@@ -186,6 +186,7 @@ def encode(
     stats: Mapping[str, object] | None = None,
     *,
     triangle_count: int | None = None,
+    check_tree: bool = True,
 ) -> bytes:
     """Serialise the engine's seven arrays and statistics as one wire blob.
 
@@ -194,6 +195,9 @@ def encode(
     when triangles were dropped). Arrays that do not describe a valid "bvh2" tree (siblings
     not adjacent, children before parents, leaf ranges outside ``prim_index`` …) raise
     :class:`FormatError`, because their decoding would not give them back.
+    ``check_tree=False`` skips the whole-tree walk (parents, ranges) for arrays the engine
+    has just built (the service does; readers always check): the per-node layout checks
+    still run.
     """
     left = _wire_array(arrays, "left", np.int32, (-1,))
     node_count = left.shape[0]
@@ -222,7 +226,8 @@ def encode(
 
     link = np.where(leaf, first, right)
     interior_first = np.ascontiguousarray(first[interior])
-    _check_tree(link, count, interior_first, prim_index, triangle_count)
+    if check_tree:
+        _check_tree(link, count, interior_first, prim_index, triangle_count)
 
     stats_bytes = encode_stats(stats)
     interior_count = interior_first.shape[0]

@@ -566,7 +566,9 @@ async def _disconnected(request: Request) -> None:
 def _encode(result: Any, triangle_count: int) -> bytes:
     from clbvh.client.wire import encode  # the client owns the wire format
 
-    return encode(result.arrays(), _jsonable(result.stats), triangle_count=triangle_count)
+    # The engine's own output: skip the encoder's whole-tree walk (clients check on decode).
+    return encode(result.arrays(), _jsonable(result.stats), triangle_count=triangle_count,
+                  check_tree=False)
 
 
 # ------------------------------------------------------------------------------ reuse

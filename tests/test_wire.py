@@ -101,6 +101,8 @@ def test_round_trip_is_byte_identical(seed, triangles, max_leaf_size, depth_firs
     assert decoded_stats == stats
     # one tree, one encoding: re-encoding the decoded tree gives the same bytes
     assert wire.encode(decoded, decoded_stats) == blob
+    # skipping the whole-tree walk (the service, for the engine's own output) changes nothing
+    assert wire.encode(arrays, stats, check_tree=False) == blob
 
 
 def test_single_leaf_tree_has_no_interior_section():
