@@ -267,15 +267,20 @@ def _valid_and_bad(bad_value: float, bad_rows: tuple[int, ...] = (1, 4)) -> np.n
     return tri
 
 
-@pytest.mark.parametrize(("value", "error"), [
+_INVALID = [
     (2.0**100 * 1.5, errors.CoordinateOutOfRange),
     (-(2.0**101), errors.CoordinateOutOfRange),
     (1e300, errors.CoordinateOutOfRange),  # float64 input: out of range, not infinite
     (np.inf, errors.NonFiniteCoordinates),
     (-np.inf, errors.NonFiniteCoordinates),
     (np.nan, errors.NonFiniteCoordinates),
-])
-@pytest.mark.parametrize("source", ["array", "raw", "indexed"])
+]
+
+
+@pytest.mark.parametrize(("value", "error", "source"), [
+    (value, error, source) for value, error in _INVALID for source in ("array", "raw", "indexed")
+    # raw float32 bytes cannot carry 1e300
+    if not (source == "raw" and np.isfinite(value) and abs(value) > 3e38)])
 def test_invalid_coordinates_refused_or_dropped(value: float, error: type[Exception],
                                                 source: str) -> None:
     tri = _valid_and_bad(value)
@@ -284,8 +289,6 @@ def test_invalid_coordinates_refused_or_dropped(value: float, error: type[Except
         if source == "array":
             return load_triangles(tri, drop_invalid=drop)
         if source == "raw":
-            if np.isfinite(value) and abs(value) > 3e38:  # raw float32 bytes cannot carry it
-                pytest.skip("value beyond float32")
             return load_triangles(tri.astype("<f4").tobytes(), "raw", drop_invalid=drop)
         vertices = tri.reshape(-1, 3)
         return load_triangles((vertices, np.arange(len(vertices)).reshape(-1, 3)),
