@@ -31,7 +31,6 @@ import contextlib
 import hmac
 import json
 import logging
-import math
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -53,6 +52,7 @@ from .metrics import Metrics
 from .options import BuildOptions, resolve_options
 from .scheduler import Busy, Cancelled, Scheduler
 from .settings import Settings
+from .stats import plain_json
 from .store import StoredTree, TreeStore
 
 log = logging.getLogger("clbvh.service")
@@ -141,19 +141,6 @@ def status_of(error: ClbvhError) -> int:
     return 400
 
 
-def _jsonable(value: Any) -> Any:
-    """Statistics as plain JSON: numpy scalars/arrays to Python, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return _jsonable(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 # ------------------------------------------------------------------------------ app state
@@ -567,7 +554,7 @@ def _encode(result: Any, triangle_count: int) -> bytes:
     from clbvh.client.wire import encode  # the client owns the wire format
 
     # The engine's own output: skip the encoder's whole-tree walk (clients check on decode).
-    return encode(result.arrays(), _jsonable(result.stats), triangle_count=triangle_count,
+    return encode(result.arrays(), plain_json(result.stats), triangle_count=triangle_count,
                   check_tree=False)
 
 
@@ -591,7 +578,7 @@ def _keep(state: ServiceState, result: Any, triangle_count: int, options: BuildO
     kept in the tree store."""
     from .refit import Topology
 
-    stats = _jsonable(result.stats)
+    stats = plain_json(result.stats)
     blob = _encode(result, triangle_count) if encode else b""
     tree_id = state.trees.put(Topology.of(result, triangle_count), options, stats)
     return CacheEntry(blob, stats, triangle_count, tree_id)
@@ -676,7 +663,7 @@ def _refit_answer(tree: StoredTree, output: Any, encode: bool) -> tuple[dict, by
     result = tree.topology.result(output.node_min, output.node_max)
     result.stats = refit_statistics(result, tree.options, tree.build_stats, output)
     result.stats["tree_id"] = tree.tree_id
-    stats = _jsonable(result.stats)
+    stats = plain_json(result.stats)
     return stats, _encode(result, tree.topology.triangle_count) if encode else b""
 
 
@@ -733,7 +720,7 @@ async def _instanced(request: Request, state: ServiceState, body: bytes, fmt: st
     state.metrics.triangles.observe(instances.triangles_stored)
     state.metrics.build_seconds.observe(float(result.stats["build_seconds"]))  # type: ignore[arg-type]
     if as_json:
-        response: Response = JSONResponse(_jsonable(result.stats))
+        response: Response = JSONResponse(plain_json(result.stats))
     else:
         blob = await run_in_threadpool(result.to_bytes)
         response = Response(blob, media_type=INSTANCED_MEDIA_TYPE)
@@ -752,7 +739,7 @@ def _install_error_handlers(app: FastAPI, state: ServiceState) -> None:
             headers["Retry-After"] = str(state.settings.retry_after_seconds)
         elif status == 401:
             headers["WWW-Authenticate"] = "Bearer"
-        return JSONResponse(_jsonable(error.to_dict()), status_code=status, headers=headers)
+        return JSONResponse(plain_json(error.to_dict()), status_code=status, headers=headers)
 
     @app.exception_handler(ClbvhError)
     async def clbvh_error(request: Request, exc: ClbvhError) -> JSONResponse:

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .stats import plain_json
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -154,9 +155,9 @@ def _cmd_build(args: argparse.Namespace) -> int:
             arrays, stats = _build_local(args, path, options, progress)
     if args.output:
         out = Path(args.output)
-        np.savez(out, **arrays, stats=np.array(json.dumps(_plain(stats))))
+        np.savez(out, **arrays, stats=np.array(json.dumps(plain_json(stats))))
     if args.json:
-        print(json.dumps(_plain(stats), sort_keys=True))
+        print(json.dumps(plain_json(stats), sort_keys=True))
     else:
         _print_summary(path, stats, args.output)
     return EXIT_OK
@@ -210,19 +211,6 @@ def _print_summary(path: Path, stats: dict[str, Any], output: str | None) -> Non
     print("\n".join(lines))
 
 
-def _plain(value: Any) -> Any:
-    """JSON-ready statistics: numpy scalars to Python, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return _plain(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class _Progress:

@@ -47,7 +47,6 @@ it and intersects rays.
 from __future__ import annotations
 
 import hashlib
-import math
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -74,6 +73,7 @@ from .meshio import (
 )
 from .options import BuildOptions
 from .result import BuildResult
+from .stats import plain_json
 
 Instancing = Literal["auto", "keep", "flatten"]
 Dedupe = Literal["name", "content"]
@@ -403,11 +403,11 @@ class InstancedBVH:
         """The "inst" wire container (docs/FORMAT.md)."""
         from clbvh.client import wire
 
-        tlas = wire.encode(self.tlas.arrays(), _plain(self.tlas.stats),
+        tlas = wire.encode(self.tlas.arrays(), plain_json(self.tlas.stats),
                            triangle_count=self.instance_count)
-        blas = [wire.encode(b.arrays(), _plain(b.stats), triangle_count=count)
+        blas = [wire.encode(b.arrays(), plain_json(b.stats), triangle_count=count)
                 for b, count in zip(self.blas, self.blas_triangle_counts, strict=True)]
-        return wire.encode_instanced(tlas, blas, self.instances, _plain(self.stats))
+        return wire.encode_instanced(tlas, blas, self.instances, plain_json(self.stats))
 
     @property
     def nbytes(self) -> int:
@@ -417,19 +417,6 @@ class InstancedBVH:
                                                for a in t.arrays().values()))
 
 
-def _plain(value: Any) -> Any:
-    """Statistics as strict JSON values (numpy to Python, non-finite floats to None)."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return _plain(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def instance_records(instances: SceneInstances, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -316,32 +316,6 @@ TOPOLOGY_KEYS = ("node_count", "leaf_count", "max_depth", "mean_leaf_depth", "le
                  "leaf_size_mean", "leaf_size_max", "leaf_size_histogram", "triangles")
 
 
-def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, float]:
-    """The box-dependent part of ``stats.tree_statistics``, computed the same way (same
-    float64 operations in the same order, so the values are equal), without the level walk
-    the topology statistics need."""
-    from .twin import area_scale, half_area
-
-    lo = result.node_min.astype(np.float64)
-    hi = result.node_max.astype(np.float64)
-    is_leaf = result.left < 0
-    scale = area_scale(lo[0], hi[0])
-    area = half_area(lo, hi, scale)
-    root_area = float(area[0])
-    if root_area == 0.0:
-        area = np.ones_like(area)
-        root_area = 1.0
-    leaf_sizes = result.count[is_leaf].astype(np.int64)
-    interior_area = float(area[~is_leaf].sum()) / root_area
-    leaf_area_count = float((area[is_leaf] * leaf_sizes).sum()) / root_area
-    return {
-        "sah_cost": options.c_trav * interior_area + options.c_isect * leaf_area_count,
-        "sah_cost_unit": interior_area + leaf_area_count,
-        "interior_area_sum": interior_area,
-        "leaf_area_count_sum": leaf_area_count,
-    }
-
-
 def refit_statistics(result: BuildResult, options: BuildOptions,
                      build_stats: dict[str, object],
                      output: RefitOutput | None = None) -> dict[str, object]:
@@ -352,7 +326,7 @@ def refit_statistics(result: BuildResult, options: BuildOptions,
 
     The topology statistics are copied from ``build_stats`` when it has them all, else
     recomputed."""
-    from .stats import tree_statistics
+    from .stats import cost_statistics, tree_statistics
 
     if all(key in build_stats for key in TOPOLOGY_KEYS):
         stats: dict[str, object] = {**cost_statistics(result, options),

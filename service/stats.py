@@ -8,7 +8,8 @@ triangles on one line or point) makes every area zero; the cost then counts node
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,8 +32,8 @@ def node_depths(left: np.ndarray) -> np.ndarray:
     return depth
 
 
-def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, object]:
-    """The float64 statistics (README, "Statistics") of a tree."""
+def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, float]:
+    """The box-dependent statistics in float64: the SAH costs and the two area sums."""
     from .twin import area_scale, half_area
 
     lo, hi = result.node_min, result.node_max  # float32, widened inside half_area
@@ -46,13 +47,22 @@ def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, obj
     leaf_sizes = result.count[is_leaf].astype(np.int64)
     interior_area = float(area[~is_leaf].sum()) / root_area
     leaf_area_count = float((area[is_leaf] * leaf_sizes).sum()) / root_area
-    depth = node_depths(result.left)
-    leaf_depth = depth[is_leaf]
     return {
         "sah_cost": options.c_trav * interior_area + options.c_isect * leaf_area_count,
         "sah_cost_unit": interior_area + leaf_area_count,
         "interior_area_sum": interior_area,
         "leaf_area_count_sum": leaf_area_count,
+    }
+
+
+def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, object]:
+    """The float64 statistics (README, "Statistics") of a tree."""
+    is_leaf = result.left < 0
+    leaf_sizes = result.count[is_leaf].astype(np.int64)
+    depth = node_depths(result.left)
+    leaf_depth = depth[is_leaf]
+    return {
+        **cost_statistics(result, options),
         "node_count": int(result.left.shape[0]),
         "leaf_count": int(is_leaf.sum()),
         "max_depth": int(depth.max()),
@@ -64,3 +74,18 @@ def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, obj
         "triangles": int(result.prim_index.shape[0]),
         "options": options.to_dict(),
     }
+
+def plain_json(value: Any) -> Any:
+    """Statistics as strict JSON values: numpy scalars/arrays to Python, non-finite floats
+    to None (the CLI's --json, the service's answers and the wire format all use it)."""
+    if isinstance(value, dict):
+        return {str(k): plain_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain_json(value.tolist())
+    if isinstance(value, np.generic):
+        return plain_json(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
