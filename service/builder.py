@@ -234,8 +234,8 @@ class DeviceBuild:
         # Step 1: primitive bounds and the root(s).
         self.n_bound_chunks = n_bound = (n_tri + CHUNK - 1) // CHUNK
         part = float4s(4 * rounded_count(n_bound))
-        launch(kern.primitive_bounds, queue, n_bound, tri_buf, self.idx, _I32(n_tri),
-               self.prim_lo, self.prim_hi, part)
+        launch(kern.primitive_bounds, queue, n_bound, tri_buf, self.idx, _I32(n_tri), self.prim_lo,
+               self.prim_hi, part)
         root_nodes = (self.node_lo, self.node_hi, self.node_clo, self.node_chi, self.node_first,
                       self.node_count, self.node_left)
         if forest is None:
@@ -299,10 +299,9 @@ class DeviceBuild:
                 method.grow(self.chunk_capacity)
             odd = (depth - depth_offset) & 1  # levels alternate between two position buffers
             launch(kern.plan_level, queue, 1, self.level, _I32(depth), _I32(odd), threshold,
-                   max_leaf,
-                            self.node_first, self.node_count, self.node_clo, self.node_chi,
-                            self.node_mode, self.node_chunk_begin, self.node_chunk_end,
-                            self.chunks, self.small_nodes, self.small_depth, self.node_odd)
+                   max_leaf, self.node_first, self.node_count, self.node_clo, self.node_chi,
+                   self.node_mode, self.node_chunk_begin, self.node_chunk_end, self.chunks,
+                   self.small_nodes, self.small_depth, self.node_odd)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             begin, end = int(self.level_host[0]), int(self.level_host[1])
             n_chunks = int(self.level_host[2])
@@ -347,22 +346,17 @@ class DeviceBuild:
             subtree_size, subtree_offset = ints(n_small), ints(n_small)
             ns = _I32(n_small)
             launch(kern.build_subtrees, queue, n_small, self.small_nodes, self.small_depth,
-                   self.node_odd, ns,
-                                scale, _F32(options.c_trav), _F32(options.c_isect),
-                                _I32(options.max_leaf_size), _I32(options.adaptive_bins),
-                                self.node_first, self.node_count,
-                                self.node_lo, self.node_hi, self.node_clo, self.node_chi,
-                                self.idx, self.idx_tmp,
-                                self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi, t_lo,
-                                t_hi, t_first, t_count,
-                                t_left, subtree_size)
+                   self.node_odd, ns, scale, _F32(options.c_trav), _F32(options.c_isect),
+                   _I32(options.max_leaf_size), _I32(options.adaptive_bins), self.node_first,
+                   self.node_count, self.node_lo, self.node_hi, self.node_clo, self.node_chi,
+                   self.idx, self.idx_tmp, self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi,
+                   t_lo, t_hi, t_first, t_count, t_left, subtree_size)
             self.method.finish()
             launch(kern.place_subtrees, queue, 1, self.level, ns, _I32(n_level_nodes),
-                                subtree_size, subtree_offset)
+                   subtree_size, subtree_offset)
             launch(kern.relocate_subtrees, queue, n_small, self.small_nodes, ns, subtree_size,
-                                   subtree_offset, t_lo, t_hi, t_first, t_count, t_left,
-                                   self.node_lo, self.node_hi, self.node_first,
-                                   self.node_count, self.node_left)
+                   subtree_offset, t_lo, t_hi, t_first, t_count, t_left, self.node_lo,
+                   self.node_hi, self.node_first, self.node_count, self.node_left)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             n_nodes = int(self.level_host[5])
         else:
@@ -378,9 +372,8 @@ class DeviceBuild:
         n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
         partial = self.buffer(8 * rounded_count(n_sum_chunks))
         if sums:
-            launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale,
-                   _I32(self.root_area == 0), self.node_lo, self.node_hi, self.node_left,
-                   self.node_count, partial)
+            launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, _I32(self.root_area
+                   == 0), self.node_lo, self.node_hi, self.node_left, self.node_count, partial)
             launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
 
         t_down = time.perf_counter()
@@ -482,9 +475,9 @@ class BinnedLevels(LevelMethod):
             # 3. Split evaluation: prefix scans, arg-min, leaf decision.
             launch(kern.evaluate_splits, queue, n_level, b.level, b.scale, _F32(o.c_trav),
                    _F32(o.c_isect), _I32(o.max_leaf_size), adaptive, b.node_mode, b.node_axis,
-                   b.node_plane, b.node_chunk_begin, b.node_chunk_end, b.node_first,
-                   b.node_count, b.node_lo, b.node_hi, b.node_clo, b.node_chi, lo, hi, b.chunks,
-                   self.chunk_bins, b.node_n_left)
+                   b.node_plane, b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
+                   b.node_lo, b.node_hi, b.node_clo, b.node_chi, lo, hi, b.chunks, self.chunk_bins,
+                   b.node_n_left)
         # 4. Children numbered in level order.
         launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
         if n_chunks:
@@ -494,8 +487,8 @@ class BinnedLevels(LevelMethod):
                    self.chunk_bins, b.node_first, b.node_count, b.node_n_left, self.chunk_left)
             launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
                    b.node_axis, b.node_plane, b.node_first, b.node_left, b.node_count,
-                   b.node_n_left, b.node_clo, b.node_chi, idx, lo, hi, self.chunk_left,
-                   to_idx, to_lo, to_hi, self.chunk_boxes)
+                   b.node_n_left, b.node_clo, b.node_chi, idx, lo, hi, self.chunk_left, to_idx,
+                   to_lo, to_hi, self.chunk_boxes)
             launch(kern.finish_children, queue, n_level, b.level, b.node_mode, b.node_left,
                    b.node_chunk_begin, b.node_chunk_end, b.node_lo, b.node_hi, b.node_clo,
                    b.node_chi, self.chunk_boxes)
@@ -505,9 +498,8 @@ class BinnedLevels(LevelMethod):
         nodes left unbuilt) into buffer 0."""
         b = self.b
         n_level_nodes = int(b.level_host[1])
-        launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes),
-               _I32(with_small), b.node_left, b.node_mode, b.node_odd, b.node_first,
-               b.node_count, b.idx_tmp, b.idx)
+        launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes), _I32(with_small),
+               b.node_left, b.node_mode, b.node_odd, b.node_first, b.node_count, b.idx_tmp, b.idx)
 
 
 def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:

@@ -61,30 +61,28 @@ class SweepLevels(LevelMethod):
         if n_chunks:
             nc = _I32(n_chunks)
             launch(kern.sweep_chunk_boxes, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
-                                   self.lists, b.prim_lo, b.prim_hi, self.chunk_box)
-            launch(kern.sweep_node_scan, queue, n_level, b.level, b.node_mode,
-                                 b.node_chunk_begin, b.node_chunk_end, self.chunk_box,
-                                 self.chunk_before, self.chunk_after)
-            launch(kern.sweep_chunk_eval, queue, n_chunks, b.chunks, nc, nt, b.scale,
-                                  b.node_mode, b.node_first, b.node_count, self.lists,
-                                  b.prim_lo, b.prim_hi, self.chunk_before, self.chunk_after,
-                                  self.left_area, self.chunk_best)
+                   self.lists, b.prim_lo, b.prim_hi, self.chunk_box)
+            launch(kern.sweep_node_scan, queue, n_level, b.level, b.node_mode, b.node_chunk_begin,
+                   b.node_chunk_end, self.chunk_box, self.chunk_before, self.chunk_after)
+            launch(kern.sweep_chunk_eval, queue, n_chunks, b.chunks, nc, nt, b.scale, b.node_mode,
+                   b.node_first, b.node_count, self.lists, b.prim_lo, b.prim_hi, self.chunk_before,
+                   self.chunk_after, self.left_area, self.chunk_best)
             launch(kern.sweep_decide, queue, n_level, b.level, b.scale, _F32(o.c_trav),
-                              _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode, b.node_axis,
-                              b.node_plane, b.node_chunk_begin, b.node_chunk_end, b.node_count,
-                              b.node_lo, b.node_hi, self.chunk_best)
+                   _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode, b.node_axis, b.node_plane,
+                   b.node_chunk_begin, b.node_chunk_end, b.node_count, b.node_lo, b.node_hi,
+                   self.chunk_best)
         launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
         if n_chunks:
             launch(kern.sweep_mark, queue, n_chunks, b.chunks, nc, nt, b.node_mode, b.node_axis,
-                            b.node_plane, b.node_first, b.node_count, self.lists, self.side)
+                   b.node_plane, b.node_first, b.node_count, self.lists, self.side)
             launch(kern.sweep_count, queue, n_chunks, b.chunks, nc, nt, b.node_mode, self.lists,
-                             self.side, b.prim_lo, b.prim_hi, self.chunk_left, self.chunk_boxes)
+                   self.side, b.prim_lo, b.prim_hi, self.chunk_left, self.chunk_boxes)
             launch(kern.sweep_emit, queue, n_level, b.level, b.node_mode, b.node_left,
-                            b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
-                            b.node_lo, b.node_hi, b.node_clo, b.node_chi, b.node_n_left,
-                            self.chunk_left, self.chunk_boxes)
+                   b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
+                   b.node_hi, b.node_clo, b.node_chi, b.node_n_left, self.chunk_left,
+                   self.chunk_boxes)
             launch(kern.sweep_scatter, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
-                               b.node_first, b.node_n_left, self.lists, self.side,
-                               self.chunk_left, self.lists_tmp)
+                   b.node_first, b.node_n_left, self.lists, self.side, self.chunk_left,
+                   self.lists_tmp)
             launch(kern.sweep_copy_back, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
-                                 self.lists_tmp, self.lists)
+                   self.lists_tmp, self.lists)
