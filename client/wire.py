@@ -363,15 +363,14 @@ def _explain_bad_magic(head: bytes) -> str:
     return f"not a clbvh BVH blob (magic {head[:8]!r}, expected {MAGIC!r})"
 
 
-def read_header(data: bytes | bytearray | memoryview) -> Header:
-    """Parse and check the header alone (magic, byte order, version, layout, reserved)."""
-    view = _byte_view(data)
+def _check_preamble(view: memoryview) -> bytes:
+    """Check the first 24 bytes every layout shares (length, magic, byte order, version);
+    return the layout tag."""
     if len(view) < HEADER_SIZE:
         if bytes(view[: len(MAGIC)]) != MAGIC[: len(view)]:
             raise FormatError(_explain_bad_magic(bytes(view[:8])))
         raise FormatError(f"truncated: {len(view)} bytes, the header alone is {HEADER_SIZE}")
-    (magic, version, byte_order, reserved0, layout, node_count, interior_count, prim_count,
-     triangle_count, stats_length, total_length, reserved1) = _HEADER.unpack_from(view, 0)
+    magic, version, byte_order, _, layout = struct.unpack_from("<8sH2sI8s", view, 0)
     if magic != MAGIC:
         raise FormatError(_explain_bad_magic(bytes(view[:16])))
     if byte_order != BYTE_ORDER_MARK:
@@ -382,6 +381,15 @@ def read_header(data: bytes | bytearray | memoryview) -> Header:
         raise FormatError(
             f"format version {version} is not supported (this reader knows {FORMAT_VERSION})"
         )
+    return bytes(layout)
+
+
+def read_header(data: bytes | bytearray | memoryview) -> Header:
+    """Parse and check the header alone (magic, byte order, version, layout, reserved)."""
+    view = _byte_view(data)
+    _check_preamble(view)
+    (_magic, version, _byte_order, reserved0, layout, node_count, interior_count, prim_count,
+     triangle_count, stats_length, total_length, reserved1) = _HEADER.unpack_from(view, 0)
     if layout == LAYOUT_INSTANCED:
         raise FormatError("this is a two-level instanced blob (layout 'inst'), not a bvh2 "
                           "tree: decode it with decode_instanced (InstancedBVH.from_bytes)")
@@ -602,26 +610,11 @@ class DecodedInstanced:
 def peek_layout(data: bytes | bytearray | memoryview) -> bytes:
     """The layout tag of a blob (``LAYOUT_BVH2`` or ``LAYOUT_INSTANCED``), after checking
     its magic, byte order and version; the rest is not looked at."""
-    view = _byte_view(data)
-    if len(view) < HEADER_SIZE:
-        if bytes(view[: len(MAGIC)]) != MAGIC[: len(view)]:
-            raise FormatError(_explain_bad_magic(bytes(view[:8])))
-        raise FormatError(f"truncated: {len(view)} bytes, the header alone is {HEADER_SIZE}")
-    magic, version, byte_order, _, layout = struct.unpack_from("<8sH2sI8s", view, 0)
-    if magic != MAGIC:
-        raise FormatError(_explain_bad_magic(bytes(view[:16])))
-    if byte_order != BYTE_ORDER_MARK:
-        if byte_order == BYTE_ORDER_MARK[::-1]:
-            raise FormatError("big-endian blob: the format is little-endian only")
-        raise FormatError(f"bad byte-order mark {byte_order!r}, expected {BYTE_ORDER_MARK!r}")
-    if version != FORMAT_VERSION:
-        raise FormatError(
-            f"format version {version} is not supported (this reader knows {FORMAT_VERSION})"
-        )
+    layout = _check_preamble(_byte_view(data))
     if layout not in (LAYOUT_BVH2, LAYOUT_INSTANCED):
         raise FormatError(f"unknown layout {layout!r}, expected {LAYOUT_BVH2!r} or "
                           f"{LAYOUT_INSTANCED!r}")
-    return bytes(layout)
+    return layout
 
 
 def _decode_tree(view: memoryview, what: str, verify_checksum: bool) -> DecodedTree:
