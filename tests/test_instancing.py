@@ -5,18 +5,11 @@ exact wire round trip, refused corruption, and the service end to end (once, thr
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
-import os
-import socket
 import struct
-import subprocess
-import sys
 import tempfile
-import time
 import zlib
-from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
 
@@ -40,6 +33,7 @@ from clbvh.service.instancing import (
 from clbvh.service.meshio import load_triangles
 from clbvh.service.options import BuildOptions
 from invariants import assert_same_arrays, check_tree
+from test_service import running_server
 
 SPHERES, BOXES = 50, 20
 
@@ -521,47 +515,9 @@ def test_save_load_and_npz(built, tmp_path: Path):
 # ------------------------------------------------------------------------------ service
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-@contextlib.contextmanager
-def _serve() -> Iterator[str]:
-    """``clbvh serve`` on a free loopback port (the pattern of tests/test_service.py)."""
-    port = _free_port()
-    environment = {k: v for k, v in os.environ.items() if not k.startswith("CLBVH_")}
-    with tempfile.TemporaryDirectory(prefix="clbvh-inst-") as folder, \
-            open(Path(folder) / "serve.log", "wb") as log:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "clbvh.service.cli", "serve", "--host", "127.0.0.1",
-             "--port", str(port)], env=environment, stdout=log, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL)
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 90.0
-            while True:
-                if process.poll() is not None:
-                    pytest.fail(f"clbvh serve exited: {Path(log.name).read_text()}")
-                with contextlib.suppress(httpx.TransportError):
-                    if httpx.get(f"{url}/ready", timeout=2.0).status_code == 200:
-                        break
-                if time.monotonic() > deadline:
-                    pytest.fail(f"clbvh serve not ready: {Path(log.name).read_text()}")
-                time.sleep(0.2)
-            yield url
-        finally:
-            process.terminate()
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=5)
-
-
 def test_service_end_to_end(built, glb, flat):
-    with _serve() as url, httpx.Client(base_url=url, timeout=120.0) as http:
+    with running_server() as server, httpx.Client(base_url=server.url, timeout=120.0) as http:
+        url = server.url
         def post(body: bytes, accept: str | None = None, **params: str) -> httpx.Response:
             headers = {"Content-Type": "model/gltf-binary"}
             if accept is not None:
