@@ -64,6 +64,27 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         } else if (depth >= SAH_DEPTH_LIMIT ||
                    !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
             mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
+        } else if (n == 2) {
+            // Two primitives: every plane between them splits {a} | {b}, so the bins' answer
+            // is known without binning (same float32 operations, same result): the first
+            // binnable axis, plane 0, metric SA(left) * 1 + SA(right) * 1, where the left
+            // one is in bin 0 (its centroid is the node's minimum on that axis).
+            nb = bins_for(n, adaptive);
+            scale = bin_scales(extent, nb);
+            axis = scale.x > 0.0f ? 0 : (scale.y > 0.0f ? 1 : (scale.z > 0.0f ? 2 : -1));
+            float best = INFINITY;
+            if (axis >= 0) {
+                plane = 0;
+                float4 lo_a = pos_lo[first], hi_a = pos_hi[first];
+                float4 lo_b = pos_lo[first + 1], hi_b = pos_hi[first + 1];
+                int a_left = axis_of(box_centroid(lo_a, hi_a), axis) == axis_of(c_lo, axis);
+                float area_a = half_area(lo_a, hi_a, area_scale);
+                float area_b = half_area(lo_b, hi_b, area_scale);
+                best = a_left ? area_a * 1.0f + area_b * 1.0f : area_b * 1.0f + area_a * 1.0f;
+            }
+            mode = split_decision(n, axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
+                                  c_trav, c_isect, max_leaf);
+            n_left = 1;
         } else {
             nb = bins_for(n, adaptive);
             scale = bin_scales(extent, nb);
