@@ -391,16 +391,21 @@ def test_api_keys(guarded: Server) -> None:
 
 # ------------------------------------------------------------------------------ queue
 
+#: A build that keeps the single device busy for a second or more, whatever the engine's
+#: speed: the exact sweep (several times slower than binning) over half a million triangles.
+BLOCKER_TRIANGLES = 500_000
+BLOCKER_PARAMS = {"stats_only": "true", "method": "sweep"}
+
 
 def test_overfull_queue_gets_503_and_client_retries_absorb_them(tiny_queue: Server) -> None:
     """queue_size=1 on one device: one build running + one queued; the rest get 503."""
     url = tiny_queue.url
-    blocker = random_soup(200_000, seed=5).tobytes()  # long enough to keep the device busy
+    blocker = random_soup(BLOCKER_TRIANGLES, seed=5).tobytes()
     small = random_soup(300, seed=6)
     reference = _local(small)
 
     def post_blocker() -> int:
-        return httpx.post(f"{url}/v1/bvh", content=blocker, params={"stats_only": "true"},
+        return httpx.post(f"{url}/v1/bvh", content=blocker, params=BLOCKER_PARAMS,
                           headers={"Content-Type": RAW}, timeout=120).status_code
 
     with concurrent.futures.ThreadPoolExecutor(8) as pool:
@@ -435,7 +440,7 @@ def test_overfull_queue_gets_503_and_client_retries_absorb_them(tiny_queue: Serv
 
 def test_disconnected_client_cancels_its_queued_build(tiny_queue: Server) -> None:
     url = tiny_queue.url
-    blocker = random_soup(200_000, seed=7).tobytes()
+    blocker = random_soup(BLOCKER_TRIANGLES, seed=7).tobytes()
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         running = pool.submit(httpx.post, f"{url}/v1/bvh", content=blocker,
                               params={"stats_only": "true"}, headers={"Content-Type": RAW},
