@@ -279,28 +279,27 @@ def stitch(top: BuildResult, deferred: np.ndarray, task_first: np.ndarray,
     left[:n_top], first[:n_top], count[:n_top] = top.left, top.first, top.count
     prim_index = top.prim_index.copy()
     for (group, forest), tree in zip(parts, trees, strict=True):
-        task = np.asarray(group, dtype=np.int64)[tree]  # task of every forest node
-        # Rank of each node within its tree, in forest order (the root is rank 0).
+        # Each tree's nodes in forest order (the root first): they go to one contiguous
+        # range of the output, so every copy below is a gather into a slice.
         by_tree = np.argsort(tree, kind="stable")
-        starts = np.searchsorted(tree[by_tree], np.arange(len(group)))
-        rank = np.empty_like(tree)
-        rank[by_tree] = np.arange(tree.shape[0]) - starts[tree[by_tree]]
-        final = np.where(rank == 0, deferred[task], offsets[task] + rank - 1)
-        # Forest positions -> mesh positions, per task.
-        shift = task_first[task] - forest.first[tree]
-        inner = rank > 0
-        dst = final[inner]
-        node_min[dst], node_max[dst] = forest.node_min[inner], forest.node_max[inner]
-        first[dst] = forest.first[inner] + shift[inner]
-        count[final] = forest.count  # roots too: 0 when their subtree split them
+        bounds = np.searchsorted(tree[by_tree], np.arange(len(group) + 1))
+        final = np.empty(forest.node_count, np.int64)  # forest index -> output index
+        for r, k in enumerate(group):
+            nodes = by_tree[bounds[r]:bounds[r + 1]]
+            root, inner = nodes[0], nodes[1:]
+            out = slice(int(offsets[k]), int(offsets[k]) + inner.shape[0])
+            final[root] = deferred[k]
+            final[inner] = np.arange(out.start, out.stop)
+            node_min[out], node_max[out] = forest.node_min[inner], forest.node_max[inner]
+            shift = int(task_first[k]) - int(forest.first[root])  # forest -> mesh positions
+            first[out] = forest.first[inner] + shift
+            count[out] = forest.count[inner]
+            count[deferred[k]] = forest.count[root]  # 0 when its subtree split it
+            # The leaves' triangle order over the task's range.
+            begin, n = int(forest.first[root]), int(top.count[deferred[k]])
+            prim_index[begin + shift:begin + shift + n] = forest.prim_index[begin:begin + n]
         kids = forest.left
         left[final] = np.where(kids >= 0, final[np.maximum(kids, 0)], -1)
-        # The leaves' triangle order, task range by task range.
-        roots = np.flatnonzero(rank == 0)
-        for root in roots:
-            begin, n = int(forest.first[root]), int(top.count[deferred[task[root]]])
-            dst_begin = int(task_first[task[root]])
-            prim_index[dst_begin:dst_begin + n] = forest.prim_index[begin:begin + n]
     right = np.where(left >= 0, left + 1, -1).astype(np.int32)
     return BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
                        first=first, count=count, prim_index=prim_index)
