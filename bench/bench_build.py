@@ -47,6 +47,7 @@ from common import (  # bench/ is on sys.path (above)
     REPO,
     Mesh,
     Timing,
+    code_argument,
     code_snapshot,
     corpus_dir,
     git_state,
@@ -59,18 +60,7 @@ from common import (  # bench/ is on sys.path (above)
     write_report,
 )
 
-
-def _code_argument(argv: Sequence[str]) -> str | None:
-    """The ``--code`` value, read before argparse: it decides where clbvh is imported from."""
-    for i, item in enumerate(argv):
-        if item == "--code" and i + 1 < len(argv):
-            return argv[i + 1]
-        if item.startswith("--code="):
-            return item.split("=", 1)[1]
-    return None
-
-
-CODE_REV = _code_argument(sys.argv[1:]) if __name__ == "__main__" else None
+CODE_REV = code_argument(sys.argv[1:]) if __name__ == "__main__" else None
 CODE_SHA: str | None = None
 if CODE_REV:
     _code_root, CODE_SHA = code_snapshot(CODE_REV)

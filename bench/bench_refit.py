@@ -37,6 +37,7 @@ import numpy as np
 from common import (
     REPO,
     Timing,
+    code_argument,
     code_snapshot,
     git_state,
     load_mesh,
@@ -51,16 +52,8 @@ TARGET = 5.0
 NOISE = 1e-3
 
 
-def _code_argument(argv: Sequence[str]) -> str | None:
-    for i, item in enumerate(argv):
-        if item == "--code" and i + 1 < len(argv):
-            return argv[i + 1]
-        if item.startswith("--code="):
-            return item.split("=", 1)[1]
-    return None
 
-
-CODE_REV = _code_argument(sys.argv[1:]) if __name__ == "__main__" else None
+CODE_REV = code_argument(sys.argv[1:]) if __name__ == "__main__" else None
 CODE_ROOT, CODE_SHA = code_snapshot(CODE_REV) if CODE_REV else (None, None)
 if CODE_ROOT is not None:
     sys.path.insert(0, str(CODE_ROOT))

@@ -267,6 +267,16 @@ def git_state(paths: Sequence[str] = ()) -> dict[str, object]:
             "diff_sha1": hashlib.sha1(diff.encode()).hexdigest()}
 
 
+def code_argument(argv: Sequence[str]) -> str | None:
+    """The ``--code`` value, read before argparse: it decides where clbvh is imported from."""
+    for i, item in enumerate(argv):
+        if item == "--code" and i + 1 < len(argv):
+            return argv[i + 1]
+        if item.startswith("--code="):
+            return item.split("=", 1)[1]
+    return None
+
+
 def code_snapshot(rev: str) -> tuple[Path, str]:
     """Extract the ``clbvh`` packages of git revision ``rev`` into a temp folder (removed at
     exit). Returns (folder to put first on ``sys.path``, full commit sha)."""
