@@ -271,6 +271,16 @@ def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: in
 # validation shared by encode and decode
 
 
+def _check_checksum(view: memoryview, checksum_offset: int) -> None:
+    """The CRC-32 stored in the last 4 bytes must be that of every byte before them."""
+    stored = int.from_bytes(bytes(view[checksum_offset:]), "little")
+    actual = zlib.crc32(view[:checksum_offset])
+    if stored != actual:
+        raise FormatError(
+            f"checksum mismatch (stored {stored:08x}, computed {actual:08x}): corrupted"
+        )
+
+
 def _fail_at(bad: np.ndarray, what: str) -> None:
     """Raise naming the first node where ``bad`` holds (vectorised check, scalar message)."""
     if bad.any():
@@ -437,12 +447,7 @@ def decode(
             f"{layout.total_length} bytes, the header says {header.total_length}"
         )
     if verify_checksum:
-        stored = int.from_bytes(bytes(view[layout.checksum_offset :]), "little")
-        actual = zlib.crc32(view[: layout.checksum_offset])
-        if stored != actual:
-            raise FormatError(
-                f"checksum mismatch (stored {stored:08x}, computed {actual:08x}): corrupted"
-            )
+        _check_checksum(view, layout.checksum_offset)
     if header.node_count == 0:
         raise FormatError("a BVH needs at least one node (the root)")
     _check_padding(view, layout.stats_offset + layout.stats_length, layout.nodes_offset)
@@ -770,12 +775,7 @@ def decode_instanced(
         raise FormatError(f"inconsistent counts: the sections need {layout.total_length} "
                           f"bytes, the header says {total_length}")
     if verify_checksum:
-        stored = int.from_bytes(bytes(view[layout.checksum_offset:]), "little")
-        actual = zlib.crc32(view[: layout.checksum_offset])
-        if stored != actual:
-            raise FormatError(
-                f"checksum mismatch (stored {stored:08x}, computed {actual:08x}): corrupted"
-            )
+        _check_checksum(view, layout.checksum_offset)
     _check_padding(view, layout.stats_offset + stats_length, layout.instances_offset)
     end = directory_end
     for offset, length in zip(layout.blob_offsets, layout.blob_lengths, strict=True):
