@@ -35,3 +35,44 @@ __kernel void fold_sums(int n_partials, __global float2 *partial) {
     }
     partial[0] = (float2)(interior, leaf);
 }
+
+/* The same two-stage reduction for several trees of one forest build (service/batch.py),
+ * each summed exactly as node_sums/fold_sums sum a single build of that tree: tree t's
+ * nodes, in that tree's own order, are node_order[tree_begin[t] .. tree_begin[t + 1]), split
+ * into chunks of CHUNK; item_tree[w] is the tree of chunk work-item w, item_begin[w] its
+ * first entry in node_order. partial[] holds every tree's chunk partials one tree after the
+ * other (tree t's from item tree_items[t]); tree_fold_sums leaves tree t's totals in
+ * totals[t]. */
+__kernel void tree_node_sums(int n_items, float area_scale, __global const int *item_tree,
+                             __global const int *item_begin, __global const int *tree_begin,
+                             __global const int *tree_unit_areas,
+                             __global const int *node_order,
+                             __global const float4 *node_lo, __global const float4 *node_hi,
+                             __global const int *node_left, __global const int *node_count,
+                             __global float2 *partial) {
+    int w = get_global_id(0);
+    if (w >= n_items) return;
+    int t = item_tree[w];
+    int begin = item_begin[w], end = min(begin + CHUNK, tree_begin[t + 1]);
+    int unit_areas = tree_unit_areas[t];
+    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
+    for (int j = begin; j < end; ++j) {
+        int i = node_order[j];
+        float area = unit_areas ? 1.0f : half_area(node_lo[i], node_hi[i], area_scale);
+        if (node_left[i] >= 0) kahan_add(&interior, &interior_c, area);
+        else kahan_add(&leaf, &leaf_c, area * (float)node_count[i]);
+    }
+    partial[w] = (float2)(interior, leaf);
+}
+
+__kernel void tree_fold_sums(int n_trees, __global const int *tree_items,
+                             __global const float2 *partial, __global float2 *totals) {
+    int t = get_global_id(0);
+    if (t >= n_trees) return;
+    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
+    for (int c = tree_items[t]; c < tree_items[t + 1]; ++c) {
+        kahan_add(&interior, &interior_c, partial[c].x);
+        kahan_add(&leaf, &leaf_c, partial[c].y);
+    }
+    totals[t] = (float2)(interior, leaf);
+}

@@ -91,7 +91,7 @@ _SOURCES = {
     "split.cl": ("evaluate_splits",),
     "partition.cl": ("emit_offsets", "partition_scatter", "finish_children", "gather_index"),
     "subtree.cl": ("build_subtrees", "place_subtrees", "relocate_subtrees"),
-    "stats.cl": ("node_sums", "fold_sums"),
+    "stats.cl": ("node_sums", "fold_sums", "tree_node_sums", "tree_fold_sums"),
     "sweep.cl": ("sweep_chunk_boxes", "sweep_node_scan", "sweep_chunk_eval", "sweep_decide",
                  "sweep_mark", "sweep_count", "sweep_emit", "sweep_scatter", "sweep_copy_back"),
 }
@@ -330,12 +330,15 @@ class DeviceBuild:
         result = self._download(n_level_nodes, n_small, extra, sums=False)
         return result, deferred, depths
 
-    def finish(self) -> BuildResult:
-        """Deferred subtrees, cost sums on the device, and the one download."""
+    def finish(self, sums: bool = True) -> BuildResult:
+        """Deferred subtrees, cost sums on the device (unless not ``sums``: a batch sums per
+        tree, ``batch.py``), and the one download. ``self.deferred`` keeps the deferred
+        nodes' ids (in plan order) for whoever splits a forest into its trees."""
         kern, queue, n_tri = self.kern, self.queue, self.n_tri
         options, scale = self.options, self.scale
         n_level_nodes = int(self.level_host[1])  # the last (empty) level starts at the count
         n_small = int(self.level_host[3])
+        self.n_level_nodes = n_level_nodes
         t_sub = time.perf_counter()
         n_nodes = n_level_nodes
         if n_small:
@@ -363,7 +366,9 @@ class DeviceBuild:
             self.method.finish()
         self.phases["subtrees"] = time.perf_counter() - t_sub
 
-        return self._download(n_nodes, n_small)
+        self.deferred = np.empty(n_small, dtype=_I32)
+        extra = ((self.deferred, self.small_nodes),) if n_small and not sums else ()
+        return self._download(n_nodes, n_small, extra, sums=sums)
 
     def _download(self, n_nodes: int, n_small: int, extra: tuple = (),
                   sums: bool = True) -> BuildResult:

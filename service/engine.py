@@ -8,6 +8,7 @@ them. It takes the device as an argument; ``None`` means the process default dev
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -69,6 +70,52 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     dropped = getattr(triangles, "dropped", 0)
     result.stats["dropped_triangles"] = int(dropped)
     return result
+
+
+#: Largest mesh a batch takes: beyond it a build fills the device by itself.
+BATCH_MAX_TRIANGLES = 65_536
+#: Most triangles in one batch, which bounds its buffers and its first job's wait.
+BATCH_TOTAL_TRIANGLES = 262_144
+
+
+def batchable(n_triangles: int, options: BuildOptions) -> bool:
+    """Whether a build of ``n_triangles`` gains from sharing its launches with others: a
+    device build (not the host path) of a mesh of at most ``BATCH_MAX_TRIANGLES``."""
+    return not on_host(n_triangles, options) and n_triangles <= BATCH_MAX_TRIANGLES
+
+
+def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,
+                device: Device | None = None,
+                cancel: threading.Event | None = None) -> list[BuildResult]:
+    """``[build(mesh, options, device) for mesh in meshes]``, with the same bytes (arrays
+    and statistics but the timings), built together where that saves launches: meshes of
+    one area scale that ``batchable`` admits share one forest build (``batch.py``); the
+    others build one by one."""
+    from .batch import area_scale_of, build_batch_on_device, root_box
+
+    options = options or BuildOptions()
+    device = device or default_device()
+    arrays = [as_triangle_array(mesh) for mesh in meshes]
+    results: list[BuildResult | None] = [None] * len(arrays)
+    boxes: dict[int, np.ndarray] = {}
+    groups: dict[float, list[int]] = {}
+    for i, array in enumerate(arrays):
+        if batchable(array.shape[0], options):
+            boxes[i] = root_box(array)
+            groups.setdefault(area_scale_of(boxes[i]), []).append(i)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        trees = build_batch_on_device([arrays[i] for i in members], options, device, cancel,
+                                      [boxes[i] for i in members])
+        for i, result in zip(members, trees, strict=True):
+            finish_statistics(result, options)
+            result.stats["dropped_triangles"] = int(getattr(meshes[i], "dropped", 0))
+            results[i] = result
+    for i, result in enumerate(results):
+        if result is None:
+            results[i] = build(meshes[i], options, device, cancel)
+    return results  # type: ignore[return-value]
 
 
 def finish_statistics(result: BuildResult, options: BuildOptions) -> None:

@@ -24,6 +24,15 @@ Flow of one job::
   healthy) still takes the shared path, so the output never depends on how many devices
   are up; a scheduler of one device never shares (its builds equal
   ``engine.build(tri, device=...)``, and the unshared build is the faster one there).
+* **Batches**: when a worker starts a small job, it also takes the jobs queued behind it
+  on its device with the same options that ``engine.batchable`` admits (up to
+  ``batch_max_jobs`` and ``engine.BATCH_TOTAL_TRIANGLES``) and builds them all with one
+  ``engine.build_batch`` call: one forest build instead of one build each, with the same
+  bytes for every job (``batch.py``). It only batches jobs that would otherwise wait, so no
+  job waits longer for it; a scheduler given its own ``build`` function batches only if also
+  given ``batch_build``. A batch that fails on the device is retried job by job elsewhere as
+  a single job would be; any other error in a batch reruns its jobs one by one, so each job
+  gets its own answer.
 * **Cancellation**: when the awaiting request is cancelled (the client went away), a job
   still queued is removed at once, and a running job has its ``cancel`` event set. The
   engine convention: ``engine.build(..., cancel: threading.Event | None = None)`` checks
@@ -63,6 +72,7 @@ from .result import BuildResult
 log = logging.getLogger("clbvh.scheduler")
 
 BuildFn = Callable[..., BuildResult]
+BatchFn = Callable[..., list[BuildResult]]
 
 
 class Busy(ClbvhError):
@@ -81,6 +91,16 @@ class ShuttingDown(Busy):
     """The service is stopping and takes no more builds."""
 
     kind = "shutting_down"
+
+
+class _AllCancelled:
+    """The cancellation event of a batch: set once every job of it is cancelled."""
+
+    def __init__(self, jobs: list[_Job]) -> None:
+        self.jobs = jobs
+
+    def is_set(self) -> bool:
+        return all(job.cancel.is_set() for job in self.jobs)
 
 
 @dataclass(eq=False)
@@ -115,7 +135,8 @@ class Scheduler:
     def __init__(self, devices: Sequence[Device], queue_size: int = 8, *,
                  retry_after: float = 2.0, metrics: Any = None,
                  build: BuildFn | None = None,
-                 shared_min_triangles: int | None = None) -> None:
+                 shared_min_triangles: int | None = None,
+                 batch_build: BatchFn | None = None, batch_max_jobs: int = 32) -> None:
         if not devices:
             raise DeviceError("the scheduler needs at least one device")
         self.devices = list(devices)
@@ -124,6 +145,10 @@ class Scheduler:
         self.retry_after = retry_after
         self.metrics = metrics
         self._build = build
+        #: Builds several jobs at once (``engine.build_batch`` unless ``build`` is given).
+        self._batch_build = batch_build
+        self._batching = batch_max_jobs > 1 and (batch_build is not None or build is None)
+        self.batch_max_jobs = batch_max_jobs
         self._accepts_cancel: bool | None = None
         self._accepts_devices: bool | None = None
         #: Meshes this large are built by all devices (``None``: the engine's
@@ -298,8 +323,89 @@ class Scheduler:
                             if job.shared else [device])
                 for held in job.pool:
                     held.in_flight += 1
+                batch = [job, *self._companions(job, queue, device)]
             self._update_queue_metric()
-            self._run(job, device)
+            if len(batch) > 1:
+                self._run_batch(batch, device)
+            else:
+                self._run(job, device)
+
+    def _companions(self, job: _Job, queue: collections.deque[_Job],
+                    device: Device) -> list[_Job]:
+        """The queued jobs a batch started by ``job`` takes along, each made running and
+        counted on ``device`` (lock held). None unless ``job`` itself may batch."""
+        if not self._batching or job.shared:
+            return []
+        from .engine import BATCH_TOTAL_TRIANGLES, batchable
+
+        total = triangle_count(job.triangles)
+        if not batchable(total, job.options):
+            return []
+        taken: list[_Job] = []
+        for other in list(queue):
+            if len(taken) + 1 >= self.batch_max_jobs:
+                break
+            n = triangle_count(other.triangles)
+            if (other.options != job.options or other.cancel.is_set()
+                    or not batchable(n, other.options) or total + n > BATCH_TOTAL_TRIANGLES):
+                continue
+            queue.remove(other)
+            self._release(other)
+            if not (other.future.running() or other.future.set_running_or_notify_cancel()):
+                continue  # its requester gave up while it waited
+            total += n
+            other.pool = [device]
+            device.in_flight += 1
+            taken.append(other)
+        return taken
+
+    def _run_batch(self, batch: list[_Job], device: Device) -> None:
+        """Build ``batch`` (every job already holding ``device``) with one batch call."""
+        self._set_in_flight_metric(device)
+        for job in batch:
+            job.tried.add(device.index)
+        cancel = _AllCancelled(batch)
+        try:
+            results = self._batch_fn()([job.triangles for job in batch], batch[0].options,
+                                       device, cancel=cancel)
+        except DeviceError as exc:
+            if cancel.is_set():
+                for job in batch:
+                    self._finish(job, device, error=Cancelled("the build was cancelled"))
+                return
+            self._mark_unhealthy(device, exc)
+            with self._lock:
+                retried = []
+                for job in batch:
+                    self._let_go(job)
+                    retried.append(self._reroute(job))
+            self._set_in_flight_metric(device)
+            for job, again in zip(batch, retried, strict=True):
+                if not again:
+                    _fail(job, exc)
+                elif self.metrics is not None:
+                    self.metrics.retries.labels("build").inc()
+            if any(retried):
+                log.warning("retrying a batch of %d builds on other devices after %s",
+                            len(batch), exc)
+            return
+        except BaseException:  # not the device: let every job meet its own fate alone
+            log.exception("a batch of %d builds failed; building them one by one", len(batch))
+            for job in batch:
+                self._run(job, device)
+            return
+        for job, result in zip(batch, results, strict=True):
+            if job.cancel.is_set():
+                self._finish(job, device, error=Cancelled("the build was cancelled"))
+            else:
+                self._finish(job, device, result=result)
+
+    def _batch_fn(self) -> BatchFn:
+        if self._batch_build is None:
+            from .engine import build_batch  # see _build_fn
+
+            self._batch_build = build_batch
+        return self._batch_build
 
     def _is_shared(self, job: _Job) -> bool:
         """Whether the job is built by every device (a large mesh, a pool-aware build, more
