@@ -6,11 +6,15 @@ the way pyopencl's own algorithm module caches its kernels per context.
 
 PoCL note: all pthread devices of one process share one scheduler, so several
 ``POCL_DEVICES="pthread pthread"`` devices compete for the same cores; sub-devices made with
-``clCreateSubDevices`` give each device its own compute units.
+``clCreateSubDevices`` give each device its own compute units. Either way, CPU devices of
+one host share the host's cores: :attr:`Device.host_cores` says so, and a sub-device keeps
+a :class:`Device` for its parent (:attr:`Device.parent`, all the cores of its siblings
+together), which ``multidevice.pool_build`` hands a large build of a pool of sub-devices.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 from dataclasses import dataclass, field
@@ -25,6 +29,11 @@ except ImportError:  # pragma: no cover
     cl = None  # type: ignore[assignment]
 
 _KERNEL_PACKAGE = "clbvh.kernels"
+
+log = logging.getLogger("clbvh.device")
+
+#: ``Device.index`` of a sub-device's parent: it is not one of the selected devices.
+PARENT_INDEX = -1
 
 
 def kernel_source(name: str) -> str:
@@ -47,6 +56,9 @@ class Device:
     in_flight: int = field(init=False, default=0)
     #: False once the device has failed and was taken out of rotation.
     healthy: bool = field(init=False, default=True)
+    #: A sub-device's parent (the device it was split from, with all the compute units of
+    #: its siblings), shared by the siblings; ``None`` for a device that was not split.
+    parent: Device | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.context = cl.Context([self.cl_device])
@@ -60,6 +72,12 @@ class Device:
     def compute_units(self) -> int:
         return int(self.cl_device.max_compute_units)
 
+    @property
+    def host_cores(self) -> bool:
+        """Whether the device computes on the host's CPU cores (an OpenCL CPU device or a
+        sub-device of one), which every other CPU device of the host shares."""
+        return bool(int(self.cl_device.type) & int(cl.device_type.CPU))
+
     def describe(self) -> dict[str, object]:
         return {
             "index": self.index,
@@ -71,7 +89,12 @@ class Device:
         }
 
     def program(self, source_name: str, options: str = "") -> object:
-        """The program built from ``kernels/<source_name>`` with ``options``, cached."""
+        """The program built from ``kernels/<source_name>`` with ``options``, cached.
+
+        A sub-device builds it for its parent too (once per program, the first sibling to
+        need it), so the parent is as warm as its sub-devices when a pool of them hands it
+        a large build; a parent that cannot build it is taken out of rotation (logged), the
+        sub-device keeps its program."""
         key = (source_name, options)
         with self._lock:
             program = self._programs.get(key)
@@ -83,7 +106,18 @@ class Device:
                     raise DeviceError(f"OpenCL program {source_name} failed to build: {exc}",
                                       device=self.name) from exc
                 self._programs[key] = program
-            return program
+                warm_parent = self.parent is not None and self.parent.healthy
+            else:
+                warm_parent = False
+        if warm_parent:
+            assert self.parent is not None
+            try:
+                self.parent.program(source_name, options)
+            except DeviceError as exc:
+                self.parent.healthy = False
+                log.error("the parent of sub-device %s could not build %s, taken out of "
+                          "rotation: %s", self.index, source_name, exc.message)
+        return program
 
 
 def _require_opencl() -> None:
@@ -171,7 +205,11 @@ def _split(device: object, count: int) -> list[Device]:
              cl.device_partition_property.BY_COUNTS_LIST_END])
     except cl.Error as exc:
         raise DeviceError(f"could not split {device.name} into {count} sub-devices: {exc}") from exc
-    return [Device(d, i, is_sub_device=True) for i, d in enumerate(subs)]
+    parent = Device(device, PARENT_INDEX)
+    devices = [Device(d, i, is_sub_device=True) for i, d in enumerate(subs)]
+    for sub in devices:
+        sub.parent = parent
+    return devices
 
 
 _default_lock = threading.Lock()

@@ -58,12 +58,9 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
 
         result = build_on_host(array, options)
     elif devices:
-        from .multidevice import SHARED_MIN_TRIANGLES, shared_build
+        from .multidevice import pool_build  # the pool's policy: shared, or one device
 
-        if array.shape[0] >= SHARED_MIN_TRIANGLES:
-            result = shared_build(array, options, list(devices), cancel)
-        else:
-            result = build_on_device(array, options, devices[0], cancel)
+        result = pool_build(array, options, list(devices), cancel)
     else:
         result = build_on_device(array, options, device or default_device(), cancel)
     finish_statistics(result, options)

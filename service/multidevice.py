@@ -1,4 +1,22 @@
-"""One large build shared by several devices.
+"""Large builds through a device pool: which device(s) build them, and the shared build.
+
+**Policy** (:func:`pool_plan`, :func:`pool_build`, what ``engine.build(devices=pool)`` runs).
+A mesh of at least ``SHARED_MIN_TRIANGLES`` is *shared* (below) only when the pool has more
+compute than its best single device can use, i.e. when some device brings its own cores (a
+GPU, an accelerator). CPU devices of one host share the host's cores: sub-devices partition
+one device's compute units, and PoCL's pthread devices of a process share one scheduler over
+the same cores. There a shared build can at best equal one device with all the cores and
+pays the stitch on top (bench/results/multidevice.md), so the pool builds the mesh
+*unshared* on the device with the most compute: for a pool of sub-devices their parent
+(``Device.parent``, all their cores), otherwise the device with the most compute units
+(ties: pool order, the scheduler's device first). That is exactly the build a one-device
+service makes (``engine.build(tri, device=...)``), so on a host of CPU devices 1, 2 or 4
+devices give byte-identical arrays. ``CLBVH_SHARE`` (or :data:`SHARE`, or ``share=``)
+overrides the policy: ``always`` shares whatever the pool, ``never`` never shares.
+A failure of the chosen device (``DeviceError``) takes it out of rotation and the build is
+redone unshared on the next candidate (the other devices by compute units): same bytes.
+
+**Shared build** (:func:`shared_build`):
 
 1. Top phase (one device): the usual level loop, but every node of at most
    ``share_threshold(T)`` primitives is deferred instead of built: these are the tasks.
@@ -11,8 +29,9 @@
 A subtree's nodes keep their relative order inside a forest whatever else shares it (level
 order is kept per tree, small subtrees follow in plan order), so the stitched arrays do not
 depend on how the tasks were grouped: 1, 2 or 4 devices give byte-identical output.
-The decomposition depends only on the mesh and options: it is used for every build of at
-least ``SHARED_MIN_TRIANGLES`` through a device pool, including a pool of one.
+The decomposition depends only on the mesh and options: a pool that shares does so for
+every build of at least ``SHARED_MIN_TRIANGLES``, including a pool of one. Its node order
+differs from the unshared build's (same decisions, same SAH cost).
 
 Device failures: a :class:`DeviceError` (an OpenCL error, a program that fails to build, a
 device out of resources) in any phase takes that device out of rotation
@@ -28,10 +47,12 @@ objects are shared per device and are not safe to launch from two threads at onc
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -42,11 +63,12 @@ from .builder import (
     BuildCancelled,
     DeviceBuild,
     Forest,
+    build_on_device,
     device_cost_sums,
     level_method,
 )
 from .device import Device
-from .errors import DeviceError
+from .errors import DeviceError, OptionError
 from .options import BuildOptions
 from .result import BuildResult
 
@@ -60,6 +82,86 @@ SHARED_MIN_TRIANGLES = 262_144
 #: Tasks per mesh, roughly: a node becomes a task at T / TASK_DIVISOR primitives or fewer,
 #: giving 30-100 tasks, enough to balance 2-8 devices by primitive count.
 TASK_DIVISOR = 64
+
+
+#: The sharing policy: ``"auto"`` (share only across devices with their own cores),
+#: ``"always"`` or ``"never"``; ``None`` reads ``CLBVH_SHARE`` (default ``auto``).
+SHARE: str | None = None
+SHARE_MODES = ("auto", "always", "never")
+
+
+def share_mode(share: str | None = None) -> str:
+    """``share``, else :data:`SHARE`, else ``$CLBVH_SHARE``, else ``auto`` (validated)."""
+    mode = share if share is not None else SHARE
+    if mode is None:
+        mode = os.environ.get("CLBVH_SHARE", "") or "auto"
+    mode = mode.strip().lower()
+    if mode not in SHARE_MODES:
+        raise OptionError(f"CLBVH_SHARE must be one of {', '.join(SHARE_MODES)}: {mode!r}",
+                          option="share")
+    return mode
+
+
+@dataclass(frozen=True)
+class PoolPlan:
+    """How a pool builds a large mesh: ``shared`` over ``devices``, or unshared on the
+    first healthy one of ``devices`` (the others: fallbacks, in order)."""
+
+    shared: bool
+    devices: list[Device]
+    reason: str
+
+
+def pool_plan(devices: list[Device], share: str | None = None) -> PoolPlan:
+    """The policy of the module docstring for the healthy devices of ``devices``."""
+    mode = share_mode(share)
+    healthy = [d for d in devices if d.healthy]
+    if not healthy:
+        raise DeviceError("no healthy device in the pool")
+    if mode == "always":
+        return PoolPlan(True, healthy, "sharing forced (CLBVH_SHARE=always)")
+    if mode == "auto" and not all(d.host_cores for d in healthy):
+        return PoolPlan(True, healthy, "devices with their own cores")
+    # Parents first (each once, if healthy): they hold all their sub-devices' cores.
+    candidates: list[Device] = []
+    for device in healthy:
+        parent = device.parent
+        if parent is not None and parent.healthy and all(parent is not c for c in candidates):
+            candidates.append(parent)
+    candidates += healthy
+    candidates.sort(key=lambda d: -d.compute_units)  # stable: pool order among equals
+    reason = ("sharing disabled (CLBVH_SHARE=never)" if mode == "never" else
+              "CPU devices share the host's cores: the device with the most builds alone")
+    return PoolPlan(False, candidates, reason)
+
+
+def pool_build(triangles: np.ndarray, options: BuildOptions, devices: list[Device],
+               cancel: threading.Event | None = None, share: str | None = None
+               ) -> BuildResult:
+    """Build with a device pool (``engine.build(devices=...)``): a mesh below
+    ``SHARED_MIN_TRIANGLES`` on the pool's first device; a larger one as
+    :func:`pool_plan` says, shared or on one device with failover."""
+    if triangles.shape[0] < SHARED_MIN_TRIANGLES:
+        return build_on_device(triangles, options, devices[0], cancel)
+    plan = pool_plan(devices, share)
+    if plan.shared:
+        result = shared_build(triangles, options, plan.devices, cancel)
+    else:
+        result = whole_build(triangles, options, plan.devices, cancel)
+    result.stats["pool_policy"] = plan.reason
+    return result
+
+
+def whole_build(triangles: np.ndarray, options: BuildOptions, candidates: list[Device],
+                cancel: threading.Event | None = None) -> BuildResult:
+    """The unshared build (``build_on_device``) on the first healthy candidate; a device
+    that fails is taken out of rotation and the next one builds (same bytes)."""
+    pool = _Pool(candidates)
+    device, result = pool.run("whole", lambda d: build_on_device(triangles, options, d,
+                                                                 cancel))
+    result.stats.update({"devices_used": 1, "pool_device": device.index,
+                         "device_failures": list(pool.failures)})
+    return result
 
 
 def share_threshold(n_triangles: int, options: BuildOptions) -> int:
@@ -94,12 +196,12 @@ def tree_of_nodes(left: np.ndarray, n_roots: int) -> np.ndarray:
 
 
 class _Pool:
-    """The devices of one shared build and the failures met on the way."""
+    """The devices of one pool build (shared or whole) and the failures met on the way."""
 
     def __init__(self, devices: list[Device]) -> None:
         self.devices = [d for d in devices if d.healthy]
         if not self.devices:
-            raise DeviceError("no healthy device in the pool of a shared build")
+            raise DeviceError("no healthy device in the pool")
         self.failures: list[dict[str, object]] = []
         self._failed: set[int] = set()
         self._lock = threading.Lock()
@@ -118,7 +220,7 @@ class _Pool:
             device.healthy = False
             self.failures.append({"index": device.index, "name": device.name,
                                   "phase": phase, "error": exc.message})
-        log.error("device %s (%s) failed in the %s phase of a shared build, taken out of "
+        log.error("device %s (%s) failed in the %s phase of a pool build, taken out of "
                   "rotation: %s", device.index, device.name, phase, exc.message)
 
     def run(self, phase: str, work: Callable[[Device], _T]) -> tuple[Device, _T]:
@@ -127,19 +229,19 @@ class _Pool:
         while True:
             healthy = self.healthy()
             if not healthy:
-                raise DeviceError(f"no healthy device left for the {phase} phase of a shared "
+                raise DeviceError(f"no healthy device left for the {phase} phase of a pool "
                                   f"build: {last.message if last else 'none given'}",
                                   failures=list(self.failures)) from last
             device = healthy[0]
             try:
                 return device, work(device)
             except cl.Error as exc:
-                last = DeviceError(f"OpenCL error in the {phase} phase of a shared build: "
+                last = DeviceError(f"OpenCL error in the {phase} phase of a pool build: "
                                    f"{exc}", device=device.name)
             except DeviceError as exc:
                 last = exc
             self.fail(device, last, phase)
-            log.warning("redoing the %s phase of a shared build on another device", phase)
+            log.warning("redoing the %s phase of a pool build on another device", phase)
 
 
 def shared_build(triangles: np.ndarray, options: BuildOptions, devices: list[Device],

@@ -1,15 +1,20 @@
-"""Shared builds over a device pool (``engine.build(devices=...)``, ``service/multidevice.py``)
+"""Builds through a device pool (``engine.build(devices=...)``, ``service/multidevice.py``)
 and the scheduler, CLI and service around them.
 
-* The same mesh and options give byte-identical node arrays with 1 device, 2 sub-devices
-  (in-process), and 2 or 4 PoCL pthread devices (``POCL_DEVICES``, in a subprocess that
-  writes an npz), for both methods; the shared tree passes ``check_tree`` and costs what the
-  single-device build of ``engine.build(tri, device=...)`` costs (the same decisions).
+* The policy (``CLBVH_SHARE=auto``): a pool of CPU devices of this host builds a large mesh
+  unshared on its device with the most compute (the parent of sub-devices), so 1 device,
+  2 sub-devices and 2 or 4 PoCL pthread devices give the bytes of a one-device service's
+  ``engine.build(tri, device=...)``; a pool with devices of their own cores shares
+  (``pool_plan`` on stand-in devices).
+* Forced sharing (``CLBVH_SHARE=always``): the same mesh and options give byte-identical
+  node arrays with 1 device, 2 sub-devices (in-process), and 2 or 4 PoCL pthread devices
+  (``POCL_DEVICES``, in a subprocess that writes an npz), for both methods; the shared tree
+  passes ``check_tree`` and costs what the unshared build costs (the same decisions).
 * Generated meshes use a lowered ``SHARED_MIN_TRIANGLES``/``TASK_DIVISOR`` (fast); one corpus
   mesh (igea.ply, 268,686 triangles) uses the real threshold.
-* Device failures (injected by making one device's ``DeviceBuild`` or program build raise
-  ``DeviceError``): the build still succeeds with identical output, the device is out of
-  rotation, and the scheduler / service count it and stay healthy.
+* Device failures (injected by making one device's ``DeviceBuild``, ``build_on_device`` or
+  program build raise ``DeviceError``): the build still succeeds with identical output, the
+  device is out of rotation, and the scheduler / service count it and stay healthy.
 """
 
 from __future__ import annotations
@@ -24,14 +29,15 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
 from clbvh.service import engine, multidevice
-from clbvh.service.device import Device, select_devices
-from clbvh.service.errors import DeviceError
+from clbvh.service.device import PARENT_INDEX, Device, select_devices
+from clbvh.service.errors import DeviceError, OptionError
 from clbvh.service.options import BuildOptions
 from clbvh.service.result import ARRAY_NAMES, BuildResult
 from conftest import load_corpus_triangles, random_soup, sphere_triangles
@@ -50,9 +56,18 @@ RAW = "application/x-clbvh-triangles"
 
 @pytest.fixture
 def shrunk(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Share meshes of SHARED_MIN triangles and more (instead of 262,144)."""
+    """Meshes of SHARED_MIN triangles and more are large (instead of 262,144); the policy is
+    the default (``auto``) whatever the environment says."""
     monkeypatch.setattr(multidevice, "SHARED_MIN_TRIANGLES", SHARED_MIN)
     monkeypatch.setattr(multidevice, "TASK_DIVISOR", DIVISOR)
+    monkeypatch.setattr(multidevice, "SHARE", None)
+    monkeypatch.delenv("CLBVH_SHARE", raising=False)
+
+
+@pytest.fixture
+def forced(shrunk: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``shrunk``, and every pool shares a large mesh (``CLBVH_SHARE=always``)."""
+    monkeypatch.setattr(multidevice, "SHARE", "always")
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +86,7 @@ def two() -> list[Device]:
 def _healthy_again(one: list[Device], two: list[Device]) -> Iterator[None]:
     """Tests that take a shared device out of rotation must not leak that."""
     yield
-    for device in (*one, *two):
+    for device in (*one, *two, two[0].parent):
         device.healthy, device.in_flight = True, 0
 
 
@@ -81,11 +96,90 @@ def reference(one: list[Device]) -> dict[str, BuildResult]:
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(multidevice, "SHARED_MIN_TRIANGLES", SHARED_MIN)
         patch.setattr(multidevice, "TASK_DIVISOR", DIVISOR)
+        patch.setattr(multidevice, "SHARE", "always")
         return {m: engine.build(MESH, BuildOptions(method=m), devices=one) for m in METHODS}
+
+
+@pytest.fixture(scope="module")
+def whole(one: list[Device]) -> dict[str, BuildResult]:
+    """What a one-device service builds: ``engine.build(MESH, device=...)``, per method."""
+    return {m: engine.build(MESH, BuildOptions(method=m), device=one[0]) for m in METHODS}
 
 
 def relative(a: float, b: float) -> float:
     return abs(a - b) / abs(b)
+
+
+# ------------------------------------------------------------------------------ policy
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_policy_builds_a_large_mesh_on_one_device_with_all_the_cores(
+        shrunk: None, method: str, one: list[Device], two: list[Device],
+        whole: dict[str, BuildResult]) -> None:
+    """CPU devices of one host share its cores: a pool of them builds unshared, with the bytes
+    of the one-device build, on the device with the most compute units."""
+    options = BuildOptions(method=method)
+    parent = two[0].parent
+    assert parent is not None and parent is two[1].parent
+    assert parent.index == PARENT_INDEX and parent.compute_units == 2 == one[0].compute_units
+    assert parent.cl_device == one[0].cl_device and not parent.is_sub_device
+    for pool, expected in ((one, one[0]), (two, parent), (two[::-1], parent)):
+        plan = multidevice.pool_plan(pool)
+        assert not plan.shared and plan.devices[0] is expected
+        result = engine.build(MESH, options, devices=pool)
+        assert "shared_tasks" not in result.stats
+        assert result.stats["devices_used"] == 1 and result.stats["device_failures"] == []
+        assert result.stats["pool_device"] == expected.index
+        assert "host's cores" in result.stats["pool_policy"]
+        assert_same_arrays(result, whole[method])
+    check_tree(result, MESH, options)
+    # CLBVH_SHARE=never is the same path for any pool; a bad value is an option error.
+    assert_same_arrays(multidevice.pool_build(MESH, options, two, share="never"),
+                       whole[method])
+    with pytest.raises(OptionError, match="CLBVH_SHARE"):
+        multidevice.pool_build(MESH, options, two, share="sometimes")
+
+
+def _stand_in(index: int, units: int, kind: str = "cpu", parent: Any = None) -> Any:
+    """A device for ``pool_plan`` only: index, compute units, kind, parent, health."""
+    return SimpleNamespace(index=index, compute_units=units, host_cores=kind == "cpu",
+                           parent=parent, healthy=True)
+
+
+def test_pool_plan_shares_only_across_devices_with_their_own_cores(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(multidevice, "SHARE", None)
+    monkeypatch.delenv("CLBVH_SHARE", raising=False)
+    big = _stand_in(PARENT_INDEX, 8)
+    subs = [_stand_in(0, 4, parent=big), _stand_in(1, 4, parent=big)]
+    # Sub-devices: their parent first, then the sub-devices (fallbacks) in pool order.
+    plan = multidevice.pool_plan(subs)
+    assert not plan.shared and [d.index for d in plan.devices] == [PARENT_INDEX, 0, 1]
+    big.healthy = False
+    assert [d.index for d in multidevice.pool_plan(subs).devices] == [0, 1]
+    # CPU devices: the most compute units first, ties in pool order.
+    cpus = [_stand_in(0, 2), _stand_in(1, 6), _stand_in(2, 6)]
+    assert [d.index for d in multidevice.pool_plan(cpus).devices] == [1, 2, 0]
+    cpus[1].healthy = False
+    assert [d.index for d in multidevice.pool_plan(cpus).devices] == [2, 0]
+    # Devices with their own cores (GPUs): shared over the healthy ones, even a pool of one.
+    gpus = [_stand_in(0, 20, "gpu"), _stand_in(1, 20, "gpu"), _stand_in(2, 4)]
+    plan = multidevice.pool_plan(gpus)
+    assert plan.shared and [d.index for d in plan.devices] == [0, 1, 2]
+    assert multidevice.pool_plan(gpus[:1]).shared
+    # Overrides: argument, module setting, environment.
+    assert not multidevice.pool_plan(gpus, share="never").shared
+    assert multidevice.pool_plan(cpus, share="always").shared
+    monkeypatch.setenv("CLBVH_SHARE", "Always")
+    assert multidevice.pool_plan(cpus).shared
+    assert not multidevice.pool_plan(cpus, share="auto").shared
+    monkeypatch.setattr(multidevice, "SHARE", "never")
+    assert not multidevice.pool_plan(gpus).shared
+    for device in (*subs, *cpus, *gpus):
+        device.healthy = False
+    with pytest.raises(DeviceError, match="no healthy device"):
+        multidevice.pool_plan(cpus)
 
 
 # ------------------------------------------------------------------------------ identity
@@ -93,7 +187,7 @@ def relative(a: float, b: float) -> float:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_one_device_and_two_sub_devices_give_the_same_bytes(
-        shrunk: None, method: str, one: list[Device], two: list[Device],
+        forced: None, method: str, one: list[Device], two: list[Device],
         reference: dict[str, BuildResult]) -> None:
     options = BuildOptions(method=method)
     ref = reference[method]
@@ -114,10 +208,11 @@ def test_one_device_and_two_sub_devices_give_the_same_bytes(
     assert np.array_equal(np.sort(shared.count[shared.left < 0]),
                           np.sort(single.count[single.left < 0]))
     assert shared.stats["sah_cost_relative_error"] < 1e-4  # device sums of the stitched tree
+    assert "forced" in shared.stats["pool_policy"]
 
 
 def test_other_options_and_a_mesh_just_below_the_threshold(
-        shrunk: None, one: list[Device], two: list[Device]) -> None:
+        forced: None, one: list[Device], two: list[Device]) -> None:
     options = BuildOptions(bins=8, max_leaf_size=4, c_trav=1.5, subtree_threshold=64)
     a = engine.build(MESH, options, devices=one)
     b = engine.build(MESH, options, devices=two)
@@ -142,10 +237,13 @@ multidevice.SHARED_MIN_TRIANGLES, multidevice.TASK_DIVISOR = shared_min, divisor
 triangles = np.load(mesh)
 devices = select_devices("all")
 arrays, stats = {}, {}
-for method in ("binned", "sweep"):
-    result = engine.build(triangles, BuildOptions(method=method), devices=devices)
-    arrays.update({f"{method}.{k}": v for k, v in result.arrays().items()})
-    stats[method] = {k: result.stats[k] for k in ("devices_used", "shared_tasks", "sah_cost")}
+for share in ("always", "auto"):
+    multidevice.SHARE = share
+    for method in ("binned", "sweep"):
+        result = engine.build(triangles, BuildOptions(method=method), devices=devices)
+        arrays.update({f"{share}.{method}.{k}": v for k, v in result.arrays().items()})
+        stats[f"{share}.{method}"] = {k: result.stats.get(k) for k in (
+            "devices_used", "shared_tasks", "sah_cost", "pool_device")}
 np.savez(out, **arrays)
 print(json.dumps({"devices": [d.describe() for d in devices], "stats": stats}))
 """
@@ -153,7 +251,10 @@ print(json.dumps({"devices": [d.describe() for d in devices], "stats": stats}))
 
 @pytest.mark.parametrize("count", [2, 4])
 def test_pocl_pthread_devices_in_a_subprocess_give_the_same_bytes(
-        count: int, tmp_path: Path, reference: dict[str, BuildResult]) -> None:
+        count: int, tmp_path: Path, reference: dict[str, BuildResult],
+        whole: dict[str, BuildResult]) -> None:
+    """Forced sharing over 2 or 4 pthread devices gives the 1-device shared bytes; the policy
+    builds on the first device alone (all have every core), with the one-device bytes."""
     mesh = tmp_path / "mesh.npy"
     np.save(mesh, MESH)
     out = tmp_path / f"pthread{count}.npz"
@@ -168,22 +269,30 @@ def test_pocl_pthread_devices_in_a_subprocess_give_the_same_bytes(
     assert not any(d["sub_device"] for d in report["devices"])
     with np.load(out) as data:
         for method in METHODS:
-            assert report["stats"][method]["devices_used"] == count
-            arrays = {name: data[f"{method}.{name}"] for name in ARRAY_NAMES}
+            forced = report["stats"][f"always.{method}"]
+            assert forced["devices_used"] == count
+            arrays = {name: data[f"always.{method}.{name}"] for name in ARRAY_NAMES}
             assert_same_arrays(arrays, reference[method])
-            assert report["stats"][method]["sah_cost"] == reference[method].stats["sah_cost"]
+            assert forced["sah_cost"] == reference[method].stats["sah_cost"]
+            policy = report["stats"][f"auto.{method}"]
+            assert policy["devices_used"] == 1 and policy["shared_tasks"] is None
+            assert policy["pool_device"] == 0
+            arrays = {name: data[f"auto.{method}.{name}"] for name in ARRAY_NAMES}
+            assert_same_arrays(arrays, whole[method])
 
 
 @pytest.mark.corpus
 @pytest.mark.slow
 def test_corpus_mesh_over_the_real_threshold(corpus: Path, one: list[Device],
-                                             two: list[Device]) -> None:
+                                             two: list[Device],
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
     path = corpus / "igea.ply"
     if not path.is_file():
         pytest.skip(f"{path} not found")
     tri = load_corpus_triangles(path)
     assert tri.shape[0] >= multidevice.SHARED_MIN_TRIANGLES == 262_144
     options = BuildOptions()
+    monkeypatch.setattr(multidevice, "SHARE", "always")
     a = engine.build(tri, options, devices=one)
     b = engine.build(tri, options, devices=two)
     assert a.stats["shared_tasks"] >= 30 and b.stats["devices_used"] == 2
@@ -192,6 +301,10 @@ def test_corpus_mesh_over_the_real_threshold(corpus: Path, one: list[Device],
     single = engine.build(tri, options, device=one[0])
     assert relative(b.stats["sah_cost"], single.stats["sah_cost"]) <= 1e-9
     assert b.stats["node_count"] == single.stats["node_count"]
+    monkeypatch.setattr(multidevice, "SHARE", "auto")
+    policy = engine.build(tri, options, devices=two)
+    assert policy.stats["pool_device"] == PARENT_INDEX
+    assert_same_arrays(policy, single)
 
 
 # ------------------------------------------------------------------------------ tasks
@@ -221,7 +334,7 @@ def test_assign_tasks_balances_and_is_deterministic(n_devices: int) -> None:
     assert loads.max() <= 4 / 3 * max(counts.sum() / n_devices, counts.max())
 
 
-def test_share_threshold_gives_tens_of_tasks(shrunk: None,
+def test_share_threshold_gives_tens_of_tasks(forced: None,
                                             reference: dict[str, BuildResult]) -> None:
     n_tasks = reference["binned"].stats["shared_tasks"]
     threshold = multidevice.share_threshold(MESH.shape[0], BuildOptions())
@@ -233,14 +346,22 @@ def test_share_threshold_gives_tens_of_tasks(shrunk: None,
 
 
 class _Failing:
-    """Patches ``multidevice.DeviceBuild`` so that builds on ``victims`` raise DeviceError in
-    the given phase ("top": the top levels, "forest": a forest share, "any")."""
+    """Patches ``multidevice.DeviceBuild`` and ``multidevice.build_on_device`` so that builds
+    on ``victims`` raise DeviceError in the given phase ("top": the top levels, "forest": a
+    forest share, "whole": the policy's unshared build, "any")."""
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch, victims: list[Device],
                  phase: str) -> None:
         self.calls: list[tuple[int, str]] = []
         real = multidevice.DeviceBuild
+        real_whole = multidevice.build_on_device
         failing = self
+
+        def whole_build(triangles: Any, options: Any, device: Device, *args: Any) -> Any:
+            failing.calls.append((device.index, "whole"))
+            if any(device is v for v in victims) and phase in ("whole", "any"):
+                raise DeviceError("simulated: CL_OUT_OF_RESOURCES", device=device.name)
+            return real_whole(triangles, options, device, *args)
 
         class FailingBuild(real):  # type: ignore[misc, valid-type]
             def run_levels(self, *args: Any, **kwargs: Any) -> None:
@@ -251,11 +372,12 @@ class _Failing:
                 super().run_levels(*args, **kwargs)
 
         monkeypatch.setattr(multidevice, "DeviceBuild", FailingBuild)
+        monkeypatch.setattr(multidevice, "build_on_device", whole_build)
 
 
 @pytest.mark.parametrize(("victim", "phase"), [(1, "forest"), (0, "forest"), (0, "top")])
 def test_a_failed_device_is_retried_inside_the_shared_build(
-        shrunk: None, monkeypatch: pytest.MonkeyPatch, two: list[Device],
+        forced: None, monkeypatch: pytest.MonkeyPatch, two: list[Device],
         reference: dict[str, BuildResult], victim: int, phase: str,
         caplog: pytest.LogCaptureFixture) -> None:
     failing = _Failing(monkeypatch, [two[victim]], phase)
@@ -277,7 +399,7 @@ def test_a_failed_device_is_retried_inside_the_shared_build(
     assert_same_arrays(again, reference["binned"])
 
 
-def test_a_program_build_error_on_a_fresh_device(shrunk: None, monkeypatch: pytest.MonkeyPatch,
+def test_a_program_build_error_on_a_fresh_device(forced: None, monkeypatch: pytest.MonkeyPatch,
                                                 reference: dict[str, BuildResult]) -> None:
     fresh = select_devices("2")  # never compiled: the first build compiles its programs
 
@@ -292,7 +414,7 @@ def test_a_program_build_error_on_a_fresh_device(shrunk: None, monkeypatch: pyte
     assert result.stats["device_failures"][0]["phase"] == "forest"
 
 
-def test_no_device_left_is_a_device_error(shrunk: None, monkeypatch: pytest.MonkeyPatch,
+def test_no_device_left_is_a_device_error(forced: None, monkeypatch: pytest.MonkeyPatch,
                                           two: list[Device]) -> None:
     _Failing(monkeypatch, list(two), "forest")
     with pytest.raises(DeviceError, match="no healthy device left"):
@@ -300,6 +422,60 @@ def test_no_device_left_is_a_device_error(shrunk: None, monkeypatch: pytest.Monk
     assert not any(d.healthy for d in two)
     with pytest.raises(DeviceError, match="no healthy device"):
         engine.build(MESH, BuildOptions(), devices=two)
+
+
+def test_the_policy_fails_over_from_the_parent_to_the_sub_devices(
+        shrunk: None, monkeypatch: pytest.MonkeyPatch, two: list[Device],
+        whole: dict[str, BuildResult], caplog: pytest.LogCaptureFixture) -> None:
+    parent = two[0].parent
+    failing = _Failing(monkeypatch, [parent, two[0]], "whole")
+    result = engine.build(MESH, BuildOptions(), devices=two)
+    assert_same_arrays(result, whole["binned"])
+    assert failing.calls == [(PARENT_INDEX, "whole"), (0, "whole"), (1, "whole")]
+    assert [(f["index"], f["phase"]) for f in result.stats["device_failures"]] == [
+        (PARENT_INDEX, "whole"), (0, "whole")]
+    assert result.stats["pool_device"] == 1
+    assert parent.healthy is False and two[0].healthy is False and two[1].healthy is True
+    assert any("taken out of rotation" in r.getMessage() for r in caplog.records)
+    # The next build goes straight to the survivor; with none left it is a DeviceError.
+    failing.calls.clear()
+    again = engine.build(MESH, BuildOptions(), devices=two)
+    assert failing.calls == [(1, "whole")] and again.stats["device_failures"] == []
+    assert_same_arrays(again, whole["binned"])
+    _Failing(monkeypatch, [two[1]], "whole")
+    with pytest.raises(DeviceError, match="no healthy device left for the whole phase"):
+        engine.build(MESH, BuildOptions(), devices=two)
+    assert not any(d.healthy for d in (*two, parent))
+
+
+def test_a_parent_that_cannot_build_a_program_leaves_its_sub_devices_serving(
+        shrunk: None, monkeypatch: pytest.MonkeyPatch, one: list[Device],
+        whole: dict[str, BuildResult], caplog: pytest.LogCaptureFixture) -> None:
+    fresh = select_devices("2")  # never compiled: the first build compiles the programs
+    parent = fresh[0].parent
+
+    def broken(source_name: str, options: str = "") -> object:
+        raise DeviceError(f"OpenCL program {source_name} failed to build: simulated",
+                          device=parent.name)
+
+    monkeypatch.setattr(parent, "program", broken)
+    small = random_soup(2000, seed=3)
+    assert_same_arrays(engine.build(small, BuildOptions(), fresh[0]),
+                       engine.build(small, BuildOptions(), one[0]))
+    assert parent.healthy is False and fresh[0].healthy is True
+    assert any("parent of sub-device 0" in r.getMessage() for r in caplog.records)
+    result = engine.build(MESH, BuildOptions(), devices=fresh)
+    assert result.stats["pool_device"] == 0 and result.stats["device_failures"] == []
+    assert_same_arrays(result, whole["binned"])
+
+
+def test_sub_devices_compile_their_programs_for_the_parent_too() -> None:
+    fresh = select_devices("2")
+    parent = fresh[0].parent
+    assert parent._programs == {}
+    engine.build(random_soup(2000, seed=4), BuildOptions(bins=8), fresh[1])
+    assert set(parent._programs) == set(fresh[1]._programs) != set()
+    assert fresh[0]._programs == {}
 
 
 # ------------------------------------------------------------------------------ scheduler
@@ -338,7 +514,7 @@ def _run(coroutine: Any, timeout: float = 90.0) -> Any:
 
 
 def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
-        shrunk: None, two: list[Device], reference: dict[str, BuildResult]) -> None:
+        forced: None, two: list[Device], reference: dict[str, BuildResult]) -> None:
     from clbvh.service.metrics import Metrics
     from clbvh.service.scheduler import Scheduler
 
@@ -385,7 +561,7 @@ def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
 
 
 def test_scheduler_takes_a_device_failed_in_a_shared_build_out_of_rotation(
-        shrunk: None, monkeypatch: pytest.MonkeyPatch, two: list[Device],
+        forced: None, monkeypatch: pytest.MonkeyPatch, two: list[Device],
         reference: dict[str, BuildResult]) -> None:
     from clbvh.service.metrics import Metrics
     from clbvh.service.scheduler import Scheduler
@@ -429,6 +605,30 @@ def test_a_scheduler_of_one_device_never_shares(shrunk: None, one: list[Device])
     assert_same_arrays(result, engine.build(MESH, BuildOptions(), device=one[0]))
 
 
+def test_schedulers_of_one_device_and_two_sub_devices_give_the_same_bytes(
+        shrunk: None, one: list[Device], two: list[Device],
+        whole: dict[str, BuildResult]) -> None:
+    """The policy inside the service: the sub-devices' scheduler holds both for a large mesh
+    and their parent builds it, with the one-device scheduler's bytes."""
+    from clbvh.service.scheduler import Scheduler
+
+    results, calls = [], []
+    for devices in (one, two):
+        recorder = Recorder()
+        scheduler = Scheduler(devices, build=recorder)
+        scheduler.start()
+        try:
+            results.append(_run(scheduler.submit(MESH)))
+        finally:
+            scheduler.close()
+        calls.append(recorder.calls)
+    assert [c["pool"] for c in calls[0]] == [[0]] and [c["pool"] for c in calls[1]] == [[0, 1]]
+    assert calls[1][0]["in_flight"] == [1, 1]  # both sub-devices held while the parent builds
+    assert results[1].stats["pool_device"] == PARENT_INDEX
+    for result in results:
+        assert_same_arrays(result, whole["binned"])
+
+
 # ------------------------------------------------------------------------------ service
 
 
@@ -441,7 +641,7 @@ def _metric_values(text: str) -> dict[tuple[str, tuple], float]:
 
 
 def test_service_survives_a_device_failure_in_a_shared_build(
-        shrunk: None, monkeypatch: pytest.MonkeyPatch,
+        forced: None, monkeypatch: pytest.MonkeyPatch,
         reference: dict[str, BuildResult]) -> None:
     """The app in-process with real sub-devices: a large build whose device 1 fails still
     answers 200 with the same bytes; /v1/devices, /metrics, /health and /ready say so."""
@@ -518,13 +718,21 @@ def test_cli_devices_lists_two_sub_devices() -> None:
 
 
 def test_cli_build_with_a_device_pool(shrunk: None, tmp_path: Path,
+                                      monkeypatch: pytest.MonkeyPatch,
                                       capsys: pytest.CaptureFixture[str],
-                                      reference: dict[str, BuildResult]) -> None:
+                                      reference: dict[str, BuildResult],
+                                      whole: dict[str, BuildResult]) -> None:
     from clbvh.service import cli
 
     mesh = tmp_path / "mesh.npy"
     np.save(mesh, MESH)
     out = tmp_path / "tree.npz"
+    assert cli.main(["build", str(mesh), "--devices", "2", "-o", str(out), "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["devices_used"] == 1 and stats["pool_device"] == PARENT_INDEX
+    with np.load(out) as data:
+        assert_same_arrays(data, whole["binned"])
+    monkeypatch.setenv("CLBVH_SHARE", "always")
     assert cli.main(["build", str(mesh), "--devices", "2", "-o", str(out), "--json"]) == 0
     stats = json.loads(capsys.readouterr().out)
     assert stats["devices_used"] == 2 and stats["triangles"] == MESH.shape[0]
