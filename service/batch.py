@@ -53,7 +53,8 @@ from .result import BuildResult
 def root_box(triangles: np.ndarray) -> np.ndarray:
     """The mesh's box as a (2, 3) float32 array (min, max; exact, so the device's root box
     is the same)."""
-    coords = triangles.reshape(-1, 3).T  # one row per axis: contiguous reductions
+    # One contiguous row per axis: numpy's reductions over a 3-wide axis are 25x slower.
+    coords = np.ascontiguousarray(triangles.reshape(-1, 3).T)
     return np.stack([coords.min(axis=1), coords.max(axis=1)])
 
 

@@ -69,8 +69,9 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     return result
 
 
-#: Largest mesh a batch takes: beyond it a build fills the device by itself.
-BATCH_MAX_TRIANGLES = 65_536
+#: Largest mesh a batch takes: beyond it the device's work outweighs the launches a batch
+#: shares (bench/results/batch.md: 1.2-1.4x per tree at 6k triangles, none at 13k).
+BATCH_MAX_TRIANGLES = 8_192
 #: Most triangles in one batch, which bounds its buffers and its first job's wait.
 BATCH_TOTAL_TRIANGLES = 262_144
 
