@@ -108,9 +108,8 @@ def test_corpus_meshes_in_one_batch(corpus: Path, device: Device) -> None:
     batch = engine.build_batch(meshes, BuildOptions(), device)
     for mesh, got in zip(meshes, batch, strict=True):
         assert_same_build(got, engine.build(mesh, BuildOptions(), device))
-    # The two teapots batch; fandisk shares their scale (extents 6.4 and 5.2) but is above
-    # BATCH_MAX_TRIANGLES; suzanne and spot have scales of their own.
-    assert [batched_trees(r) for r in batch] == [2, 1, 1, 1, 2]
+    # teapot and fandisk share their scale (extents 6.4 and 5.2); suzanne and spot don't.
+    assert [batched_trees(r) for r in batch] == [3, 3, 1, 1, 3]
 
 
 def test_forest_trees_hand_example() -> None:
