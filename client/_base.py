@@ -11,6 +11,7 @@ import functools
 import os
 import random
 import time
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -283,13 +284,64 @@ def _media_type(response: httpx.Response) -> str:
     return response.headers.get("Content-Type", "").split(";")[0].strip().lower()
 
 
+#: Media types of a build's binary answer (read into a :class:`BlobSink`).
+BLOB_MEDIA_TYPES = frozenset({wire.BVH_MEDIA_TYPE, wire.INSTANCED_MEDIA_TYPE, FILE_MEDIA_TYPE})
+
+
+class BlobSink:
+    """A binary answer written into one buffer of its ``Content-Length`` as its chunks
+    arrive (no list of chunks joined at the end), its CRC-32 computed on the way over
+    every byte but the last 4 (the stored checksum), while each chunk is still in cache,
+    so the decoder compares checksums instead of reading the whole blob again."""
+
+    def __init__(self, length: int) -> None:
+        self.length = length
+        self.buffer = memoryview(np.empty(length, np.uint8)).cast("B")
+        self.received = 0
+        #: CRC-32 of bytes ``[0, min(received, length - 4))``.
+        self.crc = 0
+        self._crc_end = max(length - wire.CHECKSUM_SIZE, 0)
+
+    def write(self, chunk: bytes) -> None:
+        start, end = self.received, self.received + len(chunk)
+        if end > self.length:
+            raise FormatError(f"the answer is longer than its Content-Length {self.length}")
+        self.buffer[start:end] = chunk
+        if start < self._crc_end:
+            self.crc = zlib.crc32(chunk[: self._crc_end - start] if end > self._crc_end
+                                  else chunk, self.crc)
+        self.received = end
+
+    def result(self) -> memoryview:
+        """The whole answer (read-only); ``FormatError`` if it ended early."""
+        if self.received != self.length:
+            raise FormatError(f"truncated: the answer ended after {self.received} of its "
+                              f"{self.length} bytes")
+        return self.buffer.toreadonly()
+
+    @classmethod
+    def for_response(cls, response: httpx.Response) -> BlobSink | None:
+        """A sink for a successful binary answer of known length and no content coding;
+        None for anything else (read as usual)."""
+        length = response.headers.get("Content-Length", "")
+        coding = response.headers.get("Content-Encoding", "identity").strip().lower()
+        if (not response.is_success or not length.isdigit() or coding != "identity"
+                or _media_type(response) not in BLOB_MEDIA_TYPES):
+            return None
+        return cls(int(length))
+
+
 class ClientCore:
     """Configuration plus the request/response halves of every endpoint (no I/O)."""
 
     def __init__(self, base_url: str, *, api_key: str | None,
-                 retries: int | RetryPolicy) -> None:
+                 retries: int | RetryPolicy, check_tree: bool = False) -> None:
         self.base_url = base_url.rstrip("/")
         self.api_key = api_key
+        #: Decode answers with the whole-tree structure check (``wire.decode``'s
+        #: ``check_tree``); by default the checksum verifies an answer and the structure is
+        #: checked by ``BVH.intersect`` (``BVH.check``) when it is first traversed.
+        self.check_tree = check_tree
         self.retry_policy = retries if isinstance(retries, RetryPolicy) else RetryPolicy(
             retries=int(retries)
         )
@@ -364,18 +416,21 @@ class ClientCore:
             raise error_from_response(response)
         return response
 
-    @staticmethod
-    def parse_build(response: httpx.Response) -> BVH:
+    def parse_build(self, response: httpx.Response, sink: BlobSink | None = None) -> BVH:
+        """The tree of a build or refit answer: from ``sink`` when the body was read into
+        one (its checksum computed on the way), else from ``response.content``."""
         media_type = _media_type(response)
+        data = sink.result() if sink is not None else response.content
         if media_type == wire.INSTANCED_MEDIA_TYPE:
             from .instanced import InstancedBVH
 
-            return InstancedBVH.from_bytes(response.content)  # type: ignore[return-value]
+            return InstancedBVH.from_bytes(data)  # type: ignore[return-value]
         if media_type not in (wire.BVH_MEDIA_TYPE, FILE_MEDIA_TYPE, ""):
             raise FormatError(
                 f"expected {wire.BVH_MEDIA_TYPE} from the service, got {media_type!r}"
             )
-        bvh = BVH.from_bytes(response.content)
+        bvh = BVH.from_bytes(data, check_tree=self.check_tree,
+                             checksum=sink.crc if sink is not None else None)
         bvh.tree_id = response.headers.get(TREE_ID_HEADER)
         return bvh
 

@@ -13,6 +13,7 @@ from ._base import (
     DEFAULT_BASE_URL,
     DEFAULT_RETRY_POLICY,
     DEFAULT_TIMEOUT,
+    BlobSink,
     ClientCore,
     RequestSpec,
     RetryPolicy,
@@ -41,8 +42,10 @@ class AsyncClient:
         retries: int | RetryPolicy = DEFAULT_RETRY_POLICY,
         transport: httpx.AsyncBaseTransport | None = None,
         headers: Mapping[str, str] | None = None,
+        check_tree: bool = False,
     ) -> None:
-        self._core = ClientCore(base_url, api_key=api_key, retries=retries)
+        self._core = ClientCore(base_url, api_key=api_key, retries=retries,
+                                check_tree=check_tree)
         self._http = httpx.AsyncClient(transport=transport,
                                        **self._core.http_options(timeout, headers))
         #: Injectable for tests: how to wait between retries, and the clock that bounds them.
@@ -55,8 +58,8 @@ class AsyncClient:
 
     async def build(self, mesh: object, /, **options: object) -> BVH:
         """Build a BVH over ``mesh``; see :meth:`clbvh.client.Client.build`."""
-        response = await self._send(self._core.build_request(mesh, options))
-        return self._core.parse_build(response)
+        response, sink = await self._send_for_blob(self._core.build_request(mesh, options))
+        return self._core.parse_build(response, sink)
 
     async def stats(self, mesh: object, /, **options: object) -> dict[str, object]:
         """Only the statistics of the build."""
@@ -65,8 +68,9 @@ class AsyncClient:
 
     async def refit(self, tree_id: str | BVH, triangles: object, /) -> BVH:
         """Refit a stored tree to moved triangles; see :meth:`clbvh.client.Client.refit`."""
-        response = await self._send(self._core.refit_request(tree_id, triangles))
-        return self._core.parse_build(response)
+        response, sink = await self._send_for_blob(
+            self._core.refit_request(tree_id, triangles))
+        return self._core.parse_build(response, sink)
 
     async def devices(self) -> list[dict[str, object]]:
         return self._core.parse_devices(await self._send(self._core.devices_request()))
@@ -75,19 +79,37 @@ class AsyncClient:
         return self._core.parse_health(await self._send(self._core.health_request()))
 
     async def _send(self, spec: RequestSpec) -> httpx.Response:
+        return (await self._send_for_blob(spec, blob=False))[0]
+
+    async def _send_for_blob(self, spec: RequestSpec, *, blob: bool = True
+                             ) -> tuple[httpx.Response, BlobSink | None]:
+        """As ``Client._send_for_blob``: a binary answer read into a :class:`BlobSink`."""
         started = self._clock()
         attempt = 0
         while True:
+            sink = None
             try:
-                response = await self._http.request(
+                request = self._http.build_request(
                     spec.method, spec.path, params=spec.params, headers=spec.headers,
                     content=spec.content,
                 )
+                response = await self._http.send(request, stream=True)
+                try:
+                    sink = BlobSink.for_response(response) if blob else None
+                    if sink is None:
+                        await response.aread()
+                    elif response.is_stream_consumed:  # e.g. a mock transport's answer
+                        sink.write(response.content)
+                    else:
+                        async for chunk in response.aiter_raw():
+                            sink.write(chunk)
+                finally:
+                    await response.aclose()
             except httpx.RequestError as exc:
                 raise transport_error(self._core.describe(spec), exc) from exc
             delay = self._core.retry_delay(spec, response, attempt, self._clock() - started)
             if delay is None:
-                return self._core.check(response)
+                return self._core.check(response), sink
             await self._sleep(delay)
             attempt += 1
 

@@ -61,15 +61,35 @@ class BVH:
         #: takes; None for a tree not answered by a service that keeps trees (e.g. loaded
         #: from a file). Not part of the wire blob.
         self.tree_id: str | None = tree_id
+        #: Whether the structure was checked (``wire.check_arrays``); ``intersect`` checks a
+        #: tree decoded with ``check_tree=False`` before its first traversal.
+        self.tree_checked = False
 
     # -- wire format ---------------------------------------------------------------------
 
     @classmethod
-    def from_bytes(cls, data: bytes | bytearray | memoryview, *, verify_checksum: bool = True
-                   ) -> BVH:
-        """Decode a wire blob (docs/FORMAT.md); raises ``FormatError`` if it is invalid."""
-        arrays, stats = wire.decode(data, verify_checksum=verify_checksum)
-        return cls(arrays, stats, triangle_count=wire.decode_triangle_count(data))
+    def from_bytes(cls, data: bytes | bytearray | memoryview, *, verify_checksum: bool = True,
+                   check_tree: bool = True, checksum: int | None = None) -> BVH:
+        """Decode a wire blob (docs/FORMAT.md); raises ``FormatError`` if it is invalid.
+
+        The arguments are ``wire.decode``'s: ``check_tree=False`` leaves the structure
+        check (a walk over the whole tree) to :meth:`check`, which :meth:`intersect` runs
+        before it first traverses; the client decodes the service's answers so, their
+        checksum verified.
+        """
+        arrays, stats = wire.decode(data, verify_checksum=verify_checksum,
+                                    check_tree=check_tree, checksum=checksum)
+        bvh = cls(arrays, stats, triangle_count=wire.decode_triangle_count(data))
+        bvh.tree_checked = check_tree
+        return bvh
+
+    def check(self) -> BVH:
+        """Raise ``FormatError`` unless the arrays are a tree a traversal can trust (the
+        decoder's structure check, ``wire.check_arrays``); returns the tree."""
+        if not self.tree_checked:
+            wire.check_arrays(self.arrays(), self.triangle_count)
+            self.tree_checked = True
+        return self
 
     def to_bytes(self) -> bytes:
         """Encode as a wire blob; ``BVH.from_bytes(b.to_bytes())`` gives identical arrays."""
@@ -120,6 +140,7 @@ class BVH:
         from ._base import mesh_triangles  # lazy: _base imports this module
         from .intersect import closest_hit  # lazy: the traversal is needed only here
 
+        self.check()  # the traversal relies on the structure
         triangle_array = mesh_triangles(triangles)
         if triangle_array.shape[0] != self.triangle_count:
             raise ValueError(

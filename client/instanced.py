@@ -40,7 +40,9 @@ class InstancedBVH:
         decoded = wire.decode_instanced(data, verify_checksum=verify_checksum)
 
         def tree(part: wire.DecodedTree) -> BVH:
-            return BVH(part.arrays, part.stats, triangle_count=part.triangle_count)
+            bvh = BVH(part.arrays, part.stats, triangle_count=part.triangle_count)
+            bvh.tree_checked = True  # decode_instanced checks every tree's structure
+            return bvh
 
         return cls(tree(decoded.tlas), [tree(b) for b in decoded.blas], decoded.instances,
                    decoded.stats)

@@ -12,6 +12,7 @@ from ._base import (
     DEFAULT_BASE_URL,
     DEFAULT_RETRY_POLICY,
     DEFAULT_TIMEOUT,
+    BlobSink,
     ClientCore,
     RequestSpec,
     RetryPolicy,
@@ -29,6 +30,9 @@ class Client:
     ``retries`` is a retry count or a :class:`RetryPolicy` (503 only: other errors are not
     transient). ``transport`` is any ``httpx.BaseTransport``, e.g. ``httpx.MockTransport``
     in tests. Not thread-safe to reconfigure, safe to share for requests (like httpx).
+    ``check_tree=True`` checks the structure of every tree on decode (a walk over the whole
+    tree); by default each answer's checksum is verified and ``BVH.intersect`` checks the
+    structure before its first traversal.
     """
 
     def __init__(
@@ -40,8 +44,10 @@ class Client:
         retries: int | RetryPolicy = DEFAULT_RETRY_POLICY,
         transport: httpx.BaseTransport | None = None,
         headers: Mapping[str, str] | None = None,
+        check_tree: bool = False,
     ) -> None:
-        self._core = ClientCore(base_url, api_key=api_key, retries=retries)
+        self._core = ClientCore(base_url, api_key=api_key, retries=retries,
+                                check_tree=check_tree)
         self._http = httpx.Client(transport=transport, **self._core.http_options(timeout, headers))
         #: Injectable for tests: how to wait between retries, and the clock that bounds them.
         self._sleep: Callable[[float], None] = time.sleep
@@ -57,8 +63,8 @@ class Client:
         Options (``bins``, ``method``, ``c_trav``, ``c_isect``, ``max_leaf_size``,
         ``drop_invalid``, …) are sent as query parameters and validated by the service.
         """
-        response = self._send(self._core.build_request(mesh, options))
-        return self._core.parse_build(response)
+        response, sink = self._send_for_blob(self._core.build_request(mesh, options))
+        return self._core.parse_build(response, sink)
 
     def stats(self, mesh: object, /, **options: object) -> dict[str, object]:
         """Only the statistics of the build (the tree itself is not transferred)."""
@@ -74,8 +80,8 @@ class Client:
         the build's (rebuild when it grows). Raises ``TreeNotFound`` when the service no
         longer keeps the tree, ``MeshRejected`` for a different triangle count.
         """
-        response = self._send(self._core.refit_request(tree_id, triangles))
-        return self._core.parse_build(response)
+        response, sink = self._send_for_blob(self._core.refit_request(tree_id, triangles))
+        return self._core.parse_build(response, sink)
 
     def devices(self) -> list[dict[str, object]]:
         """The service's OpenCL devices as it reports them."""
@@ -86,19 +92,38 @@ class Client:
         return self._core.parse_health(self._send(self._core.health_request()))
 
     def _send(self, spec: RequestSpec) -> httpx.Response:
+        return self._send_for_blob(spec, blob=False)[0]
+
+    def _send_for_blob(self, spec: RequestSpec, *, blob: bool = True
+                       ) -> tuple[httpx.Response, BlobSink | None]:
+        """Send ``spec`` (re-sending on 503 as the retry policy says). With ``blob``, a
+        binary answer is read into a :class:`BlobSink` instead of ``response.content``."""
         started = self._clock()
         attempt = 0
         while True:
+            sink = None
             try:
-                response = self._http.request(
+                request = self._http.build_request(
                     spec.method, spec.path, params=spec.params, headers=spec.headers,
                     content=spec.content,
                 )
+                response = self._http.send(request, stream=True)
+                try:
+                    sink = BlobSink.for_response(response) if blob else None
+                    if sink is None:
+                        response.read()
+                    elif response.is_stream_consumed:  # e.g. a mock transport's answer
+                        sink.write(response.content)
+                    else:
+                        for chunk in response.iter_raw():
+                            sink.write(chunk)
+                finally:
+                    response.close()
             except httpx.RequestError as exc:
                 raise transport_error(self._core.describe(spec), exc) from exc
             delay = self._core.retry_delay(spec, response, attempt, self._clock() - started)
             if delay is None:
-                return self._core.check(response)
+                return self._core.check(response), sink
             self._sleep(delay)
             attempt += 1
 

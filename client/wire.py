@@ -198,7 +198,25 @@ def encode(
     ``check_tree=False`` skips the whole-tree walk (parents, ranges) for arrays the engine
     has just built (the service does; readers always check): the per-node layout checks
     still run.
+
+    The blob as ``bytes``; :func:`encode_buffer` gives the same bytes without that final
+    copy (what the service sends).
     """
+    return bytes(encode_buffer(arrays, stats, triangle_count=triangle_count,
+                               check_tree=check_tree))
+
+
+def encode_buffer(
+    arrays: Mapping[str, np.ndarray],
+    stats: Mapping[str, object] | None = None,
+    *,
+    triangle_count: int | None = None,
+    check_tree: bool = True,
+) -> memoryview:
+    """:func:`encode`, as a read-only ``memoryview`` of the one buffer the blob is written
+    into: every section is assigned in place (the node records field by field from the
+    engine's arrays), the padding zeroed and the checksum computed over the buffer, so no
+    part is copied twice. Same arguments, checks and bytes as :func:`encode`."""
     left = _wire_array(arrays, "left", np.int32, (-1,))
     node_count = left.shape[0]
     node_min = _wire_array(arrays, "node_min", np.float32, (node_count, 3))
@@ -225,39 +243,35 @@ def encode(
     _fail_at(interior & (count != 0), "is interior but its count is not 0")
 
     link = np.where(leaf, first, right)
-    interior_first = np.ascontiguousarray(first[interior])
+    interior_first = np.compress(interior, first)
     if check_tree:
         _check_tree(link, count, interior_first, prim_index, triangle_count)
 
     stats_bytes = encode_stats(stats)
     interior_count = interior_first.shape[0]
     layout = section_layout(node_count, interior_count, prim_count, len(stats_bytes))
-    header = _HEADER.pack(
-        MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count, interior_count,
-        prim_count, triangle_count, len(stats_bytes), layout.total_length, 0,
+    # np.empty, not bytearray: no zero fill of bytes that are all written below.
+    buffer = np.empty(layout.total_length, np.uint8)
+    _HEADER.pack_into(
+        buffer, 0, MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
+        interior_count, prim_count, triangle_count, len(stats_bytes), layout.total_length, 0,
     )
-    records = np.empty(node_count, NODE_DTYPE)
+    stats_end = layout.stats_offset + len(stats_bytes)
+    buffer[layout.stats_offset: stats_end] = np.frombuffer(stats_bytes, np.uint8)
+    buffer[stats_end: layout.nodes_offset] = 0
+    records = buffer[layout.nodes_offset: layout.interior_first_offset].view(NODE_DTYPE)
     records["min"] = node_min
     records["max"] = node_max
     records["right_or_first"] = link
     records["count"] = count
     end_of_interior_first = layout.interior_first_offset + 4 * interior_count
-    parts = [
-        header,
-        stats_bytes,
-        bytes(layout.nodes_offset - layout.stats_offset - len(stats_bytes)),
-        records,
-        np.ascontiguousarray(interior_first, dtype="<i4"),
-        bytes(layout.prim_index_offset - end_of_interior_first),
-        np.ascontiguousarray(prim_index, dtype="<i4"),
-    ]
-    checksum = 0
-    for part in parts:  # CRC-32 over the parts in order = over bytes [0, L - 4)
-        checksum = zlib.crc32(part, checksum)
-    blob = b"".join([*parts, struct.pack("<I", checksum)])
-    if len(blob) != layout.total_length:  # pragma: no cover - guards section_layout
-        raise AssertionError("section_layout disagrees with the encoder")
-    return blob
+    buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")[:] = interior_first
+    buffer[end_of_interior_first: layout.prim_index_offset] = 0
+    buffer[layout.prim_index_offset: layout.checksum_offset].view("<i4")[:] = prim_index
+    view = memoryview(buffer)
+    struct.pack_into("<I", buffer, layout.checksum_offset,
+                     zlib.crc32(view[: layout.checksum_offset]))
+    return view.toreadonly()
 
 
 def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: int) -> np.ndarray:
@@ -271,10 +285,12 @@ def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: in
 # validation shared by encode and decode
 
 
-def _check_checksum(view: memoryview, checksum_offset: int) -> None:
-    """The CRC-32 stored in the last 4 bytes must be that of every byte before them."""
+def _check_checksum(view: memoryview, checksum_offset: int,
+                    computed: int | None = None) -> None:
+    """The CRC-32 stored in the last 4 bytes must be that of every byte before them
+    (``computed``: that CRC, when the caller has it already)."""
     stored = int.from_bytes(bytes(view[checksum_offset:]), "little")
-    actual = zlib.crc32(view[:checksum_offset])
+    actual = zlib.crc32(view[:checksum_offset]) if computed is None else computed
     if stored != actual:
         raise FormatError(
             f"checksum mismatch (stored {stored:08x}, computed {actual:08x}): corrupted"
@@ -423,15 +439,30 @@ def _byte_view(data: bytes | bytearray | memoryview) -> memoryview:
 
 
 def decode(
-    data: bytes | bytearray | memoryview, *, verify_checksum: bool = True
+    data: bytes | bytearray | memoryview,
+    *,
+    verify_checksum: bool = True,
+    check_tree: bool = True,
+    checksum: int | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, object]]:
     """The seven arrays and the statistics of a blob; raises :class:`FormatError` if invalid.
 
     ``node_min``, ``node_max``, ``count`` and ``prim_index`` are views on ``data`` (read-only
     when ``data`` is ``bytes``; ``node_min``/``node_max``/``count`` are strided, stride 32);
-    ``left``, ``right`` and ``first`` are new arrays. The structure is always checked (it is
-    what keeps a traversal in bounds); ``verify_checksum=False`` skips only the CRC-32, the
-    largest cost, for blobs that were verified once already.
+    ``left``, ``right`` and ``first`` are new arrays.
+
+    Always checked: the header (magic, byte order, version, layout, reserved fields,
+    counts), the length against ``total_length`` and the sections, the padding and the
+    statistics; and, unless ``verify_checksum=False`` (for blobs verified once already),
+    the CRC-32. ``checksum``: the CRC-32 of bytes ``[0, L - 4)`` when the caller computed
+    it already (the client does while the blob arrives), compared with the stored one
+    instead of computing it again.
+
+    ``check_tree`` (default): also the structure a traversal relies on (:func:`check_arrays`:
+    a rooted binary tree, children after parents, ranges and indices in bounds), a walk over
+    the whole tree. A blob whose checksum was verified is the writer's tree byte for byte,
+    so ``check_tree=False`` is for blobs of a trusted writer (the service's answers, which
+    ``Client`` decodes so; ``BVH.intersect`` runs the check itself before it traverses).
     """
     view = _byte_view(data)
     header = read_header(view)
@@ -447,7 +478,7 @@ def decode(
             f"{layout.total_length} bytes, the header says {header.total_length}"
         )
     if verify_checksum:
-        _check_checksum(view, layout.checksum_offset)
+        _check_checksum(view, layout.checksum_offset, checksum)
     if header.node_count == 0:
         raise FormatError("a BVH needs at least one node (the root)")
     _check_padding(view, layout.stats_offset + layout.stats_length, layout.nodes_offset)
@@ -456,19 +487,25 @@ def decode(
     stats = _decode_stats(view[layout.stats_offset : layout.stats_offset + layout.stats_length])
 
     records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
-    # Contiguous copies of the two int fields: the checks below read them several times,
-    # and ``first`` is built in place from ``link``.
+    # A contiguous copy of the link field: ``first`` is built in place from it.
     link = np.array(records["right_or_first"], dtype=np.int32)
-    count = np.array(records["count"], dtype=np.int32)
     interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
     prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
-    interior_nodes, leaf = _check_tree(link, count, interior_first, prim_index,
-                                       header.triangle_count)
+    if check_tree:
+        count = np.array(records["count"], dtype=np.int32)  # read several times
+        interior_nodes, leaf = _check_tree(link, count, interior_first, prim_index,
+                                           header.triangle_count)
+    else:
+        leaf = records["count"] != 0
+        interior_nodes = np.flatnonzero(~leaf)
+        if interior_nodes.shape[0] != header.interior_count:  # else first cannot be built
+            raise FormatError(
+                f"inconsistent counts: {header.interior_count} interior firsts for "
+                f"{interior_nodes.shape[0]} interior nodes"
+            )
 
-    right = link.copy()
-    right[leaf] = -1
-    left = right - 1
-    left[leaf] = -1
+    right = np.where(leaf, np.int32(-1), link)
+    left = np.where(leaf, np.int32(-1), link - np.int32(1))
     first = link  # the leaves' firsts are already in place
     first[interior_nodes] = interior_first
     arrays = {
@@ -481,6 +518,25 @@ def decode(
         "prim_index": prim_index,
     }
     return arrays, stats
+
+
+def check_arrays(arrays: Mapping[str, np.ndarray], triangle_count: int | None = None) -> None:
+    """Raise :class:`FormatError` unless the seven arrays are a tree a traversal can trust:
+    what ``decode`` checks with ``check_tree=True`` (``encode`` with ``check_tree``), for
+    arrays at hand (e.g. a tree decoded with ``check_tree=False``)."""
+    left = _wire_array(arrays, "left", np.int32, (-1,))
+    node_count = left.shape[0]
+    right = _wire_array(arrays, "right", np.int32, (node_count,))
+    first = _wire_array(arrays, "first", np.int32, (node_count,))
+    count = np.ascontiguousarray(_wire_array(arrays, "count", np.int32, (node_count,)))
+    prim_index = _wire_array(arrays, "prim_index", np.int32, (-1,))
+    if node_count == 0:
+        raise FormatError("a BVH needs at least one node (the root)")
+    leaf = left == -1
+    _fail_at(leaf != (count != 0), "has a count that does not match its children")
+    _fail_at(~leaf & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
+    _check_tree(np.where(leaf, first, right), count, np.compress(~leaf, first), prim_index,
+                prim_index.shape[0] if triangle_count is None else triangle_count)
 
 
 def decode_triangle_count(data: bytes | bytearray | memoryview) -> int:

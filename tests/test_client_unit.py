@@ -451,3 +451,81 @@ def test_importing_the_client_pulls_in_neither_the_service_nor_heavy_dependencie
         assert not any(m == forbidden or m.startswith(forbidden + ".") for m in modules), (
             forbidden
         )
+
+
+# ---------------------------------------------------------------------------------------
+# answers read into one buffer, checksum computed on the way
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 4, 5, 7, 64, 10**6])
+def test_the_blob_sink_assembles_chunks_and_their_checksum(chunk):
+    import zlib
+
+    from clbvh.client._base import BlobSink
+
+    sink = BlobSink(len(BLOB))
+    for start in range(0, len(BLOB), chunk):
+        sink.write(BLOB[start:start + chunk])
+    assert bytes(sink.result()) == BLOB and sink.result().readonly
+    assert sink.crc == zlib.crc32(BLOB[:-4])
+    assert_same_tree(BVH.from_bytes(sink.result(), checksum=sink.crc))
+
+
+def test_the_blob_sink_refuses_short_and_long_answers():
+    from clbvh.client._base import BlobSink
+
+    short = BlobSink(len(BLOB))
+    short.write(BLOB[:-1])
+    with pytest.raises(FormatError, match="truncated"):
+        short.result()
+    with pytest.raises(FormatError, match="longer than its Content-Length"):
+        BlobSink(len(BLOB) - 1).write(BLOB)
+
+
+def _damaged_structure() -> bytes:
+    """BLOB with the root's second child pointing at itself, checksum fixed: a blob whose
+    bytes arrived intact but whose writer was wrong."""
+    import struct
+    import zlib
+
+    header = wire.read_header(BLOB)
+    layout = wire.section_layout(header.node_count, header.interior_count,
+                                 header.prim_count, header.stats_length)
+    data = bytearray(BLOB)
+    struct.pack_into("<i", data, layout.nodes_offset + 24, 1)
+    struct.pack_into("<I", data, len(data) - 4, zlib.crc32(data[:-4]))
+    return bytes(data)
+
+
+@FLAVOURS
+def test_answers_are_decoded_without_the_tree_walk_unless_asked(flavour):
+    answer = httpx.Response(200, content=_damaged_structure(),
+                            headers={"Content-Type": wire.BVH_MEDIA_TYPE})
+    bvh = run(flavour, Service(answer), "build", TRIANGLES)
+    assert not bvh.tree_checked
+    with pytest.raises(FormatError, match="children outside"):  # checked before traversal
+        bvh.intersect(np.zeros((1, 3)), np.ones((1, 3)), TRIANGLES)
+    with pytest.raises(FormatError, match="children outside"):
+        run(flavour, Service(answer), "build", TRIANGLES, client_options={"check_tree": True})
+    good = run(flavour, Service(bvh_response), "build", TRIANGLES)
+    assert_same_tree(good)
+    assert good.intersect(np.array([[0.2, 0.2, -1.0]]), np.array([[0, 0, 1.0]]),
+                          TRIANGLES)["prim"].tolist() == [0]
+    assert good.tree_checked
+
+
+@FLAVOURS
+def test_a_truncated_answer_is_an_error_not_a_tree(flavour):
+    class Short(httpx.SyncByteStream, httpx.AsyncByteStream):
+        def __iter__(self):
+            yield BLOB[:-8]
+
+        async def __aiter__(self):
+            yield BLOB[:-8]
+
+    def short(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, stream=Short(), headers={
+            "Content-Type": wire.BVH_MEDIA_TYPE, "Content-Length": str(len(BLOB))})
+
+    with pytest.raises(FormatError, match="truncated"):
+        run(flavour, Service(short), "build", TRIANGLES)

@@ -443,3 +443,92 @@ def test_bvh_load_refuses_a_damaged_file(tmp_path):
     path.write_bytes(wire.encode(small_tree(), {})[:-10])
     with pytest.raises(FormatError, match="truncated"):
         BVH.load(path)
+
+
+# ---------------------------------------------------------------------------------------
+# the fast paths: one-buffer encode, decode without the tree walk, a precomputed checksum
+
+
+@pytest.mark.parametrize(("seed", "triangles", "max_leaf_size"), [(0, 1, 1), (3, 50, 4),
+                                                                  (4, 200, 8)])
+def test_encode_buffer_is_encode_without_the_copy(seed, triangles, max_leaf_size):
+    arrays = median_split_tree(random_triangles(triangles, seed), max_leaf_size)
+    stats = {"abc": 1}  # 9 bytes of JSON: the nodes need padding
+    blob = wire.encode(arrays, stats)
+    buffer = wire.encode_buffer(arrays, stats)
+    assert isinstance(buffer, memoryview) and buffer.readonly
+    assert bytes(buffer) == blob
+    # np.empty, not zeros, underneath: the padding is written, never left to chance
+    header = wire.read_header(blob)
+    layout = wire.section_layout(header.node_count, header.interior_count,
+                                 header.prim_count, header.stats_length)
+    assert not any(buffer[wire.HEADER_SIZE + 9: layout.nodes_offset])
+    assert_identical(wire.decode(buffer)[0], arrays)
+
+
+def test_decode_without_the_tree_walk_gives_the_same_arrays(blob):
+    full, stats = wire.decode(blob)
+    fast, fast_stats = wire.decode(blob, check_tree=False)
+    assert_identical(fast, full)
+    assert fast_stats == stats
+    with_crc, _ = wire.decode(blob, checksum=zlib.crc32(blob[:-4]), check_tree=False)
+    assert_identical(with_crc, full)
+
+
+def test_a_precomputed_checksum_is_compared_not_trusted(blob):
+    with pytest.raises(FormatError, match="checksum mismatch"):
+        wire.decode(blob, checksum=zlib.crc32(blob[:-4]) ^ 1)
+    damaged = bytearray(blob)
+    damaged[200] ^= 1
+    with pytest.raises(FormatError, match="checksum mismatch"):  # the stored one is wrong
+        wire.decode(bytes(damaged), checksum=zlib.crc32(damaged[:-4]), check_tree=False)
+
+
+def test_without_the_tree_walk_every_non_structural_rejection_remains(blob):
+    """Magic, version, length, counts, checksum, padding and statistics are checked with
+    ``check_tree=False`` too; only the walk over the tree is left out."""
+    cases = [
+        (b"PK\x03\x04" + blob[4:], "not a clbvh BVH blob"),
+        (patched(blob, 8, "<H", 2), "version 2"),
+        (blob[:-1], "truncated"),
+        (blob + b"\0", "trailing bytes"),
+        (blob[:-1] + bytes([blob[-1] ^ 1]), "checksum mismatch"),
+        (patched(blob, 24, "<I", wire.read_header(blob).node_count - 2), "inconsistent counts"),
+        (patched(blob, 12, "<I", 1), "reserved"),
+    ]
+    for data, message in cases:
+        with pytest.raises(FormatError, match=message):
+            wire.decode(data, check_tree=False)
+
+
+def test_structural_damage_is_left_to_check_arrays_without_the_walk(blob):
+    arrays, _ = wire.decode(blob)
+    # the root's second child moved onto itself: a cycle a traversal would not leave
+    cyclic = patched(blob, node_offset(blob, 0, 24), "<i", 1)
+    with pytest.raises(FormatError, match="children outside"):
+        wire.decode(cyclic)
+    decoded, _ = wire.decode(cyclic, check_tree=False)  # the CRC says: as written
+    with pytest.raises(FormatError, match="children outside"):
+        wire.check_arrays(decoded, wire.read_header(cyclic).triangle_count)
+    tree = BVH.from_bytes(cyclic, check_tree=False)
+    assert not tree.tree_checked
+    with pytest.raises(FormatError, match="children outside"):
+        tree.intersect(np.zeros((1, 3)), np.ones((1, 3)), random_triangles(24, seed=7))
+    # a leaf turned interior changes the interior count: refused even without the walk
+    leaf = int(np.flatnonzero(arrays["left"] == -1)[0])
+    with pytest.raises(FormatError, match="interior"):
+        wire.decode(patched(blob, node_offset(blob, leaf, 28), "<i", 0), check_tree=False)
+
+
+def test_check_arrays_accepts_every_valid_tree_and_the_decoder_marks_checked_trees(blob):
+    for seed, triangles, leaf_size in [(0, 1, 1), (2, 17, 1), (4, 200, 8)]:
+        for depth_first in (False, True):
+            arrays = median_split_tree(random_triangles(triangles, seed), leaf_size,
+                                       depth_first)
+            wire.check_arrays(arrays, triangles)
+            shifted = {**arrays, "prim_index": arrays["prim_index"] + 1}
+            with pytest.raises(FormatError, match="prim_index has values outside"):
+                wire.check_arrays(shifted, triangles)
+    assert BVH.from_bytes(blob).tree_checked
+    unchecked = BVH.from_bytes(blob, check_tree=False)
+    assert unchecked.check() is unchecked and unchecked.tree_checked
