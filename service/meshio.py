@@ -116,6 +116,7 @@ def load_triangles(
     *,
     drop_invalid: bool = False,
     max_triangles: int | None = None,
+    copy: bool = True,
 ) -> Triangles:
     """Read and validate triangles from any supported source (see the module docstring).
 
@@ -127,6 +128,11 @@ def load_triangles(
     ``max_triangles``: refuse (:class:`MeshTooLarge`) a source with more triangles, checked
     from declared header sizes before parsing wherever the format declares them.
 
+    ``copy=False``: raw triangles in a *writable* buffer (a ``bytearray``, a writable
+    ``memoryview`` or uint8 array) are used in place, so the result shares the buffer's
+    memory; for a caller that hands the buffer over (the service, with a request body it
+    no longer needs). Read-only buffers and other formats are copied as usual.
+
     Raises a :class:`MeshError` subclass for every problem with the input.
     """
     fmt = normalize_format(format) if format is not None else None
@@ -136,7 +142,7 @@ def load_triangles(
         trimesh = None  # type: ignore[assignment]
 
     if isinstance(source, bytes | bytearray | memoryview):
-        return _from_bytes(bytes(source), fmt, drop_invalid, max_triangles)
+        return _from_bytes(source, fmt, drop_invalid, max_triangles, copy)
     if isinstance(source, str | os.PathLike):
         return _from_path(Path(source), fmt, drop_invalid, max_triangles)
     if trimesh is not None and isinstance(source, trimesh.Scene | trimesh.Trimesh):
@@ -214,13 +220,13 @@ def normalize_format(format: str) -> str:
     return name
 
 
-def sniff_format(data: bytes) -> str | None:
+def sniff_format(data: bytes | bytearray | memoryview) -> str | None:
     """The format the first bytes announce, or ``None`` when they announce none.
 
     Only signatures that cannot be mistaken are used; OBJ is recognised by its ``v x y z``
     lines within the first kilobytes.
     """
-    head = data[:4096]
+    head = bytes(data[:4096])
     if head.startswith(b"\x93NUMPY"):
         return "npy"
     if head.startswith(b"ply") and head[3:4] in (b"\n", b"\r"):
@@ -233,7 +239,8 @@ def sniff_format(data: bytes) -> str | None:
         return "stl"
     if head.lstrip().startswith(b"solid") and b"facet" in head:
         return "stl"
-    if re.search(rb"(?m)^\s*\{.*\"asset\"", head, re.S) and b"\"meshes\"" in data[:1 << 20]:
+    if re.search(rb"(?m)^\s*\{.*\"asset\"", head, re.S) and (
+            b"\"meshes\"" in bytes(data[:1 << 20])):
         return "gltf"
     if re.search(rb"(?m)^v\s+[-+0-9.eE]+\s+[-+0-9.eE]+\s+[-+0-9.eE]+", head):
         return "obj"
@@ -265,33 +272,43 @@ def _from_path(path: Path, fmt: str | None, drop_invalid: bool,
     return _from_bytes(data, fmt, drop_invalid, max_triangles)
 
 
-def _from_bytes(data: bytes, fmt: str | None, drop_invalid: bool,
-                max_triangles: int | None) -> Triangles:
+def _from_bytes(source: bytes | bytearray | memoryview, fmt: str | None, drop_invalid: bool,
+                max_triangles: int | None, copy: bool = True) -> Triangles:
+    data: bytes | memoryview = source if isinstance(source, bytes) else (
+        memoryview(source).cast("B"))
     if fmt is None:
         fmt = sniff_format(data)
         if fmt is None:
-            if not data:
+            if not len(data):
                 raise EmptyMesh("the input is empty (0 bytes): no triangles",
                                 triangles_in_source=0)
             raise UnsupportedFormat(
                 "the mesh format was not given and the data does not look like any "
                 f"supported format; give one of: {', '.join(FORMATS)}",
                 supported=list(FORMATS))
-    if not data:
+    if not len(data):
         raise EmptyMesh(f"the {fmt} input is empty (0 bytes): no triangles",
                         format=fmt, triangles_in_source=0)
     if fmt == "raw":
-        return _from_raw(data, drop_invalid, max_triangles)
+        return _from_raw(data, drop_invalid, max_triangles, copy)
+    if fmt == "ply":
+        _check_ply_header(data, max_triangles)
+        indexed = _binary_ply(data)  # the common binary layout, without trimesh
+        if indexed is not None:
+            return _from_indexed(*indexed, drop_invalid, max_triangles, fmt)
+    data = bytes(data)
     if fmt == "npy":
         return _from_npy(data, drop_invalid, max_triangles)
-    _check_declared_sizes(data, fmt, max_triangles)
+    if fmt != "ply":  # a PLY header was checked above
+        _check_declared_sizes(data, fmt, max_triangles)
     scene = _trimesh_load(
         lambda t: t.load_scene(io.BytesIO(data), file_type=fmt, process=False), fmt)
     vertices, faces = _flatten(scene, max_triangles, from_file=True, fmt=fmt)
     return _from_indexed(vertices, faces, drop_invalid, max_triangles, fmt)
 
 
-def _from_raw(data: bytes, drop_invalid: bool, max_triangles: int | None) -> Triangles:
+def _from_raw(data: bytes | memoryview, drop_invalid: bool, max_triangles: int | None,
+              copy: bool = True) -> Triangles:
     if len(data) % RAW_TRIANGLE_BYTES:
         raise UnreadableMesh(
             f"raw triangle data must be a multiple of {RAW_TRIANGLE_BYTES} bytes "
@@ -300,7 +317,9 @@ def _from_raw(data: bytes, drop_invalid: bool, max_triangles: int | None) -> Tri
     count = len(data) // RAW_TRIANGLE_BYTES
     _check_limit(count, max_triangles)
     array = np.frombuffer(data, dtype="<f4").reshape(count, 3, 3)
-    return _from_array(array, drop_invalid, max_triangles, "raw")
+    # A writable buffer handed over (copy=False) is used in place; bytes are read-only.
+    return _from_array(array, drop_invalid, max_triangles, "raw",
+                       owned=not copy and array.flags.writeable)
 
 
 def _from_npy(data: bytes, drop_invalid: bool, max_triangles: int | None) -> Triangles:
@@ -435,17 +454,32 @@ def _check_declared_sizes(data: bytes, fmt: str, max_triangles: int | None) -> N
         _check_stl_header(data, max_triangles)
 
 
-def _check_ply_header(data: bytes, max_triangles: int | None) -> None:
-    end = data.find(b"end_header", 0, _MAX_PLY_HEADER)
-    if not data.startswith(b"ply") or end < 0:
-        raise UnreadableMesh("not a PLY file: no 'ply' ... 'end_header' header",
-                             format="ply")
-    newline = data.find(b"\n", end)
-    body = len(data) - (newline + 1 if newline >= 0 else len(data))
+def _ply_header(data: bytes | memoryview) -> tuple[list[str], int] | None:
+    """The header lines of a PLY file and where its body starts; None if it has no
+    ``ply`` ... ``end_header`` header within :data:`_MAX_PLY_HEADER` bytes."""
+    head = bytes(data[:_MAX_PLY_HEADER + 64])
+    end = head.find(b"end_header", 0, _MAX_PLY_HEADER)
+    if not head.startswith(b"ply") or end < 0:
+        return None
+    newline = head.find(b"\n", end)
+    if newline < 0 and len(data) > len(head):
+        newline = bytes(data[end:]).find(b"\n")
+        newline = newline + end if newline >= 0 else -1
+    body_start = newline + 1 if newline >= 0 else len(data)
     try:
-        lines = data[:end].decode("ascii").splitlines()
+        lines = head[:end].decode("ascii").splitlines()
     except UnicodeDecodeError as exc:
         raise UnreadableMesh("PLY header is not ASCII text", format="ply") from exc
+    return lines, body_start
+
+
+def _check_ply_header(data: bytes | memoryview, max_triangles: int | None) -> None:
+    header = _ply_header(data)
+    if header is None:
+        raise UnreadableMesh("not a PLY file: no 'ply' ... 'end_header' header",
+                             format="ply")
+    lines, body_start = header
+    body = len(data) - body_start
     encoding = None
     elements: list[list[Any]] = []  # [name, count, fixed bytes, list specs, values]
     for line in lines[1:]:
@@ -495,6 +529,86 @@ def _check_ply_header(data: bytes, max_triangles: int | None) -> None:
             f"truncated PLY: the header declares {declared}, which needs at least "
             f"{needed} bytes, but the body has {body}", format="ply",
             needed_bytes=int(needed), body_bytes=int(body))
+
+
+#: PLY scalar types as numpy type codes (without the byte order).
+_PLY_TYPES = {
+    "char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1",
+    "short": "i2", "ushort": "u2", "int16": "i2", "uint16": "u2",
+    "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(vertices, faces)`` of a binary PLY of the common layout, read as numpy views of
+    ``data``; None for any other PLY (trimesh reads those).
+
+    The layout: a ``vertex`` element of scalar properties among them ``x``, ``y``, ``z``,
+    then a ``face`` element whose one list is its vertex indices, every face a triangle,
+    and nothing after the faces. These are the triangles trimesh reads from such a file
+    (``process=False``: the file's vertices and faces as they are), at a fraction of the
+    cost; every other file (ASCII, polygons, other elements or lists, trailing bytes) takes
+    the trimesh path. Call after :func:`_check_ply_header`.
+    """
+    header = _ply_header(data)
+    if header is None:
+        return None
+    lines, offset = header
+    order = None
+    elements: list[tuple[str, int, list[tuple[str, str, str | None]]]] = []
+    for line in lines[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(words[1])
+        elif words[0] == "element" and len(words) == 3:
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements and len(words) == 3 \
+                and words[1] in _PLY_TYPES:
+            elements[-1][2].append((words[2], _PLY_TYPES[words[1]], None))
+        elif words[0] == "property" and elements and len(words) == 5 and words[1] == "list" \
+                and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
+            elements[-1][2].append((words[4], _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
+        else:
+            return None
+    if order is None or [e[0] for e in elements] != ["vertex", "face"] or not elements[1][1]:
+        return None  # (no faces: trimesh names what the file holds instead)
+    (_, vertex_count, vertex_props), (_, face_count, face_props) = elements
+    lists = [prop for prop in face_props if prop[2] is not None]
+    names = [prop[0] for prop in vertex_props]
+    if any(prop[2] is not None for prop in vertex_props) or not {"x", "y", "z"} <= {*names} \
+            or len(lists) != 1 or lists[0][0] not in ("vertex_indices", "vertex_index") \
+            or lists[0][2][0] not in "iu" or lists[0][1][0] not in "iu":
+        return None
+    fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
+    for name, kind, index_kind in face_props:
+        if index_kind is None:
+            fields.append((f"scalar {name}", order + kind))
+        else:  # every face a triangle: a count, then three indices
+            fields += [("count", order + kind), ("indices", order + index_kind, (3,))]
+    try:
+        vertex_type = np.dtype([(name, order + kind) for name, kind, _ in vertex_props])
+        face_type = np.dtype(fields)
+    except (TypeError, ValueError):  # e.g. a property named twice
+        return None
+    if len(data) - offset != vertex_count * vertex_type.itemsize + face_count * face_type.itemsize:
+        return None  # polygons, or bytes after the faces
+    records = np.frombuffer(data, vertex_type, vertex_count, offset)
+    faces = np.frombuffer(data, face_type, face_count, offset + records.nbytes)
+    if face_count and not (faces["count"] == 3).all():
+        return None
+    coordinates = [records[axis] for axis in ("x", "y", "z")]
+    float32 = all(c.dtype.kind == "f" and c.dtype.itemsize == 4 for c in coordinates)
+    vertices = np.empty((vertex_count, 3), np.float32 if float32 else np.float64)
+    for axis, values in enumerate(coordinates):
+        vertices[:, axis] = values
+    index_type = faces.dtype["indices"].base
+    indices = np.empty((face_count, 3), np.int32 if index_type.kind == "i" and
+                       index_type.itemsize <= 4 else np.int64)
+    indices[...] = faces["indices"]
+    return vertices, indices
 
 
 def _check_off_header(data: bytes, max_triangles: int | None) -> None:
@@ -582,8 +696,8 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
         raise EmptyMesh("the mesh has no triangles", format=fmt, triangles_in_source=0)
     _check_limit(count, max_triangles)
     nv = int(vertices.shape[0])
-    bad_index = ((faces < 0) | (faces >= nv)).any(axis=1)
-    if bad_index.any():
+    if faces.min() < 0 or faces.max() >= nv:  # two reductions in the common case
+        bad_index = ((faces < 0) | (faces >= nv)).any(axis=1)
         where = np.flatnonzero(bad_index)
         face = faces[where[0]]
         raise IndexOutOfRange(
@@ -596,14 +710,23 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
         else None
     out_of_range = bad_vertex_range[faces].any(axis=1) if bad_vertex_range is not None \
         else None
-    vertices32 = vertices.astype(np.float32, copy=False) if (
-        nonfinite is None and out_of_range is None) else _safe_float32(vertices)
-    return _finish(lambda keep: vertices32[faces if keep is None else faces[keep]],
-                   count, nonfinite, out_of_range, drop_invalid, fmt)
+    vertices32 = np.ascontiguousarray(vertices.astype(np.float32, copy=False) if (
+        nonfinite is None and out_of_range is None) else _safe_float32(vertices))
+    # Each vertex as one 12-byte item: a gather of items is ~2.5x faster than
+    # ``vertices32[faces]``'s gather of rows (the same bytes).
+    items = vertices32.view(np.dtype((np.void, 12))).reshape(-1)
+
+    def gather(keep: np.ndarray | None) -> np.ndarray:
+        chosen = np.take(items, faces if keep is None else faces[keep])
+        return chosen.view(np.float32).reshape(-1, 3, 3)
+
+    return _finish(gather, count, nonfinite, out_of_range, drop_invalid, fmt)
 
 
 def _from_array(array: np.ndarray, drop_invalid: bool, max_triangles: int | None,
-                fmt: str | None) -> Triangles:
+                fmt: str | None, owned: bool = False) -> Triangles:
+    """``owned``: ``array`` (a view of a buffer the caller hands over) may be used in
+    place when it is writable float32."""
     if array.dtype.kind not in "fiu" or array.ndim != 3 or array.shape[1:] != (3, 3):
         raise MeshError(f"triangles must be a real (T, 3, 3) array, got shape {array.shape} "
                         f"dtype {array.dtype}", shape=list(array.shape), format=fmt)
@@ -620,7 +743,7 @@ def _from_array(array: np.ndarray, drop_invalid: bool, max_triangles: int | None
         # Always an owned, writeable array: a raw body arrives as a read-only view of the
         # request bytes, and the engine may hand the array to OpenCL as a host pointer.
         if chosen.dtype == np.float32 and chosen.flags.c_contiguous and \
-                chosen.flags.writeable and chosen.base is None:
+                chosen.flags.writeable and (chosen.base is None or (owned and keep is None)):
             return chosen
         return np.array(chosen, dtype=np.float32, order="C")
 
@@ -634,6 +757,13 @@ def _coordinate_masks(rows: np.ndarray) -> tuple[np.ndarray | None, np.ndarray |
     range is checked on the input's own dtype (e.g. float64 from trimesh) *before* any
     cast, so 1e300 is reported as out of range, not as the infinity float32 would make it.
     """
+    if rows.size == 0:
+        return None, None
+    # The common case in two reductions and no temporaries: NaN propagates through
+    # min/max, and an infinity or an out-of-range value lands outside the limits.
+    low, high = rows.min(), rows.max()
+    if low >= -MAX_ABS_COORDINATE and high <= MAX_ABS_COORDINATE:
+        return None, None
     if rows.dtype.kind in "iu":
         beyond = np.abs(rows.astype(np.float64)) > MAX_ABS_COORDINATE
         return None, (beyond.any(axis=1) if beyond.any() else None)

@@ -358,3 +358,141 @@ def test_damaged_files_raise_only_mesh_errors(fmt: str, cut: float,
         return
     assert result.array.ndim == 3 and np.isfinite(result.array).all()
     assert np.abs(result.array).max() <= MAX_ABS_COORDINATE
+
+
+# --------------------------------------------------------------------------------------
+# binary PLY without trimesh, raw triangles in place
+
+
+def _trimesh_ply(data: bytes) -> np.ndarray:
+    """What trimesh reads from a PLY (``process=False``), as float32 triangles."""
+    mesh = trimesh.load(io.BytesIO(data), file_type="ply", force="mesh", process=False)
+    return np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)].astype(np.float32)
+
+
+def _write_ply(order: str, vertex_props: list[tuple[str, str]], face_props: list[str],
+                vertices: np.ndarray, faces: np.ndarray, flag: int = 0) -> bytes:
+    """A binary PLY of one vertex element and one face element, written by hand."""
+    codes = {"float": "f4", "double": "f8", "short": "i2", "uchar": "u1", "int": "i4",
+             "uint": "u4"}
+    prefix = "<" if order == "binary_little_endian" else ">"
+    vertex_type = np.dtype([(name, prefix + codes[kind]) for kind, name in vertex_props])
+    records = np.zeros(len(vertices), vertex_type)
+    for axis, name in enumerate("xyz"):
+        records[name] = vertices[:, axis]
+    face_fields = []
+    for prop in face_props:
+        words = prop.split()
+        face_fields += ([("n", prefix + codes[words[1]]), ("i", prefix + codes[words[2]],
+                                                            (faces.shape[1],))]
+                        if words[0] == "list" else [(words[1], prefix + codes[words[0]])])
+    face_records = np.zeros(len(faces), np.dtype(face_fields))
+    face_records["n"], face_records["i"] = faces.shape[1], faces
+    for name in face_records.dtype.names:
+        if name not in ("n", "i"):
+            face_records[name] = flag
+    header = (f"ply\nformat {order} 1.0\ncomment written by hand\n"
+              f"element vertex {len(vertices)}\n"
+              + "".join(f"property {kind} {name}\n" for kind, name in vertex_props)
+              + f"element face {len(faces)}\n"
+              + "".join(f"property {prop}\n" for prop in face_props) + "end_header\n")
+    return header.encode() + records.tobytes() + face_records.tobytes()
+
+
+def test_every_corpus_ply_reads_as_trimesh_reads_it(corpus) -> None:
+    from clbvh.service.meshio import _binary_ply as numpy_path
+
+    files = sorted(corpus.glob("*.ply"))
+    assert files
+    for path in files:
+        data = path.read_bytes()
+        assert numpy_path(data) is not None, path.name  # the numpy path, not trimesh
+        triangles = load_triangles(data, "ply")
+        expected = _trimesh_ply(data)
+        assert triangles.array.dtype == np.float32 and triangles.array.flags.c_contiguous
+        assert triangles.array.tobytes() == expected.tobytes(), path.name
+        assert triangles.format == "ply" and triangles.source_triangles == len(expected)
+
+
+@pytest.mark.parametrize(("order", "vertex_props", "face_props"), [
+    ("binary_little_endian", [("float", "x"), ("float", "y"), ("float", "z")],
+     ["list uchar int vertex_indices"]),
+    ("binary_big_endian", [("double", "x"), ("double", "y"), ("float", "nx"),
+                           ("double", "z")], ["short flags", "list uchar uint vertex_indices"]),
+    ("binary_little_endian", [("float", "z"), ("float", "x"), ("float", "y"),
+                              ("uchar", "red")], ["list int int vertex_index", "uchar flags"]),
+])
+def test_binary_ply_layouts_read_as_trimesh_reads_them(order, vertex_props, face_props):
+    from clbvh.service.meshio import _binary_ply as numpy_path
+
+    rng = np.random.default_rng(5)
+    vertices = rng.standard_normal((40, 3)) * 1e3
+    faces = rng.integers(0, 40, (70, 3))
+    data = _write_ply(order, vertex_props, face_props, vertices, faces, flag=7)
+    assert numpy_path(data) is not None
+    assert load_triangles(data, "ply").array.tobytes() == _trimesh_ply(data).tobytes()
+    assert load_triangles(data).format == "ply"  # sniffed
+
+
+def test_other_plys_still_go_through_trimesh():
+    from clbvh.service.meshio import _binary_ply as numpy_path
+
+    props = [("float", "x"), ("float", "y"), ("float", "z")]
+    quads = _write_ply("binary_little_endian", props, ["list uchar int vertex_indices"],
+                        np.eye(4, 3), np.array([[0, 1, 2, 3], [3, 2, 1, 0]]))
+    assert numpy_path(quads) is None
+    assert load_triangles(quads, "ply").array.tobytes() == _trimesh_ply(quads).tobytes()
+    assert load_triangles(quads, "ply").count == 4  # two quads, triangulated by trimesh
+    triangles = _write_ply("binary_little_endian", props, ["list uchar int vertex_indices"],
+                            np.eye(3), np.array([[0, 1, 2]]))
+    assert numpy_path(triangles) is not None
+    assert numpy_path(triangles + b"\0\0") is None  # bytes after the faces: trimesh decides
+    with pytest.raises(errors.UnreadableMesh):
+        load_triangles(triangles + b"\0\0", "ply")
+    ascii_ply = _export(_mesh(), "ply", encoding="ascii")
+    assert numpy_path(ascii_ply) is None
+    np.testing.assert_array_equal(load_triangles(ascii_ply, "ply").array, _expected(_mesh()))
+
+
+def test_binary_ply_errors_are_those_of_the_trimesh_path():
+    props = [("float", "x"), ("float", "y"), ("float", "z")]
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, np.nan]])
+    bad_index = _write_ply("binary_little_endian", props, ["list uchar int vertex_indices"],
+                            vertices[:3], np.array([[0, 1, 2], [0, 1, 9]]))
+    with pytest.raises(errors.IndexOutOfRange) as info:
+        load_triangles(bad_index, "ply")
+    assert info.value.details["triangles"] == [1]
+    nan = _write_ply("binary_little_endian", props, ["list uchar int vertex_indices"],
+                      vertices, np.array([[0, 1, 2], [1, 2, 3], [0, 1, 2]]))
+    with pytest.raises(errors.NonFiniteCoordinates) as info:
+        load_triangles(nan, "ply")
+    assert info.value.details["triangles"] == [1]
+    kept = load_triangles(nan, "ply", drop_invalid=True)
+    assert kept.count == 2 and kept.dropped == 1 and kept.kept.tolist() == [0, 2]
+    with pytest.raises(errors.MeshTooLarge):
+        load_triangles(nan, "ply", max_triangles=2)
+    with pytest.raises(errors.UnreadableMesh, match="truncated"):
+        load_triangles(nan[:-5], "ply")
+
+
+def test_raw_triangles_in_a_handed_over_buffer_are_used_in_place():
+    triangles = random_soup(30, seed=9)
+    body = bytearray(triangles.tobytes())
+    taken = load_triangles(body, "raw", copy=False)
+    assert np.shares_memory(taken.array, np.frombuffer(body, np.uint8))
+    assert taken.array.flags.writeable and taken.array.flags.c_contiguous
+    np.testing.assert_array_equal(taken.array, triangles)
+    # copy=True (the default), and read-only bytes whatever copy says, give an owned copy
+    for source, copy in ((body, True), (bytes(body), False), (memoryview(bytes(body)), False)):
+        copied = load_triangles(source, "raw", copy=copy)
+        assert not np.shares_memory(copied.array, np.frombuffer(body, np.uint8))
+        assert copied.array.flags.writeable
+        np.testing.assert_array_equal(copied.array, triangles)
+    # validation is the same in place: a NaN is refused, or dropped into a new array
+    bad = bytearray(body)
+    np.frombuffer(bad, np.float32)[40] = np.nan
+    with pytest.raises(errors.NonFiniteCoordinates):
+        load_triangles(bad, "raw", copy=False)
+    dropped = load_triangles(bad, "raw", copy=False, drop_invalid=True)
+    assert dropped.count == 29 and not np.shares_memory(dropped.array,
+                                                          np.frombuffer(bad, np.uint8))
