@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import hmac
 import json
 import logging
@@ -76,6 +77,14 @@ CONTENT_TYPES: dict[str, str | None] = {
     "model/gltf-binary": "glb", "model/gltf+json": "gltf",
     "application/x-npy": "npy", "application/npy": "npy",
 }
+
+#: Bodies up to this size in a format numpy reads (raw triangles, .npy, binary PLY) are
+#: parsed on the event loop: such a parse takes well under a millisecond, less than the hop
+#: to a worker thread and back.
+INLINE_PARSE_BYTES = 256 * 1024
+#: Builds of at most this many triangles are encoded and kept on the event loop too, and
+#: their cache keys hashed there (a few hundred microseconds at most).
+INLINE_TRIANGLES = 8192
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
                  "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
@@ -346,50 +355,69 @@ def create_app(settings: Settings | None = None, *,
 
         # The cache's body key is hashed while the body streams in, so a repeated request
         # is answered as soon as it has arrived, before parsing (service/cache.py).
+        timing = Timing()
         body_hash = response_cache.hasher() if state.cache.enabled else None
         body = await _read_body(request, settings.max_body_bytes, body_hash)
-        received = time.perf_counter()
+        timing.body_complete("read", "read body")
         scene, answer = await _instanced(request, state, body, fmt, options, instancing,
-                                         dedupe, as_json, received)
+                                         dedupe, as_json, timing)
         if answer is not None:  # a scene kept as two levels (never cached)
             return answer
         body_digest = body_hash.digest() if body_hash is not None else None
         key = response_cache.body_key(body_digest, fmt, options) if body_digest else None
         cached = state.cache.get(key, "body")
         if cached is not None:
-            return await _answer(request, state, cached, as_json, "hit", received)
+            timing.lap("cache", "cache lookup")
+            return await _answer(request, state, cached, as_json, "hit", timing)
         try:
-            triangles = await run_in_threadpool(
-                load_triangles, body if scene is None else scene, fmt,
-                drop_invalid=options.drop_invalid, max_triangles=settings.max_triangles)
+            source = body if scene is None else scene
+            parse_args = (source, fmt)
+            parse_options = {"drop_invalid": options.drop_invalid,
+                             "max_triangles": settings.max_triangles, "copy": False}
+            if scene is None and inline_parse(body, fmt):  # a thread hop costs more
+                triangles = load_triangles(*parse_args, **parse_options)
+            else:
+                triangles = await run_in_threadpool(
+                    functools.partial(load_triangles, *parse_args, **parse_options))
         except ClbvhError:
             raise
         except Exception as exc:  # meshio converts everything; this is a bug if reached
             log.exception("mesh parsing raised an unexpected error")
             raise InternalError(f"unexpected error while reading the mesh: {exc}") from exc
-        del body
+        del body, source, parse_args
+        timing.lap("parse", "parse + validate")
         request.state.triangles = triangles.count
         triangles_key = None
         if state.cache.enabled:  # the same mesh in another encoding is a hit too
-            triangles_key = await run_in_threadpool(_triangles_key, triangles, fmt,
-                                                    body_digest, options)
+            if triangles.count <= INLINE_TRIANGLES or (fmt == "raw" and triangles.dropped == 0):
+                triangles_key = _triangles_key(triangles, fmt, body_digest, options)
+            else:
+                triangles_key = await run_in_threadpool(_triangles_key, triangles, fmt,
+                                                        body_digest, options)
             cached = state.cache.get(triangles_key, "triangles")
+            timing.lap("cache", "cache keys + lookup")
             if cached is not None:
                 state.cache.alias(key, cached)
-                return await _answer(request, state, cached, as_json, "hit", received)
+                return await _answer(request, state, cached, as_json, "hit", timing)
         state.cache.miss()
 
         result = await _schedule(request, state, triangles, options)
+        timing.lap("build", "queue wait + build + host statistics")
         state.metrics.builds.labels("ok").inc()
         state.metrics.triangles.observe(triangles.count)
         seconds = result.stats.get("build_seconds")
         if isinstance(seconds, int | float):
             state.metrics.build_seconds.observe(float(seconds))
+            timing.add("device", float(seconds), "device build (part of build)")
 
-        entry = await run_in_threadpool(_keep, state, result, triangles.count, options,
-                                        state.cache.enabled or not as_json)
+        encode = state.cache.enabled or not as_json
+        if triangles.count <= INLINE_TRIANGLES:
+            entry = _keep(state, result, triangles.count, options, encode, timing)
+        else:
+            entry = await run_in_threadpool(_keep, state, result, triangles.count, options,
+                                            encode, timing)
         state.cache.put([key, triangles_key], entry)
-        return await _answer(request, state, entry, as_json, "miss", received)
+        return await _answer(request, state, entry, as_json, "miss", timing)
 
     @v1.post(
         "/bvh/{tree_id}/refit",
@@ -431,15 +459,18 @@ def create_app(settings: Settings | None = None, *,
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) != expected:
             raise TopologyMismatch.of(tree, int(declared))
+        timing = Timing()
         body = await _read_body(request, settings.max_body_bytes)
-        received = time.perf_counter()
+        timing.body_complete("read", "read body")
         if len(body) != expected:
             raise TopologyMismatch.of(tree, len(body))
-        triangles = await run_in_threadpool(load_triangles, body, "raw",
-                                            max_triangles=settings.max_triangles)
-        del body
+        parse = functools.partial(load_triangles, body, "raw",
+                                  max_triangles=settings.max_triangles, copy=False)
+        triangles = parse() if inline_parse(body, "raw") else await run_in_threadpool(parse)
+        del body, parse
+        timing.lap("parse", "parse + validate")
         request.state.triangles = triangles.count
-        return await _refit(request, state, tree, triangles.array, stats_only, received)
+        return await _refit(request, state, tree, triangles.array, stats_only, timing)
 
     @v1.get("/devices", summary="The OpenCL devices builds run on")
     async def list_devices() -> list[dict[str, Any]]:
@@ -497,10 +528,18 @@ def _request_format(request: Request, given: str | None) -> str | None:
         f"{TRIANGLES_MEDIA_TYPE}", content_type=content_type)
 
 
-async def _read_body(request: Request, limit: int, hasher: Any = None) -> bytes:
+async def _read_body(request: Request, limit: int,
+                     hasher: Any = None) -> bytes | memoryview:
     """The body, refused with 413 as soon as it passes ``limit`` (never held whole first).
-    ``hasher`` (a hashlib object), if given, is updated with every chunk as it arrives."""
+    ``hasher`` (a hashlib object), if given, is updated with every chunk as it arrives.
+
+    With a ``Content-Length`` the chunks are written straight into one buffer of that
+    size (no list of chunks joined at the end, no zero fill): a writable ``memoryview``
+    the caller owns, so raw triangles can be used in place (``load_triangles(...,
+    copy=False)``). Without one (chunked uploads) the chunks are joined into ``bytes``.
+    """
     declared = request.headers.get("content-length")
+    length = -1
     if declared is not None:
         try:
             length = int(declared)
@@ -509,6 +548,19 @@ async def _read_body(request: Request, limit: int, hasher: Any = None) -> bytes:
         if length > limit:
             raise BodyTooLarge(f"the body is {length} bytes, more than the limit of {limit}",
                                bytes=length, max_body_bytes=limit)
+    if length >= 0:
+        buffer = memoryview(np.empty(length, np.uint8)).cast("B")
+        received = 0
+        async for chunk in request.stream():
+            size = len(chunk)
+            if received + size > length:  # more than declared (the server stops it first)
+                raise BodyTooLarge(f"the body is longer than its Content-Length {length}",
+                                   max_body_bytes=limit)
+            buffer[received: received + size] = chunk
+            received += size
+            if hasher is not None and size:
+                hasher.update(chunk)
+        return buffer[:received]
     chunks: list[bytes] = []
     received = 0
     async for chunk in request.stream():
@@ -520,6 +572,49 @@ async def _read_body(request: Request, limit: int, hasher: Any = None) -> bytes:
         if hasher is not None:
             hasher.update(chunk)
     return b"".join(chunks)
+
+
+def inline_parse(body: bytes | memoryview, fmt: str | None) -> bool:
+    """Whether parsing ``body`` is cheap enough for the event loop (``INLINE_PARSE_BYTES``
+    of raw triangles, .npy or binary PLY: numpy work only, no trimesh)."""
+    if len(body) > INLINE_PARSE_BYTES:
+        return False
+    if fmt in ("raw", "npy"):
+        return True
+    head = bytes(body[:64])
+    return fmt in ("ply", None) and head.startswith(b"ply") and b"format binary_" in head
+
+
+class Timing:
+    """The phases of one request, for the ``Server-Timing`` header.
+
+    Each ``lap`` ends a phase where the previous one ended, so the phases add up to the
+    request's time; ``add`` notes a figure measured elsewhere (the device's build time,
+    part of ``build``). The total span ``clbvh`` (and ``X-Clbvh-Server-Seconds``) runs
+    from the complete body to the answer, as before the phases existed.
+    """
+
+    def __init__(self) -> None:
+        self.started = self.mark = self.received = time.perf_counter()
+        self.spans: list[tuple[str, float, str]] = []
+
+    def lap(self, name: str, description: str) -> None:
+        now = time.perf_counter()
+        self.spans.append((name, now - self.mark, description))
+        self.mark = now
+
+    def body_complete(self, name: str, description: str) -> None:
+        self.lap(name, description)
+        self.received = self.mark
+
+    def add(self, name: str, seconds: float, description: str) -> None:
+        self.spans.append((name, seconds, description))
+
+    def header(self, total: float) -> str:
+        """The total first (as before the phases existed), then the phases in order."""
+        spans = [("clbvh", total, "body to answer"), *self.spans]
+        return ", ".join(f'{name};dur={1000 * seconds:.3f};desc="{description}"'
+                         for name, seconds, description in spans)
 
 
 async def _schedule(request: Request, state: ServiceState, triangles: Any,
@@ -550,12 +645,14 @@ async def _disconnected(request: Request) -> None:
             return
 
 
-def _encode(result: Any, triangle_count: int) -> bytes:
-    from clbvh.client.wire import encode  # the client owns the wire format
+def _encode(result: Any, triangle_count: int) -> memoryview:
+    """The wire blob of a result, in one buffer (``wire.encode_buffer``: not copied into a
+    ``bytes``; the response sends the buffer as it is)."""
+    from clbvh.client.wire import encode_buffer  # the client owns the wire format
 
     # The engine's own output: skip the encoder's whole-tree walk (clients check on decode).
-    return encode(result.arrays(), plain_json(result.stats), triangle_count=triangle_count,
-                  check_tree=False)
+    return encode_buffer(result.arrays(), plain_json(result.stats),
+                         triangle_count=triangle_count, check_tree=False)
 
 
 # ------------------------------------------------------------------------------ reuse
@@ -573,14 +670,16 @@ def _triangles_key(triangles: Any, fmt: str | None, body_digest: bytes | None,
 
 
 def _keep(state: ServiceState, result: Any, triangle_count: int, options: BuildOptions,
-          encode: bool) -> CacheEntry:
+          encode: bool, timing: Timing) -> CacheEntry:
     """A finished build as a cache entry (the blob encoded if it may be served), its tree
     kept in the tree store."""
     from .refit import Topology
 
     stats = plain_json(result.stats)
     blob = _encode(result, triangle_count) if encode else b""
+    timing.lap("encode", "statistics + wire encode")
     tree_id = state.trees.put(Topology.of(result, triangle_count), options, stats)
+    timing.lap("store", "tree store")
     return CacheEntry(blob, stats, triangle_count, tree_id)
 
 
@@ -595,12 +694,14 @@ def _restore_tree(state: ServiceState, entry: CacheEntry) -> str | None:
     return state.trees.put(Topology.of(arrays, entry.triangle_count), options, stats)
 
 
-def _timed(response: Response, received: float, tree_id: str | None,
+def _timed(response: Response, timing: Timing, tree_id: str | None,
            cache: str | None) -> Response:
-    """The reuse headers; the server's time runs from the complete body to this response."""
-    seconds = time.perf_counter() - received
+    """The reuse and timing headers; the server's time runs from the complete body to this
+    response, ``Server-Timing`` has its phases (``Timing``)."""
+    timing.lap("answer", "answer")
+    seconds = timing.mark - timing.received  # exactly the phases after the body
     response.headers["X-Clbvh-Server-Seconds"] = f"{seconds:.6f}"
-    response.headers["Server-Timing"] = f'clbvh;dur={1000 * seconds:.3f};desc="body to answer"'
+    response.headers["Server-Timing"] = timing.header(seconds)
     if cache is not None:
         response.headers["X-Clbvh-Cache"] = cache
     if tree_id is not None:
@@ -609,7 +710,7 @@ def _timed(response: Response, received: float, tree_id: str | None,
 
 
 async def _answer(request: Request, state: ServiceState, entry: CacheEntry, as_json: bool,
-                  cache: str, received: float) -> Response:
+                  cache: str, timing: Timing) -> Response:
     """A build's answer from ``entry`` (fresh or cached): the blob or the statistics."""
     if cache == "hit":
         request.state.triangles = entry.triangle_count  # for the access log
@@ -622,11 +723,11 @@ async def _answer(request: Request, state: ServiceState, entry: CacheEntry, as_j
         response: Response = JSONResponse({**entry.stats, **extra})
     else:
         response = Response(entry.blob, media_type=BVH_MEDIA_TYPE)
-    return _timed(response, received, entry.tree_id, cache)
+    return _timed(response, timing, entry.tree_id, cache)
 
 
 async def _refit(request: Request, state: ServiceState, tree: StoredTree,
-                 triangles: np.ndarray, stats_only: bool, received: float) -> Response:
+                 triangles: np.ndarray, stats_only: bool, timing: Timing) -> Response:
     """Refit ``tree`` on the least busy healthy device, answer the blob or statistics."""
     from .refit import refit_on_device
 
@@ -648,16 +749,19 @@ async def _refit(request: Request, state: ServiceState, tree: StoredTree,
         output = await run_in_threadpool(refit_on_device, tree.topology, triangles, device)
     finally:
         state.refits_running -= 1
+    timing.lap("refit", "refit on the device")
     state.trees.record_refit(tree)
     accept = request.headers.get("accept", "")
     as_json = stats_only or ("application/json" in accept and BVH_MEDIA_TYPE not in accept)
     stats, blob = await run_in_threadpool(_refit_answer, tree, output, not as_json)
+    timing.lap("encode", "statistics + wire encode")
     if as_json:
-        return _timed(JSONResponse(stats), received, tree.tree_id, None)
-    return _timed(Response(blob, media_type=BVH_MEDIA_TYPE), received, tree.tree_id, None)
+        return _timed(JSONResponse(stats), timing, tree.tree_id, None)
+    return _timed(Response(blob, media_type=BVH_MEDIA_TYPE), timing, tree.tree_id, None)
 
 
-def _refit_answer(tree: StoredTree, output: Any, encode: bool) -> tuple[dict, bytes]:
+def _refit_answer(tree: StoredTree, output: Any, encode: bool
+                  ) -> tuple[dict, bytes | memoryview]:
     from .refit import refit_statistics
 
     result = tree.topology.result(output.node_min, output.node_max)
@@ -677,9 +781,9 @@ def _accepts_instanced(accept: str, as_json: bool) -> bool:
         kind in accept for kind in (INSTANCED_MEDIA_TYPE, "*/*", "application/*"))
 
 
-async def _instanced(request: Request, state: ServiceState, body: bytes, fmt: str | None,
-                     options: BuildOptions, mode: str, dedupe: str, as_json: bool,
-                     received: float) -> tuple[Any, Response | None]:
+async def _instanced(request: Request, state: ServiceState, body: bytes | memoryview,
+                     fmt: str | None, options: BuildOptions, mode: str, dedupe: str,
+                     as_json: bool, timing: Timing) -> tuple[Any, Response | None]:
     """A glb/gltf scene built as two levels (``service/instancing.py``): ``(scene, answer)``.
 
     ``(None, None)``: not a scene, ``instancing=flatten``, or ``auto`` for a client whose
@@ -724,7 +828,8 @@ async def _instanced(request: Request, state: ServiceState, body: bytes, fmt: st
     else:
         blob = await run_in_threadpool(result.to_bytes)
         response = Response(blob, media_type=INSTANCED_MEDIA_TYPE)
-    return scene, _timed(response, received, None, None)
+    timing.lap("build", "parse + builds + encode of the two levels")
+    return scene, _timed(response, timing, None, None)
 
 
 def _install_error_handlers(app: FastAPI, state: ServiceState) -> None:

@@ -77,8 +77,9 @@ def triangles_key(triangles_digest: bytes, dropped: int, options: BuildOptions) 
 class CacheEntry:
     """A serialized build answer."""
 
-    #: The wire blob (``application/x-clbvh-bvh``), identical for every hit.
-    blob: bytes
+    #: The wire blob (``application/x-clbvh-bvh``), identical for every hit: the encoder's
+    #: read-only buffer (``wire.encode_buffer``), or ``b""`` when only JSON was asked for.
+    blob: bytes | memoryview
     #: The statistics as JSON-ready values (what the blob carries).
     stats: dict[str, object]
     triangle_count: int

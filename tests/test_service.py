@@ -202,6 +202,42 @@ def test_build_equals_local_engine_byte_for_byte(client: Client, tmp_path: Path,
     _assert_same_tree(from_array, reference)
 
 
+def _server_timing(response: httpx.Response) -> dict[str, float]:
+    """``Server-Timing`` as {name: milliseconds}, every span described."""
+    spans = {}
+    for part in response.headers["Server-Timing"].split(", "):
+        name, duration, description = part.split(";")
+        assert duration.startswith("dur=") and description.startswith('desc="'), part
+        spans[name] = float(duration[4:])
+    return spans
+
+
+@pytest.mark.parametrize(("triangles", "fmt"), [(300, "raw"), (300, "ply"), (30000, "raw"),
+                                                (30000, "ply")])
+def test_server_timing_names_the_phases_of_a_build(server: Server, triangles: int,
+                                                   fmt: str) -> None:
+    """Small bodies are parsed and encoded on the event loop, large ones in threads: both
+    answer the local engine's tree, with the same phases in ``Server-Timing``."""
+    soup = random_soup(triangles, seed=21 + (fmt == "ply"))  # each a miss (cache on)
+    body, content_type = ((soup.astype("<f4").tobytes(), "application/x-clbvh-triangles")
+                          if fmt == "raw" else (_ply_bytes(soup), "model/ply"))
+    response = httpx.post(f"{server.url}/v1/bvh", content=body, timeout=120,
+                          headers={"Content-Type": content_type})
+    assert response.status_code == 200, response.text
+    from clbvh.client import BVH
+
+    _assert_same_tree(BVH.from_bytes(response.content), _local(soup))
+    spans = _server_timing(response)
+    assert next(iter(spans)) == "clbvh"  # the total first, as before the phases
+    assert {"read", "parse", "build", "device", "encode", "store", "answer"} <= set(spans)
+    total = 1000 * float(response.headers["X-Clbvh-Server-Seconds"])
+    assert spans["clbvh"] == pytest.approx(total, abs=2e-3)
+    # The phases after the body add up to the total; the device's time is part of build.
+    after_body = sum(v for k, v in spans.items() if k not in ("clbvh", "read", "device"))
+    assert after_body == pytest.approx(total, abs=0.02)  # rounding of the spans only
+    assert 0 < spans["device"] <= spans["build"]
+
+
 def test_stats_only(client: Client, server: Server) -> None:
     triangles = sphere_triangles(3)
     reference = _local(triangles)
