@@ -169,14 +169,14 @@ class Worker:
                 "parent": parent.describe() if parent is not None else None,
                 "triangles": {THROUGHPUT_MESH: self.bunny.count, LATENCY_MESH: self.igea.count}}
 
-    def throughput(self) -> dict[str, Any]:
-        """16 concurrent builds through the scheduler: wall seconds, distinct trees, and the
-        CPU the process used meanwhile (all threads, and the build threads alone)."""
+    def throughput(self, builds: int = CONCURRENT) -> dict[str, Any]:
+        """``builds`` concurrent builds through the scheduler: wall seconds, distinct trees,
+        and the CPU the process used meanwhile (all threads, and the build threads alone)."""
 
         async def burst() -> tuple[float, list[Any]]:
             start = time.perf_counter()
             results = await asyncio.gather(*(self.scheduler.submit(self.bunny, self.options)
-                                             for _ in range(CONCURRENT)))
+                                             for _ in range(builds)))
             return time.perf_counter() - start, results
 
         cpu0, build0 = time.process_time(), self.build_cpu
@@ -195,7 +195,7 @@ class Worker:
 
         device, tri = self.devices[0], self.bunny.array
         rows: list[dict[str, float]] = []
-        busy_threads: set[str] = set()
+        per_thread: dict[str, float] = {}
         me = str(threading.get_native_id())
         for _ in range(repeats):
             before, thread0, wall0 = _thread_cpu(), time.thread_time(), time.perf_counter()
@@ -203,7 +203,8 @@ class Worker:
             wall, thread = time.perf_counter() - wall0, time.thread_time() - thread0
             after = _thread_cpu()
             others = {t: after[t] - before.get(t, 0.0) for t in after if t != me}
-            busy_threads |= {t for t, c in others.items() if c > 0}
+            for t, c in others.items():
+                per_thread[t] = per_thread.get(t, 0.0) + c
             t_stats = time.perf_counter()
             tree_statistics(result, self.options)
             phases = result.stats["phase_seconds"]
@@ -216,7 +217,12 @@ class Worker:
                          "levels": sum(phases["levels"]), "subtrees": phases["subtrees"],
                          "n_levels": len(phases["levels"])})
         out: dict[str, Any] = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
-        out["threads_with_cpu"] = len(busy_threads)
+        total = sum(per_thread.values())
+        # Threads that did at least a tenth of the other threads' work (PoCL's workers).
+        shares = sorted((c / total for c in per_thread.values() if c >= 0.1 * total),
+                        reverse=True) if total > 0 else []
+        out["threads_with_cpu"] = len(shares)
+        out["thread_shares"] = shares
         out["device"] = device.describe()
         return out
 
@@ -259,6 +265,8 @@ class Worker:
                 break
             if command in LATENCY_KINDS:
                 answer = self.latency(command)
+            elif command.startswith("throughput "):  # half of a two-process burst
+                answer = self.throughput(int(command.split()[1]))
             else:
                 answer = {"setup": self.setup, "throughput": self.throughput,
                           "profile": self.profile}[command]()
@@ -292,9 +300,16 @@ class Config:
         return LATENCY_KINDS if self.name == BASELINE else LATENCY_KINDS[:2]
 
     def ask(self, command: str) -> dict[str, Any]:
-        assert self.process.stdin is not None and self.process.stdout is not None
+        self.send(command)
+        return self.answer()
+
+    def send(self, command: str) -> None:
+        assert self.process.stdin is not None
         self.process.stdin.write(command + "\n")
         self.process.stdin.flush()
+
+    def answer(self) -> dict[str, Any]:
+        assert self.process.stdout is not None
         line = self.process.stdout.readline()
         if not line:
             raise RuntimeError(f"{self.name}: the worker exited ({self.process.wait()})")
@@ -311,14 +326,35 @@ class Config:
             self.process.kill()
 
 
+def pair_burst(pair: list[Config]) -> dict[str, Any]:
+    """The two-process reference: half the burst in each of two 1-device processes at once
+    (each its own PoCL workers and GIL, the same 2 cores): the machine's ceiling."""
+    start = time.perf_counter()
+    for config in pair:
+        config.send(f"throughput {CONCURRENT // 2}")
+    halves = [config.answer() for config in pair]
+    return {"seconds": time.perf_counter() - start,
+            "digests": sorted({d for h in halves for d in h["digests"]}),
+            "builds_per_device": {str(i): CONCURRENT // 2 for i in range(2)},
+            "process_cpu": sum(h["process_cpu"] for h in halves),
+            "build_thread_cpu": sum(h["build_thread_cpu"] for h in halves)}
+
+
 def measure(names: list[str], repeats: int, code_root: Path | None) -> dict[str, dict[str, Any]]:
     """Warm-ups, then ``repeats`` interleaved rounds: round r asks every configuration for
     one throughput burst and each of its igea_loop1 builds (the order rotated by r), so a
-    burst of load from another process hits all configurations alike."""
+    burst of load from another process hits all configurations alike. With the 1-device
+    configuration, a second 1-device process runs the two-process throughput reference."""
     configs = [Config(name, code_root) for name in names]
+    pair = ([next(c for c in configs if c.name == BASELINE), Config(BASELINE, code_root)]
+            if BASELINE in names else [])
+    pair_samples: list[dict[str, Any]] = []
     runs: dict[str, dict[str, Any]] = {}
     uptimes: list[str] = []
     try:
+        if pair:
+            pair[1].ask("setup")
+            pair[1].ask("throughput")
         for config in configs:
             print(f"[{time.strftime('%H:%M:%S')}] {config.name}: POCL_DEVICES="
                   f"{CONFIGS[config.name][0] or '(default)'} --devices "
@@ -336,11 +372,21 @@ def measure(names: list[str], repeats: int, code_root: Path | None) -> dict[str,
                   flush=True)
             for config in configs[r % len(configs):] + configs[:r % len(configs)]:
                 config.samples["throughput"].append(config.ask("throughput"))
+                if pair and config is pair[0]:
+                    pair_samples.append(pair_burst(pair))
                 for kind in config.kinds:
                     config.samples[kind].append(config.ask(kind))
     finally:
-        for config in configs:
+        for config in configs + pair[1:]:
             config.close()
+    if pair_samples:
+        best = min(pair_samples, key=lambda x: x["seconds"])
+        runs[BASELINE]["two_processes"] = {
+            "round_seconds": [x["seconds"] for x in pair_samples],
+            "builds_per_second": CONCURRENT / best["seconds"],
+            "cores_busy": best["process_cpu"] / best["seconds"],
+            "cpu_per_build": best["process_cpu"] / CONCURRENT,
+            "digests": best["digests"]}
     for config in configs:
         run = runs[config.name]
         samples = config.samples["throughput"]
@@ -420,6 +466,7 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
     policy |= set(service["digests"])
     shared = {d for r in runs.values() for d in r["latency"]["shared"]["digests"]}
     small = {d for r in runs.values() for d in r["throughput"]["digests"]}
+    small |= set(one.get("two_processes", {}).get("digests", []))
     same = len(policy) == 1 and len(shared) == 1 and len(small) == 1
     verdicts.append(f"{'PASS' if same else 'FAIL'}: byte-identical {LATENCY_MESH} arrays in "
                     f"every configuration and sample: the policy's builds and the 1-device "
@@ -521,8 +568,18 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
             f"{tp['cores_busy']:.2f} cores busy, {1000 * tp['cpu_per_build']:.1f} ms of CPU per "
             f"build; one bunny build alone on device 0 "
             f"({prof['device']['compute_units']} CU): {_ms(prof['build'])} ms wall, "
-            f"{_ms(prof['other_threads_cpu'])} ms in {prof['threads_with_cpu']} PoCL worker "
-            "threads.")
+            f"{_ms(prof['other_threads_cpu'])} ms of CPU in {prof['threads_with_cpu']} PoCL "
+            "worker threads (shares "
+            + "/".join(f"{x:.0%}" for x in prof.get("thread_shares", [])) + ").")
+    pair = one.get("two_processes")
+    if pair:
+        lines.append(
+            f"**Two processes of 1 device** (the reference for what 2 cores can give: 8 builds "
+            "in each of two processes at once, each with its own PoCL workers and its own GIL): "
+            f"{pair['builds_per_second']:.2f} builds/s "
+            f"({pair['builds_per_second'] / tp1['builds_per_second']:.2f}× one device), "
+            f"{pair['cores_busy']:.2f} cores busy, {1000 * pair['cpu_per_build']:.1f} ms of CPU "
+            "per build.")
     lines.append(
         "Two devices overlap one build's host work (the statistics, the Python between "
         "launches, the waits on each level's counts) with the other's kernels, and that is "

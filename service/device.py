@@ -5,11 +5,14 @@ sub-device). Programs are built once per device and cached by (source file, opti
 the way pyopencl's own algorithm module caches its kernels per context.
 
 PoCL note: all pthread devices of one process share one scheduler, so several
-``POCL_DEVICES="pthread pthread"`` devices compete for the same cores; sub-devices made with
-``clCreateSubDevices`` give each device its own compute units. Either way, CPU devices of
-one host share the host's cores: :attr:`Device.host_cores` says so, and a sub-device keeps
-a :class:`Device` for its parent (:attr:`Device.parent`, all the cores of its siblings
-together), which ``multidevice.pool_build`` hands a large build of a pool of sub-devices.
+``POCL_DEVICES="pthread pthread"`` devices compete for the same cores. Sub-devices made with
+``clCreateSubDevices`` report their share of the compute units, but PoCL runs their commands
+on the same worker threads too (one per core: a 1-compute-unit sub-device's build keeps both
+workers of this 2-core host busy, ``bench/results/multidevice.md``); a second device adds a
+second command stream, not cores. Either way, CPU devices of one host share the host's
+cores: :attr:`Device.host_cores` says so, and a sub-device keeps a :class:`Device` for its
+parent (:attr:`Device.parent`, with all its compute units), which ``multidevice.pool_build``
+hands a large build of a pool of sub-devices.
 """
 
 from __future__ import annotations
