@@ -374,7 +374,8 @@ def measure(names: list[str], repeats: int, code_root: Path | None) -> dict[str,
                 config.samples["throughput"].append(config.ask("throughput"))
                 if pair and config is pair[0]:
                     pair_samples.append(pair_burst(pair))
-                for kind in config.kinds:
+                kinds = config.kinds  # rotated too: none always runs right after the burst
+                for kind in kinds[r % len(kinds):] + kinds[:r % len(kinds)]:
                     config.samples[kind].append(config.ask(kind))
     finally:
         for config in configs + pair[1:]:
@@ -656,7 +657,8 @@ def method_text(meta: dict[str, Any]) -> str:
         f"`python bench/bench_multidevice.py{' --code ' + meta['code'] if meta['code'] else ''}"
         f" --repeats {meta['repeats']}`. Each configuration runs in its own worker "
         "subprocess (`CLBVH_SHARE` unset); after the warm-ups, the repeats are interleaved "
-        "rounds (each round measures every configuration once, the order rotated). "
+        "rounds (each round measures every configuration once, the order of the "
+        "configurations and of each one's igea_loop1 builds rotated). "
         f"Throughput: {CONCURRENT} concurrent `Scheduler.submit` of {THROUGHPUT_MESH} "
         "(default options) on an in-process scheduler over the real devices, after each "
         "device's warm-up build and one untimed round; builds/s = 16 / wall time of the "
