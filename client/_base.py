@@ -296,7 +296,7 @@ class BlobSink:
 
     def __init__(self, length: int) -> None:
         self.length = length
-        self.buffer = memoryview(np.empty(length, np.uint8)).cast("B")
+        self.buffer = wire.new_buffer(length)
         self.received = 0
         #: CRC-32 of bytes ``[0, min(received, length - 4))``.
         self.crc = 0

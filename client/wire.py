@@ -32,6 +32,7 @@ Padding bytes are zero and readers check it, so every tree has exactly one encod
 from __future__ import annotations
 
 import json
+import mmap
 import struct
 import zlib
 from collections.abc import Mapping
@@ -94,6 +95,28 @@ assert NODE_DTYPE.itemsize == 32
 
 #: The engine's seven arrays (``service/result.py``), in wire order.
 ARRAY_NAMES = ("node_min", "node_max", "left", "right", "first", "count", "prim_index")
+
+
+#: Buffers at least this large are anonymous memory mapped with their pages up front.
+_MAPPED_BUFFER_BYTES = 1 << 20
+
+
+def new_buffer(size: int) -> memoryview:
+    """A writable, zero-filled buffer of ``size`` bytes for a blob (or a request body).
+
+    Large ones are anonymous memory with every page mapped when it is made (Linux
+    ``MAP_POPULATE``): filling it then takes no page faults, and none of the stalls that
+    transparent-huge-page compaction puts into the first touches of a large numpy
+    allocation on a busy machine (seen as a 60 MB copy taking 130 ms instead of 15 ms).
+    Small ones, and other systems, are a ``bytearray``.
+    """
+    if size >= _MAPPED_BUFFER_BYTES:
+        try:
+            flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | mmap.MAP_POPULATE
+            return memoryview(mmap.mmap(-1, size, flags=flags))
+        except (AttributeError, TypeError, ValueError, OSError):  # not Linux, or refused
+            pass
+    return memoryview(bytearray(size))
 
 
 def _align(offset: int) -> int:
@@ -250,8 +273,8 @@ def encode_buffer(
     stats_bytes = encode_stats(stats)
     interior_count = interior_first.shape[0]
     layout = section_layout(node_count, interior_count, prim_count, len(stats_bytes))
-    # np.empty, not bytearray: no zero fill of bytes that are all written below.
-    buffer = np.empty(layout.total_length, np.uint8)
+    view = new_buffer(layout.total_length)
+    buffer = np.frombuffer(view, np.uint8)
     _HEADER.pack_into(
         buffer, 0, MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
         interior_count, prim_count, triangle_count, len(stats_bytes), layout.total_length, 0,
@@ -268,7 +291,6 @@ def encode_buffer(
     buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")[:] = interior_first
     buffer[end_of_interior_first: layout.prim_index_offset] = 0
     buffer[layout.prim_index_offset: layout.checksum_offset].view("<i4")[:] = prim_index
-    view = memoryview(buffer)
     struct.pack_into("<I", buffer, layout.checksum_offset,
                      zlib.crc32(view[: layout.checksum_offset]))
     return view.toreadonly()

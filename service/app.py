@@ -534,7 +534,7 @@ async def _read_body(request: Request, limit: int,
     ``hasher`` (a hashlib object), if given, is updated with every chunk as it arrives.
 
     With a ``Content-Length`` the chunks are written straight into one buffer of that
-    size (no list of chunks joined at the end, no zero fill): a writable ``memoryview``
+    size (``wire.new_buffer``; no list of chunks joined at the end): a writable ``memoryview``
     the caller owns, so raw triangles can be used in place (``load_triangles(...,
     copy=False)``). Without one (chunked uploads) the chunks are joined into ``bytes``.
     """
@@ -549,7 +549,9 @@ async def _read_body(request: Request, limit: int,
             raise BodyTooLarge(f"the body is {length} bytes, more than the limit of {limit}",
                                bytes=length, max_body_bytes=limit)
     if length >= 0:
-        buffer = memoryview(np.empty(length, np.uint8)).cast("B")
+        from clbvh.client.wire import new_buffer
+
+        buffer = new_buffer(length)
         received = 0
         async for chunk in request.stream():
             size = len(chunk)

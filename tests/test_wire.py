@@ -458,7 +458,7 @@ def test_encode_buffer_is_encode_without_the_copy(seed, triangles, max_leaf_size
     buffer = wire.encode_buffer(arrays, stats)
     assert isinstance(buffer, memoryview) and buffer.readonly
     assert bytes(buffer) == blob
-    # np.empty, not zeros, underneath: the padding is written, never left to chance
+    # the padding is zero, whatever buffer the blob was written into
     header = wire.read_header(blob)
     layout = wire.section_layout(header.node_count, header.interior_count,
                                  header.prim_count, header.stats_length)
