@@ -444,6 +444,14 @@ def _pool_device(run: dict[str, Any]) -> str:
     return f"device {index} ({units} CU)"
 
 
+def paired_ratio(runs: dict[str, dict[str, Any]], name: str) -> float:
+    """Median over rounds of (the policy's build in ``name``) / (the 1-device service's build
+    of the same round): a burst of load that lasts a round hits both."""
+    policy = runs[name]["latency"]["policy"]["samples"]
+    service = runs[BASELINE]["latency"]["unshared"]["samples"]
+    return float(np.median([p / s for p, s in zip(policy, service, strict=True)]))
+
+
 def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
            plot: bool) -> list[str]:
     one, subs = runs[BASELINE], runs["2 sub-devices"]
@@ -462,7 +470,13 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
         verdicts.append(f"{'PASS' if lat <= base_lat else 'FAIL'}: {LATENCY_MESH} with {name} "
                         f"(the policy: {_pool_device(runs[name])}) {_ms(lat)} ms vs "
                         f"{_ms(base_lat)} ms for the 1-device service's build "
-                        f"({lat / base_lat:.2f}×); target ≤ 1.00×")
+                        f"({lat / base_lat:.2f}×, best against best; median of the per-round "
+                        f"ratios {paired_ratio(runs, name):.2f}×); target ≤ 1.00×")
+    same = one["latency"]["policy"]["best_seconds"]
+    verdicts.append(f"INFO: noise yardstick: in the 1-device configuration the policy's build is "
+                    f"the same call as the 1-device service's (same process, same device): "
+                    f"{_ms(same)} ms vs {_ms(base_lat)} ms ({same / base_lat:.2f}× best against "
+                    f"best, {paired_ratio(runs, BASELINE):.2f}× median per round)")
     policy = {d for r in runs.values() for d in r["latency"]["policy"]["digests"]}
     policy |= set(service["digests"])
     shared = {d for r in runs.values() for d in r["latency"]["shared"]["digests"]}
