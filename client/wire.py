@@ -35,7 +35,7 @@ import json
 import mmap
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,63 +237,126 @@ def encode_buffer(
     check_tree: bool = True,
 ) -> memoryview:
     """:func:`encode`, as a read-only ``memoryview`` of the one buffer the blob is written
-    into: every section is assigned in place (the node records field by field from the
-    engine's arrays), the padding zeroed and the checksum computed over the buffer, so no
-    part is copied twice. Same arguments, checks and bytes as :func:`encode`."""
-    left = _wire_array(arrays, "left", np.int32, (-1,))
-    node_count = left.shape[0]
-    node_min = _wire_array(arrays, "node_min", np.float32, (node_count, 3))
-    node_max = _wire_array(arrays, "node_max", np.float32, (node_count, 3))
-    right = _wire_array(arrays, "right", np.int32, (node_count,))
-    first = _wire_array(arrays, "first", np.int32, (node_count,))
-    count = _wire_array(arrays, "count", np.int32, (node_count,))
-    prim_index = _wire_array(arrays, "prim_index", np.int32, (-1,))
-    prim_count = prim_index.shape[0]
-    if triangle_count is None:
-        triangle_count = prim_count
-    if node_count == 0:
-        raise FormatError("a BVH needs at least one node (the root)")
-    for label, value in (("nodes", node_count), ("prims", prim_count),
-                         ("triangles", triangle_count)):
-        if not 0 <= value <= _INT32_MAX:
-            raise FormatError(f"{label} count {value} does not fit the format (int32)")
+    into (:class:`BlobWriter`): every section is assigned in place (the node records field
+    by field from the engine's arrays), so no part is copied twice. Same arguments, checks
+    and bytes as :func:`encode`."""
+    return BlobWriter(arrays, stats, triangle_count=triangle_count,
+                      check_tree=check_tree).write()
 
-    leaf = left == -1
-    interior = ~leaf
-    _fail_at(leaf & (right != -1), "is a leaf (left = -1) but right != -1")
-    _fail_at(leaf & (count < 1), "is a leaf but its count is < 1")
-    _fail_at(interior & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
-    _fail_at(interior & (count != 0), "is interior but its count is not 0")
 
-    link = np.where(leaf, first, right)
-    interior_first = np.compress(interior, first)
-    if check_tree:
-        _check_tree(link, count, interior_first, prim_index, triangle_count)
+class BlobWriter:
+    """One blob, encoded in two steps so that it can be sent while it is written.
 
-    stats_bytes = encode_stats(stats)
-    interior_count = interior_first.shape[0]
-    layout = section_layout(node_count, interior_count, prim_count, len(stats_bytes))
-    view = new_buffer(layout.total_length)
-    buffer = np.frombuffer(view, np.uint8)
-    _HEADER.pack_into(
-        buffer, 0, MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
-        interior_count, prim_count, triangle_count, len(stats_bytes), layout.total_length, 0,
-    )
-    stats_end = layout.stats_offset + len(stats_bytes)
-    buffer[layout.stats_offset: stats_end] = np.frombuffer(stats_bytes, np.uint8)
-    buffer[stats_end: layout.nodes_offset] = 0
-    records = buffer[layout.nodes_offset: layout.interior_first_offset].view(NODE_DTYPE)
-    records["min"] = node_min
-    records["max"] = node_max
-    records["right_or_first"] = link
-    records["count"] = count
-    end_of_interior_first = layout.interior_first_offset + 4 * interior_count
-    buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")[:] = interior_first
-    buffer[end_of_interior_first: layout.prim_index_offset] = 0
-    buffer[layout.prim_index_offset: layout.checksum_offset].view("<i4")[:] = prim_index
-    struct.pack_into("<I", buffer, layout.checksum_offset,
-                     zlib.crc32(view[: layout.checksum_offset]))
-    return view.toreadonly()
+    The constructor checks the arrays (as :func:`encode` does; :class:`FormatError` if they
+    are not a bvh2 tree) and fixes the layout, so ``total_length`` is known before a byte is
+    written. :meth:`write` then fills one buffer (``new_buffer``) front to back, a range of
+    ``chunk_nodes`` node records at a time, computing the checksum on the way, and calls
+    ``progress(end)`` whenever bytes ``[0, end)`` are final (``view`` is the buffer by
+    then), so a sender can pass them on at once; ``end == total_length`` last.
+    """
+
+    def __init__(
+        self,
+        arrays: Mapping[str, np.ndarray],
+        stats: Mapping[str, object] | None = None,
+        *,
+        triangle_count: int | None = None,
+        check_tree: bool = True,
+        chunk_nodes: int = 1 << 16,
+    ) -> None:
+        left = _wire_array(arrays, "left", np.int32, (-1,))
+        node_count = left.shape[0]
+        self._node_min = _wire_array(arrays, "node_min", np.float32, (node_count, 3))
+        self._node_max = _wire_array(arrays, "node_max", np.float32, (node_count, 3))
+        right = _wire_array(arrays, "right", np.int32, (node_count,))
+        first = _wire_array(arrays, "first", np.int32, (node_count,))
+        count = _wire_array(arrays, "count", np.int32, (node_count,))
+        prim_index = _wire_array(arrays, "prim_index", np.int32, (-1,))
+        prim_count = prim_index.shape[0]
+        if triangle_count is None:
+            triangle_count = prim_count
+        if node_count == 0:
+            raise FormatError("a BVH needs at least one node (the root)")
+        for label, value in (("nodes", node_count), ("prims", prim_count),
+                             ("triangles", triangle_count)):
+            if not 0 <= value <= _INT32_MAX:
+                raise FormatError(f"{label} count {value} does not fit the format (int32)")
+
+        leaf = left == -1
+        interior = ~leaf
+        _fail_at(leaf & (right != -1), "is a leaf (left = -1) but right != -1")
+        _fail_at(leaf & (count < 1), "is a leaf but its count is < 1")
+        _fail_at(interior & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
+        _fail_at(interior & (count != 0), "is interior but its count is not 0")
+
+        self._link: np.ndarray | None = None
+        self._interior_first: np.ndarray | None = None
+        if check_tree:
+            self._link = np.where(leaf, first, right)
+            self._interior_first = np.compress(interior, first)
+            _check_tree(self._link, count, self._interior_first, prim_index, triangle_count)
+        self._leaf, self._interior = leaf, interior
+        self._right, self._first, self._count = right, first, count
+        self._prim_index = prim_index
+        self._stats = encode_stats(stats)
+        self._counts = (node_count, int(np.count_nonzero(interior)), prim_count,
+                        triangle_count)
+        self.layout = section_layout(node_count, self._counts[1], prim_count,
+                                     len(self._stats))
+        self.total_length = self.layout.total_length
+        self.chunk_nodes = max(1, int(chunk_nodes))
+        #: The buffer (writable while :meth:`write` runs), once writing has begun.
+        self.view: memoryview | None = None
+
+    def write(self, progress: Callable[[int], None] | None = None) -> memoryview:
+        """Write the blob; its buffer, read-only. ``progress(end)``: see the class."""
+        layout = self.layout
+        node_count, interior_count, prim_count, triangle_count = self._counts
+        view = self.view = new_buffer(layout.total_length)
+        buffer = np.frombuffer(view, np.uint8)
+        crc = 0
+
+        def final(start: int, end: int) -> None:
+            nonlocal crc
+            crc = zlib.crc32(view[start: min(end, layout.checksum_offset)], crc)
+            if progress is not None:
+                progress(end)
+
+        _HEADER.pack_into(
+            buffer, 0, MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
+            interior_count, prim_count, triangle_count, len(self._stats),
+            layout.total_length, 0,
+        )
+        stats_end = layout.stats_offset + len(self._stats)
+        buffer[layout.stats_offset: stats_end] = np.frombuffer(self._stats, np.uint8)
+        buffer[stats_end: layout.nodes_offset] = 0
+        final(0, layout.nodes_offset)
+        records = buffer[layout.nodes_offset: layout.interior_first_offset].view(NODE_DTYPE)
+        for a in range(0, node_count, self.chunk_nodes):
+            b = min(a + self.chunk_nodes, node_count)
+            part = records[a:b]
+            part["min"] = self._node_min[a:b]
+            part["max"] = self._node_max[a:b]
+            part["right_or_first"] = (self._link[a:b] if self._link is not None else
+                                      np.where(self._leaf[a:b], self._first[a:b],
+                                               self._right[a:b]))
+            part["count"] = self._count[a:b]
+            final(layout.nodes_offset + 32 * a, layout.nodes_offset + 32 * b)
+        end_of_interior_first = layout.interior_first_offset + 4 * interior_count
+        interior_first = buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")
+        if self._interior_first is not None:
+            interior_first[:] = self._interior_first
+        else:
+            np.compress(self._interior, self._first, out=interior_first)
+        buffer[end_of_interior_first: layout.prim_index_offset] = 0
+        final(layout.interior_first_offset, layout.prim_index_offset)
+        buffer[layout.prim_index_offset: layout.checksum_offset].view("<i4")[:] = (
+            self._prim_index)
+        crc = zlib.crc32(view[layout.prim_index_offset: layout.checksum_offset], crc)
+        struct.pack_into("<I", buffer, layout.checksum_offset, crc)
+        if progress is not None:
+            progress(layout.total_length)
+        return view.toreadonly()
 
 
 def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: int) -> np.ndarray:

@@ -40,7 +40,7 @@ from typing import Any, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -85,6 +85,10 @@ INLINE_PARSE_BYTES = 256 * 1024
 #: Builds of at most this many triangles are encoded and kept on the event loop too, and
 #: their cache keys hashed there (a few hundred microseconds at most).
 INLINE_TRIANGLES = 8192
+#: Blob answers of builds of at least this many triangles are sent while they are written
+#: (``wire.BlobWriter``): the client receives the first records while the last ones are
+#: encoded, instead of waiting for the whole blob (60 MB, ~80 ms, for 1M triangles).
+STREAM_TRIANGLES = 65536
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
                  "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
@@ -411,6 +415,9 @@ def create_app(settings: Settings | None = None, *,
             timing.add("device", float(seconds), "device build (part of build)")
 
         encode = state.cache.enabled or not as_json
+        if not as_json and triangles.count >= STREAM_TRIANGLES:
+            return await _streamed_answer(state, result, triangles.count, options,
+                                          [key, triangles_key], timing)
         if triangles.count <= INLINE_TRIANGLES:
             entry = _keep(state, result, triangles.count, options, encode, timing)
         else:
@@ -683,6 +690,65 @@ def _keep(state: ServiceState, result: Any, triangle_count: int, options: BuildO
     tree_id = state.trees.put(Topology.of(result, triangle_count), options, stats)
     timing.lap("store", "tree store")
     return CacheEntry(blob, stats, triangle_count, tree_id)
+
+
+async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int,
+                           options: BuildOptions, keys: list[str | None],
+                           timing: Timing) -> Response:
+    """A fresh build's blob, sent while a worker thread writes it (``wire.BlobWriter``).
+
+    The checks and the layout come first (so ``Content-Length`` is known and bad arrays are
+    refused before a byte is sent); then every range of the buffer goes out as soon as it
+    is final. The cache keeps the blob once it is complete. ``Server-Timing`` ends where the
+    answer starts: its ``encode`` is the checks, the writing overlaps the transfer.
+    """
+    from clbvh.client.wire import BlobWriter
+
+    from .refit import Topology
+
+    stats = plain_json(result.stats)
+    writer = await run_in_threadpool(functools.partial(
+        BlobWriter, result.arrays(), stats, triangle_count=triangle_count, check_tree=False))
+    timing.lap("encode", "statistics + wire encode checks (the blob is written as it is sent)")
+    tree_id = state.trees.put(Topology.of(result, triangle_count), options, stats)
+    timing.lap("store", "tree store")
+    entry = CacheEntry(b"", stats, triangle_count, tree_id)
+    total = writer.total_length
+    loop = asyncio.get_running_loop()
+    ready: asyncio.Queue[int | None] = asyncio.Queue()
+
+    def report(end: int) -> None:  # in the writer's thread
+        loop.call_soon_threadsafe(ready.put_nowait, end)
+
+    written = loop.run_in_executor(None, writer.write, report)
+
+    def finished(future: asyncio.Future) -> None:
+        ready.put_nowait(None)
+        if future.cancelled() or future.exception() is not None:
+            log.error("writing a blob failed", exc_info=None if future.cancelled()
+                      else future.exception())
+        else:
+            entry.blob = future.result()
+            state.cache.put(keys, entry)
+
+    written.add_done_callback(finished)
+
+    async def body() -> AsyncIterator[memoryview]:
+        sent = 0
+        while sent < total:
+            end = await ready.get()
+            if end is None:  # the writer stopped: the rest, or nothing if it failed
+                if written.cancelled() or written.exception() is not None:
+                    raise RuntimeError("the blob could not be written")
+                end = total
+            assert writer.view is not None
+            if end > sent:
+                yield writer.view[sent:end]
+                sent = end
+
+    response = StreamingResponse(body(), media_type=BVH_MEDIA_TYPE,
+                                 headers={"Content-Length": str(total)})
+    return _timed(response, timing, tree_id, "miss")
 
 
 def _restore_tree(state: ServiceState, entry: CacheEntry) -> str | None:

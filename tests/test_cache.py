@@ -98,6 +98,26 @@ def test_a_repeated_build_is_a_hit_with_identical_bytes(server: Server) -> None:
     assert _delta(before, after, ok) == 2
 
 
+def test_a_streamed_answer_is_cached_once_it_is_complete(server: Server) -> None:
+    """Large answers are sent while they are written (service/app.py ``_streamed_answer``);
+    the cache keeps the whole blob, so the repeat is a hit with the same bytes."""
+    import time
+
+    from clbvh.service.app import STREAM_TRIANGLES
+
+    triangles = random_soup(STREAM_TRIANGLES + 500, seed=43)
+    first = _post(server.url, triangles.tobytes())
+    assert first.headers["X-Clbvh-Cache"] == "miss"
+    assert int(first.headers["Content-Length"]) == len(first.content)
+    assert_same_arrays(decode(first.content)[0], _local(triangles))
+    deadline = time.monotonic() + 10  # the cache takes the blob when its writer is done
+    while (again := _post(server.url, triangles.tobytes())).headers["X-Clbvh-Cache"] != "hit":
+        assert time.monotonic() < deadline, "the streamed answer never reached the cache"
+        time.sleep(0.1)
+    assert again.content == first.content
+    assert again.headers["X-Clbvh-Tree-Id"] == first.headers["X-Clbvh-Tree-Id"]
+
+
 def test_the_client_gets_the_cached_tree(server: Server) -> None:
     triangles = sphere_triangles(3)
     with Client(server.url, timeout=120.0) as client:

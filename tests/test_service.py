@@ -213,11 +213,12 @@ def _server_timing(response: httpx.Response) -> dict[str, float]:
 
 
 @pytest.mark.parametrize(("triangles", "fmt"), [(300, "raw"), (300, "ply"), (30000, "raw"),
-                                                (30000, "ply")])
+                                                (30000, "ply"), (70000, "raw")])
 def test_server_timing_names_the_phases_of_a_build(server: Server, triangles: int,
                                                    fmt: str) -> None:
-    """Small bodies are parsed and encoded on the event loop, large ones in threads: both
-    answer the local engine's tree, with the same phases in ``Server-Timing``."""
+    """Small bodies are parsed and encoded on the event loop, larger ones in threads, the
+    largest answers sent while they are written: all answer the local engine's tree, with
+    the same phases in ``Server-Timing``."""
     soup = random_soup(triangles, seed=21 + (fmt == "ply"))  # each a miss (cache on)
     body, content_type = ((soup.astype("<f4").tobytes(), "application/x-clbvh-triangles")
                           if fmt == "raw" else (_ply_bytes(soup), "model/ply"))
