@@ -609,6 +609,13 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
     parts.append("\n\n".join(lines))
 
     # Latency: the policy, and what sharing would cost.
+    def phases(lat: dict[str, Any]) -> str:
+        return (f"levels {_ms(lat['levels'])}, subtrees {_ms(lat['subtrees'])}, download "
+                f"{_ms(lat['download'])} ms")
+
+    phase_lines = "; ".join(
+        f"{name} policy {phases(r['latency']['policy'])}" for name, r in runs.items()
+        if "levels" in r["latency"]["policy"])
     parts.append(
         f"**One large build.** The policy builds {LATENCY_MESH} unshared on the device with "
         "the most compute — the parent device for 2 sub-devices, device 0 for 2 pthread "
@@ -628,7 +635,12 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
             "forests)" for name, r in runs.items() if name != BASELINE)
         + ". The forests do not get faster on a second device of the same cores, and the "
         "decomposition (top phase, a second upload per forest, the host stitch) costs "
-        f"{(total1 / service['best_seconds'] - 1):.0%} over the unshared build.")
+        f"{(total1 / service['best_seconds'] - 1):.0%} over the unshared build. Phases of "
+        f"the fastest samples: 1-device service {phases(service)}; {phase_lines} (the same "
+        "kernels on the same cores: a difference confined to the subtree launch and the "
+        "download, the phases that first write freshly allocated memory, points at page "
+        "faults and huge-page compaction on this loaded machine, i.e. at the process's "
+        "memory state, not at the device).")
 
     def spread(samples: list[float]) -> float:
         return max(samples) / min(samples)
