@@ -12,7 +12,7 @@ import os
 import random
 import time
 import zlib
-from collections.abc import Mapping
+from collections.abc import AsyncIterator, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,11 +141,50 @@ def _indexed_triangles(vertices: object, faces: object) -> np.ndarray:
     return np.ascontiguousarray(vertex_array[face_array], dtype="<f4")
 
 
+class ArrayBody:
+    """Raw triangles as a request body, sent as slices of the array's own memory.
+
+    No copy of the whole body into one ``bytes`` first (38.7 MB for 1M triangles): the
+    HTTP layer copies one slice at a time, while it is in cache. Iterable any number of
+    times (a retry sends it again); :meth:`chunks` for ``httpx.Client``, :meth:`achunks`
+    for ``httpx.AsyncClient``; ``bytes(body)`` is the whole body.
+    """
+
+    CHUNK = 1 << 20
+
+    def __init__(self, triangles: np.ndarray) -> None:
+        array = np.ascontiguousarray(triangles, dtype="<f4")
+        self._array = array  # the memory the view points into
+        self._view = memoryview(array).cast("B")
+
+    def __len__(self) -> int:
+        return self._view.nbytes
+
+    def __bytes__(self) -> bytes:
+        return self._view.tobytes()
+
+    def chunks(self) -> Iterator[memoryview]:
+        for start in range(0, len(self), self.CHUNK):
+            yield self._view[start: start + self.CHUNK]
+
+    async def achunks(self) -> AsyncIterator[memoryview]:
+        for chunk in self.chunks():
+            yield chunk
+
+
+def request_content(content: bytes | ArrayBody | None, asynchronous: bool = False) -> object:
+    """What httpx sends for a :class:`RequestSpec`'s content (an ``ArrayBody``'s slices,
+    whose ``Content-Length`` the spec's headers give)."""
+    if isinstance(content, ArrayBody):
+        return content.achunks() if asynchronous else content.chunks()
+    return content
+
+
 @dataclass(frozen=True)
 class MeshBody:
     """A mesh ready to send: the body, its content type and query parameters."""
 
-    content: bytes
+    content: bytes | ArrayBody
     content_type: str
     params: dict[str, str] = field(default_factory=dict)
 
@@ -171,8 +210,7 @@ def mesh_body(mesh: object) -> MeshBody:
 
 
 def _triangle_body(mesh: object) -> MeshBody:
-    triangles = mesh_triangles(mesh)
-    return MeshBody(wire.triangles_to_bytes(triangles), wire.TRIANGLES_MEDIA_TYPE)
+    return MeshBody(ArrayBody(mesh_triangles(mesh)), wire.TRIANGLES_MEDIA_TYPE)
 
 
 def option_params(options: Mapping[str, object]) -> dict[str, str]:
@@ -202,7 +240,7 @@ class RequestSpec:
     path: str
     params: dict[str, str] = field(default_factory=dict)
     headers: dict[str, str] = field(default_factory=dict)
-    content: bytes | None = None
+    content: bytes | ArrayBody | None = None
     retry: bool = True
 
 
@@ -367,7 +405,8 @@ class ClientCore:
             accept = f"{wire.INSTANCED_MEDIA_TYPE}, {wire.BVH_MEDIA_TYPE};q=0.9"
         return RequestSpec(
             "POST", "/v1/bvh", params=params,
-            headers={"Content-Type": body.content_type, "Accept": accept},
+            headers={"Content-Type": body.content_type, "Accept": accept,
+                     "Content-Length": str(len(body.content))},
             content=body.content,
         )
 
@@ -385,7 +424,8 @@ class ClientCore:
         accept = "application/json" if stats_only else wire.BVH_MEDIA_TYPE
         return RequestSpec(
             "POST", f"/v1/bvh/{quote(tree_id, safe='')}/refit",
-            headers={"Content-Type": body.content_type, "Accept": accept},
+            headers={"Content-Type": body.content_type, "Accept": accept,
+                     "Content-Length": str(len(body.content))},
             content=body.content,
         )
 

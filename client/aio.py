@@ -17,6 +17,7 @@ from ._base import (
     ClientCore,
     RequestSpec,
     RetryPolicy,
+    request_content,
     transport_error,
 )
 from .bvh import BVH
@@ -91,7 +92,7 @@ class AsyncClient:
             try:
                 request = self._http.build_request(
                     spec.method, spec.path, params=spec.params, headers=spec.headers,
-                    content=spec.content,
+                    content=request_content(spec.content, asynchronous=True),
                 )
                 response = await self._http.send(request, stream=True)
                 try:

@@ -16,6 +16,7 @@ from ._base import (
     ClientCore,
     RequestSpec,
     RetryPolicy,
+    request_content,
     transport_error,
 )
 from .bvh import BVH
@@ -105,7 +106,7 @@ class Client:
             try:
                 request = self._http.build_request(
                     spec.method, spec.path, params=spec.params, headers=spec.headers,
-                    content=spec.content,
+                    content=request_content(spec.content),
                 )
                 response = self._http.send(request, stream=True)
                 try:

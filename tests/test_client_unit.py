@@ -134,9 +134,31 @@ def test_build_sends_raw_triangles_and_decodes_the_blob(flavour):
     assert request.headers["Accept"] == wire.BVH_MEDIA_TYPE
     assert request.content == TRIANGLES.astype("<f4").tobytes()
     assert len(request.content) == 36 * len(TRIANGLES)
+    # sent as slices of the array, framed by its length (not chunked transfer coding)
+    assert request.headers["Content-Length"] == str(36 * len(TRIANGLES))
+    assert "Transfer-Encoding" not in request.headers
     assert "Authorization" not in request.headers
     assert isinstance(bvh, BVH)
     assert_same_tree(bvh)
+
+
+def test_an_array_body_is_its_slices_any_number_of_times(monkeypatch):
+    from clbvh.client._base import ArrayBody
+
+    monkeypatch.setattr(ArrayBody, "CHUNK", 100)
+    triangles = np.arange(9 * 7, dtype=np.float64).reshape(7, 3, 3)  # 252 bytes: 3 slices
+    body = ArrayBody(triangles)
+    expected = triangles.astype("<f4").tobytes()
+    assert len(body) == len(expected) and bytes(body) == expected
+    for _ in range(2):  # a retry sends it again
+        parts = list(body.chunks())
+        assert [len(p) for p in parts] == [100, 100, 52]
+        assert b"".join(parts) == expected
+
+    async def collect() -> bytes:
+        return b"".join([bytes(p) async for p in body.achunks()])
+
+    assert asyncio.run(collect()) == expected
 
 
 def indexed_mesh() -> tuple[np.ndarray, np.ndarray]:
