@@ -7,9 +7,11 @@ client's httpx transport is the ordinary ``httpx.HTTPTransport`` with a clock ar
 (:class:`TimedTransport`), so each request is split into: client-side body preparation, the
 round trip to the response headers, the body download and the client's decode; the service's
 own ``X-Clbvh-Server-Seconds`` header (complete body → response) splits the round trip into
-"upload + HTTP handling" and "server". The server time is split further with in-process
-measurements of the same steps (parse, host statistics, encode + tree store) and the build
-time the response's statistics report.
+"upload + HTTP handling" and "server". The server time is split further by the server's
+own phases (its ``Server-Timing`` header: read, parse, cache, build, device, encode, store,
+answer), in-process measurements of the same steps (parse, host statistics, encode + tree
+store; the estimates for code without the phases) and the build time the response's
+statistics report.
 
 Latency runs with the response cache disabled (``CLBVH_CACHE_BYTES=0``): every request is a
 real build. Throughput runs with the cache disabled, then (labelled) with it enabled, where
@@ -287,6 +289,25 @@ class Sample:
     #: client process (this one); NaN when no server pid is given.
     server_cpu: float = math.nan
     client_cpu: float = math.nan
+    #: The server's own phases (``Server-Timing`` spans other than the total), in seconds;
+    #: empty for code whose ``Server-Timing`` has the total only.
+    phases: dict[str, float] = field(default_factory=dict)
+
+
+#: The phases a build's ``Server-Timing`` names (service/app.py ``Timing``), in order.
+PHASES = ("read", "parse", "cache", "build", "device", "encode", "store", "answer")
+
+
+def server_phases(header: str | None) -> dict[str, float]:
+    """``Server-Timing`` spans as {name: seconds}, without the total (``clbvh``)."""
+    phases: dict[str, float] = {}
+    for part in (header or "").split(","):
+        name, _, rest = part.strip().partition(";")
+        for field_ in rest.split(";"):
+            if field_.startswith("dur=") and name != "clbvh":
+                with contextlib.suppress(ValueError):
+                    phases[name] = phases.get(name, 0.0) + float(field_[4:]) / 1000.0
+    return phases
 
 
 def timed_build(client: Any, transport: Any, mesh: object,
@@ -305,7 +326,8 @@ def timed_build(client: Any, transport: Any, mesh: object,
                   download=body_end - rec["headers"], decode=end - body_end,
                   build_seconds=float(bvh.stats.get("build_seconds", math.nan)),
                   cache=rec["cache"], response_bytes=rec["content_length"],
-                  stats=dict(bvh.stats), server_cpu=server_cpu, client_cpu=client_cpu)
+                  stats=dict(bvh.stats), server_cpu=server_cpu, client_cpu=client_cpu,
+                  phases=server_phases(rec.get("server_timing")))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -627,6 +649,8 @@ def _sample_summary(samples: list[Sample]) -> dict[str, Any]:
         "download": pick(lambda s: s.download), "decode": pick(lambda s: s.decode),
         "build_seconds": pick(lambda s: s.build_seconds),
         "server_cpu": pick(lambda s: s.server_cpu), "client_cpu": pick(lambda s: s.client_cpu),
+        "phases": {name: pick(lambda s, n=name: s.phases.get(n))
+                   for name in sorted({n for s in samples for n in s.phases})},
         "cache": sorted({s.cache or "none" for s in samples}),
         "response_bytes": samples[-1].response_bytes if samples else 0,
         "samples": [{k: v for k, v in s.__dict__.items() if k != "stats"} for s in samples],
@@ -744,11 +768,16 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         ip = mesh["inproc"]
         for key in ("ply", "raw"):
             s = mesh["service"][key]
-            parse = ip["parse_ply" if key == "ply" else "parse_raw"]["median"]
+            phases = s.get("phases", {})
+            measured = all(n in phases for n in ("parse", "encode", "store"))
+            # The server's own phases where it reports them, else in-process estimates.
+            parse = (phases["parse"]["median"] if measured
+                     else ip["parse_ply" if key == "ply" else "parse_raw"]["median"])
             build = s["build_seconds"]["median"]
             # The host statistics after the path the server takes (shared for large meshes).
             host = ip["shared_host_stats" if ip["shared_build"]["n"] else "host_stats"]["median"]
-            enc = ip["encode"]["median"] + ip["tree_store"]["median"]
+            enc = (phases["encode"]["median"] + phases["store"]["median"] if measured
+                   else ip["encode"]["median"] + ip["tree_store"]["median"])
             server = s["server"]["median"]
             other = server - parse - build - host - enc
             rows.append([
@@ -771,19 +800,24 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         "array → bytes), **upload + HTTP** (handed over → response headers, minus the "
         "server's `X-Clbvh-Server-Seconds`: sending the body over loopback, uvicorn/h11 "
         "receiving it, routing, starting the response), **server** (`X-Clbvh-Server-Seconds`, "
-        "complete body → response object), download (headers → last body byte), decode "
-        "(`BVH.from_bytes`, CRC-32 and structure checks). The server time is split with: "
+        "complete body → response object), download (headers → last body byte; the "
+        "client's copy into its buffer and, since the client reads answers into one buffer, "
+        "the CRC-32 computed on the way), decode (the rest of `Client.build`: `BVH.from_bytes`"
+        " and whatever checks the client runs). The server time is split with: "
         "build = the response's own `stats['build_seconds']` (device wall time, upload → "
-        "download); parse*, host statistics* (`engine.build` wall − `build_seconds`) and "
-        "encode + tree store* (`wire.encode` of the result as the app does it, and "
-        "`refit.Topology.of` for the tree store) are in-process timings of the same steps on "
-        "the same data, on the path the server takes (*: estimates, not measured inside the "
-        "server); **queue + other** = "
+        "download); parse and encode + tree store are the server's own phases "
+        "(`Server-Timing`, below) when it reports them, else (marked *) in-process timings "
+        "of the same steps (`meshio.load_triangles`; `wire.encode` of the result as the "
+        "app does it and `refit.Topology.of`); host statistics* (`engine.build` wall − "
+        "`build_seconds`) is always such an in-process estimate (*: not measured inside the "
+        "server). Answers of builds of at least 65,536 triangles are sent while the server "
+        "writes them, so their encode phase is the checks and layout only and the writing "
+        "of the blob is in the download; **queue + other** = "
         "server − those (the thread-pool and scheduler hand-offs, the shared-path "
         "difference on large meshes, the access log; negative = the estimates ran slower "
         "in-process than in the server).\n\n"
         + markdown_table(["request", "total", "client prep", "upload + HTTP", "server",
-                          "parse*", "build (server)", "host stats*", "encode + tree store*",
+                          "parse", "build (server)", "host stats*", "encode + tree store",
                           "queue + other", "download", "decode", "in-process build",
                           "in-process build_seconds"], rows))
     body += (
@@ -812,6 +846,25 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         "the device's launches, or for a core the other jobs hold).\n\n" + markdown_table(
             ["request", "service latency", "server CPU", "client CPU", "in-process build",
              "in-process build CPU", "server CPU − build CPU"], cpu_rows))
+    phase_rows = []
+    for mesh in meshes:
+        for key in ("ply", "raw"):
+            s = mesh["service"][key]
+            phases = s.get("phases", {})
+            if phases:
+                phase_rows.append([f"{mesh['name']} ({key})", _ms(s["server"]["median"]),
+                                   *(_ms(phases[n]["median"]) if n in phases else "-"
+                                     for n in PHASES)])
+    if phase_rows:
+        body += (
+            "\nThe server's own phases (medians, ms), from its `Server-Timing` header: "
+            "**read** = the route's wait for the body (the upload; before the server time), "
+            "**parse** (+ validate), **cache** (keys and lookup; cache on only), **build** "
+            "(submit → result: queue wait + device build + float64 host statistics), of which "
+            "**device** = `build_seconds`, **encode** (statistics JSON + wire blob), "
+            "**store** (tree store), **answer** (the response object). The phases after read "
+            "add up to the server time.\n\n" + markdown_table(
+                ["request", "server", *PHASES], phase_rows))
     shared_rows = [[m["name"], _ms(m["inproc"]["build"]["median"]),
                     _ms(m["inproc"]["build_seconds"]["median"]),
                     _ms(m["inproc"]["shared_build"]["median"]),
@@ -891,8 +944,11 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         f"{meta['versions'].get('uvicorn')} on {meta['versions'].get('http')} and "
         f"{meta['versions'].get('loop')}; client httpx "
         f"{meta['versions'].get('httpx')}; Python {meta['versions'].get('python')}",
-        "* server timing headers: `X-Clbvh-Server-Seconds` and `Server-Timing` (one "
-        "'body to answer' span), `X-Clbvh-Cache`; no per-phase server timing exists",
+        "* server timing headers: `X-Clbvh-Server-Seconds`, `Server-Timing` ("
+        + ("the 'body to answer' total and the phases: " + ", ".join(PHASES)
+           if any(m["service"][k].get("phases") for m in meshes for k in ("ply", "raw"))
+           else "one 'body to answer' span; this code has no per-phase server timing")
+        + "), `X-Clbvh-Cache`",
         f"* corpus: `{meta['corpus']}`",
     ]
     return "\n".join(preamble_lines), sections, targets
