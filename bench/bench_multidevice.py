@@ -461,10 +461,12 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
     verdicts: list[str] = []
 
     ratio = subs["throughput"]["builds_per_second"] / base_tp
+    median = (subs["throughput"]["median_builds_per_second"]
+              / one["throughput"]["median_builds_per_second"])
     verdicts.append(f"{'PASS' if ratio >= THROUGHPUT_TARGET else 'FAIL'}: throughput with 2 "
                     f"sub-devices {subs['throughput']['builds_per_second']:.2f} builds/s = "
-                    f"{ratio:.2f}× that of 1 device ({base_tp:.2f} builds/s); target ≥ "
-                    f"{THROUGHPUT_TARGET}×")
+                    f"{ratio:.2f}× that of 1 device ({base_tp:.2f} builds/s; best rounds, "
+                    f"{median:.2f}× median against median); target ≥ {THROUGHPUT_TARGET}×")
     for name in ("2 sub-devices", "2 pthread devices"):
         lat = runs[name]["latency"]["policy"]["best_seconds"]
         verdicts.append(f"{'PASS' if lat <= base_lat else 'FAIL'}: {LATENCY_MESH} with {name} "
@@ -709,7 +711,7 @@ def draw(runs: dict[str, dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = list(runs)
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(13, 4))
     tps = [runs[n]["throughput"]["builds_per_second"] for n in names]
     left.bar(names, tps, color=["#777", "#2a7", "#27a"])
     left.axhline(tps[0] * THROUGHPUT_TARGET, ls=":", color="k", label="1.3× 1 device")
@@ -733,7 +735,7 @@ def draw(runs: dict[str, dict[str, Any]], path: Path) -> None:
     right.axhline(service, ls=":", color="k", label="1-device service")
     right.set_xticks(x, names)
     right.set_ylabel(f"{LATENCY_MESH} build, ms (best)")
-    right.legend(loc="lower left", fontsize=7, framealpha=0.9)
+    right.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     for axis in (left, right):
         axis.tick_params(axis="x", labelsize=8)
     fig.tight_layout()
