@@ -76,7 +76,8 @@ log = logging.getLogger("clbvh.multidevice")
 
 _T = TypeVar("_T")
 
-#: Smallest mesh that is shared; smaller ones build on one device (launch overheads win).
+#: Smallest mesh that takes the whole pool (``pool_plan`` decides: one device with all the
+#: cores, or shared); smaller ones build on the pool's first device (launch overheads win).
 SHARED_MIN_TRIANGLES = 262_144
 
 #: Tasks per mesh, roughly: a node becomes a task at T / TASK_DIVISOR primitives or fewer,
