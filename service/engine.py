@@ -46,8 +46,10 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
 
     ``device``: one device builds the whole tree (default: the process default device);
     meshes of at most ``hostbuild.HOST_MAX_TRIANGLES`` are built on the host (same bytes).
-    ``devices``: a device pool; meshes of at least ``SHARED_MIN_TRIANGLES`` are shared by all
-    of them (the output is the same for a pool of any size), smaller ones run on the first.
+    ``devices``: a device pool; a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` is
+    built as the pool's policy says (``multidevice.pool_build``: shared by the pool, or on
+    its device with the most compute; the output is the same for a pool of any size),
+    smaller ones on the first device.
     """
     from .builder import build_on_device
 

@@ -51,8 +51,10 @@ class Metrics:
                                "device failure: a whole build (kind=build) or a failed "
                                "device's share of a shared build (kind=shared).", ["kind"],
                                registry=r)
-        self.shared_builds = Counter("clbvh_shared_builds", "Builds of large meshes run by "
-                                     "every healthy device at once.", registry=r)
+        self.shared_builds = Counter("clbvh_shared_builds", "Builds of large meshes through "
+                                     "the device pool, which holds every healthy device "
+                                     "(shared by them or built on the one with the most "
+                                     "compute: stats pool_policy).", registry=r)
         self.device_healthy = Gauge("clbvh_device_healthy", "1 while the device is in "
                                     "rotation.", ["device"], registry=r)
         self.requests = Counter("clbvh_http_requests", "HTTP requests by route and status.",

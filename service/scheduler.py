@@ -13,17 +13,17 @@ Flow of one job::
 
 * **Least loaded**: a job goes to the healthy device with the fewest builds running
   (``Device.in_flight``) plus waiting in its queue; ties go to the lowest index.
-* **Shared builds**: with two or more devices configured, a mesh of at least
-  ``multidevice.SHARED_MIN_TRIANGLES`` triangles (``shared_min_triangles``) is built by
-  every healthy device at once:
-  ``engine.build(..., devices=[its device, *the other healthy devices])``. Its device's
-  worker waits until the other devices are idle (and warmed up), and no other job starts
-  until it is done, so no device runs two builds at a time (pyopencl kernel objects are
-  shared per device and not thread-safe); every device of the pool counts the build in
-  ``in_flight``. Smaller meshes build on one device. A pool of one (one device still
-  healthy) still takes the shared path, so the output never depends on how many devices
-  are up; a scheduler of one device never shares (its builds equal
-  ``engine.build(tri, device=...)``, and the unshared build is the faster one there).
+* **Large builds**: a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` triangles
+  (``shared_min_triangles``) goes to the device pool:
+  ``engine.build(..., devices=[its device, *the other healthy devices])``, whose policy
+  (``multidevice.pool_plan``) builds it shared by the pool, or unshared on the device with
+  the most compute (on a host of CPU devices, which share its cores). Its device's worker
+  waits until the other devices are idle (and warmed up), and no other job starts until it
+  is done, so no device runs two builds at a time (pyopencl kernel objects are shared per
+  device and not thread-safe) and the build has every core; every device of the pool counts
+  it in ``in_flight``. A scheduler of one device takes the same path with a pool of one, so
+  the output never depends on how many devices are configured or still up. Smaller meshes
+  build on one device.
 * **Batches**: when a worker starts a small job, it also takes the jobs queued behind it
   on its device with the same options that ``engine.batchable`` admits (up to
   ``batch_max_jobs`` and ``engine.BATCH_TOTAL_TRIANGLES``) and builds them all with one
@@ -408,9 +408,9 @@ class Scheduler:
         return self._batch_build
 
     def _is_shared(self, job: _Job) -> bool:
-        """Whether the job is built by every device (a large mesh, a pool-aware build, more
-        than one device configured)."""
-        if not self._accepts_devices or len(self.devices) < 2:
+        """Whether the job holds every device and goes to the pool (a large mesh, a
+        pool-aware build function)."""
+        if not self._accepts_devices:
             return False
         threshold = self.shared_min_triangles
         if threshold is None:

@@ -591,7 +591,10 @@ def test_scheduler_takes_a_device_failed_in_a_shared_build_out_of_rotation(
         scheduler.close()
 
 
-def test_a_scheduler_of_one_device_never_shares(shrunk: None, one: list[Device]) -> None:
+def test_a_scheduler_of_one_cpu_device_builds_large_meshes_unshared(
+        shrunk: None, one: list[Device]) -> None:
+    """A large mesh goes to the pool path with a pool of one (as with more devices), and
+    the policy builds it unshared on a CPU device: the one-device bytes."""
     from clbvh.service.scheduler import Scheduler
 
     recorder = Recorder()
@@ -602,6 +605,7 @@ def test_a_scheduler_of_one_device_never_shares(shrunk: None, one: list[Device])
     finally:
         scheduler.close()
     assert recorder.calls[0]["pool"] == [0] and "shared_tasks" not in result.stats
+    assert "cores" in result.stats["pool_policy"], result.stats["pool_policy"]
     assert_same_arrays(result, engine.build(MESH, BuildOptions(), device=one[0]))
 
 
