@@ -130,6 +130,23 @@ def rounded_count(n: int) -> int:
     return (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
 
 
+#: Host arrays at least this large get their pages mapped when made (see host_array).
+MAPPED_ARRAY_BYTES = 1 << 20
+
+
+def host_array(shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """An uninitialised host array for a download. Large ones live in anonymous memory whose
+    pages are all mapped up front (``wire.new_buffer``): the first touches of a large
+    ``np.empty`` take page faults, and on a busy machine transparent-huge-page compaction
+    stalls, inside the build's download."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if nbytes < MAPPED_ARRAY_BYTES:
+        return np.empty(shape, dtype=dtype)
+    from clbvh.client.wire import new_buffer
+
+    return np.frombuffer(new_buffer(nbytes), dtype=dtype).reshape(shape)
+
+
 def _area_scale(lo: np.ndarray, hi: np.ndarray) -> float:
     from .twin import area_scale
 
@@ -382,12 +399,12 @@ class DeviceBuild:
             launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
 
         t_down = time.perf_counter()
-        lo4 = np.empty((n_nodes, 4), dtype=_F32)
-        hi4 = np.empty((n_nodes, 4), dtype=_F32)
-        left = np.empty(n_nodes, dtype=_I32)
-        first = np.empty(n_nodes, dtype=_I32)
-        count = np.empty(n_nodes, dtype=_I32)
-        prim_index = np.empty(self.n_tri, dtype=_I32)
+        lo4 = host_array((n_nodes, 4), _F32)
+        hi4 = host_array((n_nodes, 4), _F32)
+        left = host_array((n_nodes,), _I32)
+        first = host_array((n_nodes,), _I32)
+        count = host_array((n_nodes,), _I32)
+        prim_index = host_array((self.n_tri,), _I32)
         totals = np.zeros(2, dtype=_F32)
         copies = [(lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
                   (first, self.node_first), (count, self.node_count),
@@ -402,9 +419,13 @@ class DeviceBuild:
 
         if self.index_buffer is not self.idx and self.forest is not None:
             prim_index = self.forest.order[prim_index]  # sweep lists hold positions
-        right = np.where(left >= 0, left + 1, -1).astype(_I32)
-        result = BuildResult(node_min=np.ascontiguousarray(lo4[:, :3]),
-                             node_max=np.ascontiguousarray(hi4[:, :3]), left=left, right=right,
+        right = host_array((n_nodes,), _I32)
+        np.add(left, 1, out=right)
+        right[left < 0] = -1
+        node_min, node_max = host_array((n_nodes, 3), _F32), host_array((n_nodes, 3), _F32)
+        np.copyto(node_min, lo4[:, :3])
+        np.copyto(node_max, hi4[:, :3])
+        result = BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
                              first=first, count=count, prim_index=prim_index)
         root_area = self.root_area or 1.0  # unit areas: the root counts 1
         result.stats = {
