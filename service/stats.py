@@ -32,21 +32,30 @@ def node_depths(left: np.ndarray) -> np.ndarray:
     return depth
 
 
+#: Nodes per step of the float64 area sums: the temporaries stay in cache instead of
+#: being fresh arrays of the whole tree (page faults, memory bandwidth).
+AREA_CHUNK = 1 << 15
+
+
 def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, float]:
     """The box-dependent statistics in float64: the SAH costs and the two area sums."""
     from .twin import area_scale, half_area
 
     lo, hi = result.node_min, result.node_max  # float32, widened inside half_area
-    is_leaf = result.left < 0
     scale = area_scale(lo[0].astype(np.float64), hi[0].astype(np.float64))
-    area = half_area(lo, hi, scale)
-    root_area = float(area[0])
-    if root_area == 0.0:
-        area = np.ones_like(area)
-        root_area = 1.0
-    leaf_sizes = result.count[is_leaf].astype(np.int64)
-    interior_area = float(area[~is_leaf].sum()) / root_area
-    leaf_area_count = float((area[is_leaf] * leaf_sizes).sum()) / root_area
+    root_area = float(half_area(lo[:1], hi[:1], scale)[0])
+    unit_areas = root_area == 0.0  # every area taken as 1 (see the module docstring)
+    interior_area = leaf_area_count = 0.0
+    for begin in range(0, result.left.shape[0], AREA_CHUNK):
+        part = slice(begin, begin + AREA_CHUNK)
+        interior = result.left[part] >= 0
+        area = (np.ones(interior.shape[0]) if unit_areas
+                else half_area(lo[part], hi[part], scale))
+        interior_area += float(area @ interior)
+        leaf_area_count += float(area @ result.count[part])  # interior nodes count 0
+    root_area = 1.0 if unit_areas else root_area
+    interior_area /= root_area
+    leaf_area_count /= root_area
     return {
         "sah_cost": options.c_trav * interior_area + options.c_isect * leaf_area_count,
         "sah_cost_unit": interior_area + leaf_area_count,
