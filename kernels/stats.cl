@@ -12,28 +12,41 @@ inline void kahan_add(float *sum, float *carry, float value) {
     *sum = t;
 }
 
+/* One node's share of the cost sums: its half area if interior, half area x count if leaf. */
+inline void add_node(int i, float area_scale, int unit_areas, __global const float4 *node_lo,
+                     __global const float4 *node_hi, __global const int *node_left,
+                     __global const int *node_count, float4 *sums) {
+    float area = unit_areas ? 1.0f : half_area(node_lo[i], node_hi[i], area_scale);
+    float x = sums->x, y = sums->y, z = sums->z, w = sums->w;  // interior, carry, leaf, carry
+    if (node_left[i] >= 0) kahan_add(&x, &y, area);
+    else kahan_add(&z, &w, area * (float)node_count[i]);
+    *sums = (float4)(x, y, z, w);
+}
+
+/* The Kahan sum of partials [begin, end), in order. */
+inline float2 fold_range(__global const float2 *partial, int begin, int end) {
+    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
+    for (int c = begin; c < end; ++c) {
+        kahan_add(&interior, &interior_c, partial[c].x);
+        kahan_add(&leaf, &leaf_c, partial[c].y);
+    }
+    return (float2)(interior, leaf);
+}
+
 __kernel void node_sums(int n_nodes, float area_scale, int unit_areas,
                         __global const float4 *node_lo,
                         __global const float4 *node_hi, __global const int *node_left,
                         __global const int *node_count, __global float2 *partial) {
     int c = get_global_id(0);
     int begin = c * CHUNK, end = min(begin + CHUNK, n_nodes);
-    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
-    for (int i = begin; i < end; ++i) {
-        float area = unit_areas ? 1.0f : half_area(node_lo[i], node_hi[i], area_scale);
-        if (node_left[i] >= 0) kahan_add(&interior, &interior_c, area);
-        else kahan_add(&leaf, &leaf_c, area * (float)node_count[i]);
-    }
-    partial[c] = (float2)(interior, leaf);
+    float4 sums = (float4)(0.0f);
+    for (int i = begin; i < end; ++i)
+        add_node(i, area_scale, unit_areas, node_lo, node_hi, node_left, node_count, &sums);
+    partial[c] = sums.xz;
 }
 
 __kernel void fold_sums(int n_partials, __global float2 *partial) {
-    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
-    for (int c = 0; c < n_partials; ++c) {
-        kahan_add(&interior, &interior_c, partial[c].x);
-        kahan_add(&leaf, &leaf_c, partial[c].y);
-    }
-    partial[0] = (float2)(interior, leaf);
+    partial[0] = fold_range(partial, 0, n_partials);
 }
 
 /* The same two-stage reduction for several trees of one forest build (service/batch.py),
@@ -54,25 +67,16 @@ __kernel void tree_node_sums(int n_items, float area_scale, __global const int *
     if (w >= n_items) return;
     int t = item_tree[w];
     int begin = item_begin[w], end = min(begin + CHUNK, tree_begin[t + 1]);
-    int unit_areas = tree_unit_areas[t];
-    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
-    for (int j = begin; j < end; ++j) {
-        int i = node_order[j];
-        float area = unit_areas ? 1.0f : half_area(node_lo[i], node_hi[i], area_scale);
-        if (node_left[i] >= 0) kahan_add(&interior, &interior_c, area);
-        else kahan_add(&leaf, &leaf_c, area * (float)node_count[i]);
-    }
-    partial[w] = (float2)(interior, leaf);
+    float4 sums = (float4)(0.0f);
+    for (int j = begin; j < end; ++j)
+        add_node(node_order[j], area_scale, tree_unit_areas[t], node_lo, node_hi, node_left,
+                 node_count, &sums);
+    partial[w] = sums.xz;
 }
 
 __kernel void tree_fold_sums(int n_trees, __global const int *tree_items,
                              __global const float2 *partial, __global float2 *totals) {
     int t = get_global_id(0);
     if (t >= n_trees) return;
-    float interior = 0.0f, interior_c = 0.0f, leaf = 0.0f, leaf_c = 0.0f;
-    for (int c = tree_items[t]; c < tree_items[t + 1]; ++c) {
-        kahan_add(&interior, &interior_c, partial[c].x);
-        kahan_add(&leaf, &leaf_c, partial[c].y);
-    }
-    totals[t] = (float2)(interior, leaf);
+    totals[t] = fold_range(partial, tree_items[t], tree_items[t + 1]);
 }
