@@ -1,9 +1,12 @@
 """The HTTP service: ``create_app(settings) -> FastAPI`` (API: docs/ARCHITECTURE.md).
 
 The app touches only the two ends of the data flow: request bytes → triangles with
-``meshio.load_triangles`` (in a worker thread: trimesh parsing is CPU work), and
-``BuildResult`` → bytes with ``clbvh.client.wire.encode``. Builds run on the
+``meshio.load_triangles`` (in a worker thread, except small numpy-readable bodies, which
+are parsed on the event loop: ``inline_parse``), and ``BuildResult`` → bytes with
+``clbvh.client.wire`` (``encode_buffer``; large answers are sent while a worker thread
+writes them, ``_streamed_answer``). Builds run on the
 :class:`~clbvh.service.scheduler.Scheduler`'s device threads, never on the event loop.
+Every answer's ``Server-Timing`` names its phases (:class:`Timing`).
 
 Status codes (one per error class, so a new error kind needs no new ``except``):
 
