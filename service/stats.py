@@ -51,8 +51,10 @@ def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, flo
         interior = result.left[part] >= 0
         area = (np.ones(interior.shape[0]) if unit_areas
                 else half_area(lo[part], hi[part], scale))
-        interior_area += float(area @ interior)
-        leaf_area_count += float(area @ result.count[part])  # interior nodes count 0
+        # Reductions, not ``@``: a matrix product goes to BLAS, whose spinning threads
+        # compete with the device's (bunny: 47 -> 80 ms of CPU per build).
+        interior_area += float(np.sum(area, where=interior))
+        leaf_area_count += float(np.sum(area * result.count[part]))  # interior counts 0
     root_area = 1.0 if unit_areas else root_area
     interior_area /= root_area
     leaf_area_count /= root_area
