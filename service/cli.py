@@ -9,7 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+
+# One BLAS thread: the service's few matrix products are tiny, and OpenBLAS's spinning
+# worker threads compete with the device's for the cores (set before numpy loads BLAS).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
