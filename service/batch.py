@@ -103,12 +103,12 @@ def build_batch_on_device(meshes: list[np.ndarray], options: BuildOptions, devic
     forest = Forest(order=np.arange(triangles.shape[0], dtype=_I32), roots=roots,
                     scale=float(scale), root_area=root_areas[0])
     try:
-        build = DeviceBuild(triangles, options, device, forest)
-        build.run_levels(level_method(build, triangles), cancel)
-        whole = build.finish(sums=False)
-        t_split = time.perf_counter()
-        trees = _split(whole, build, offsets, counts)
-        sums = _tree_sums(build, trees.order, trees.bounds, root_areas)
+        with DeviceBuild(triangles, options, device, forest) as build:
+            build.run_levels(level_method(build, triangles), cancel)
+            whole = build.finish(sums=False)
+            t_split = time.perf_counter()
+            trees = _split(whole, build, offsets, counts)
+            sums = _tree_sums(build, trees.order, trees.bounds, root_areas)
     except cl.Error as exc:
         raise DeviceError(f"OpenCL error during a batched build: {exc}",
                           device=device.name) from exc

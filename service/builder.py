@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyopencl as cl
 
+from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
 from .errors import DeviceError
 from .options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
@@ -157,9 +158,9 @@ def build_on_device(triangles: np.ndarray, options: BuildOptions, device: Device
                     cancel: threading.Event | None = None) -> BuildResult:
     """Build the BVH of validated (T,3,3) float32 triangles on ``device``."""
     try:
-        build = DeviceBuild(triangles, options, device)
-        build.run_levels(level_method(build, triangles), cancel)
-        return build.finish()
+        with DeviceBuild(triangles, options, device) as build:
+            build.run_levels(level_method(build, triangles), cancel)
+            return build.finish()
     except cl.Error as exc:
         raise DeviceError(f"OpenCL error during the build: {exc}", device=device.name) from exc
 
@@ -211,6 +212,10 @@ class DeviceBuild:
         one the whole build would make.
         """
         self.options, self.device, self.forest = options, device, forest
+        #: Pooled buffers this build holds, and host arrays its pending uploads read.
+        self._pool = pool_for(device)
+        self._taken: list[cl.Buffer] = []
+        self._uploading: list[np.ndarray] = []
         self.kern = kern = kernels_for(device, options.bins)
         self.queue = queue = device.queue
         order = forest.order if forest is not None else np.arange(len(triangles), dtype=_I32)
@@ -222,9 +227,7 @@ class DeviceBuild:
 
         self.t_start = time.perf_counter()
         # Upload, and the buffers that live for the whole build.
-        tri = np.ascontiguousarray(triangles, dtype=_F32)
-        mf = cl.mem_flags
-        tri_buf = cl.Buffer(device.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tri)
+        tri_buf = self.upload(np.ascontiguousarray(triangles, dtype=_F32))
         # Primitive boxes in position order. The binned method moves them with idx through
         # the partitions; the sweep reads them through its lists.
         self.prim_lo, self.prim_hi = float4s(n_tri), float4s(n_tri)
@@ -277,9 +280,14 @@ class DeviceBuild:
         odd_set = (self.idx_tmp, self.tmp_lo, self.tmp_hi)
         return (odd_set, even_set) if odd else (even_set, odd_set)
 
-    # Buffer helpers.
+    # Buffers: large ones from the device's pool (``buffers.py``), given back by release().
     def buffer(self, nbytes: int) -> cl.Buffer:
-        return cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, max(int(nbytes), 16))
+        nbytes = max(int(nbytes), 16)
+        if nbytes < MIN_POOLED_BYTES:
+            return cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, nbytes)
+        buffer = self._pool.take(nbytes)
+        self._taken.append(buffer)
+        return buffer
 
     def ints(self, n: int) -> cl.Buffer:
         return self.buffer(4 * n)
@@ -288,8 +296,29 @@ class DeviceBuild:
         return self.buffer(16 * n)
 
     def upload(self, array: np.ndarray) -> cl.Buffer:
-        mf = cl.mem_flags
-        return cl.Buffer(self.device.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=array)
+        if array.nbytes < MIN_POOLED_BYTES:
+            mf = cl.mem_flags
+            return cl.Buffer(self.device.context, mf.READ_WRITE | mf.COPY_HOST_PTR,
+                             hostbuf=array)
+        buffer = self.buffer(array.nbytes)
+        self._uploading.append(array)  # the copy reads it until the queue gets there
+        cl.enqueue_copy(self.queue, buffer, array, is_blocking=False)
+        return buffer
+
+    def release(self) -> None:
+        """Wait for the queue, then give the pooled buffers back (the build is over)."""
+        self.queue.finish()
+        taken, self._taken, self._uploading = self._taken, [], []
+        self._pool.give(taken)
+
+    def __enter__(self) -> DeviceBuild:
+        return self
+
+    def __exit__(self, kind: object, error: object, trace: object) -> None:
+        """A build that ends normally gives its buffers back; one that failed keeps them
+        from the pool (commands on them may still be queued), to be freed with it."""
+        if kind is None:
+            self.release()
 
     def run_levels(self, method: LevelMethod, cancel: threading.Event | None,
                    defer_threshold: int | None = None, depth_offset: int = 0) -> None:

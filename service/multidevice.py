@@ -253,10 +253,10 @@ def shared_build(triangles: np.ndarray, options: BuildOptions, devices: list[Dev
     pool = _Pool(devices)
 
     def top_phase(device: Device) -> tuple[BuildResult, np.ndarray, np.ndarray, float, float]:
-        build = DeviceBuild(triangles, options, device)
-        build.run_levels(level_method(build, triangles), cancel,
-                         defer_threshold=share_threshold(n_tri, options))
-        return (*build.finish_top(), float(build.scale), build.root_area)
+        with DeviceBuild(triangles, options, device) as build:
+            build.run_levels(level_method(build, triangles), cancel,
+                             defer_threshold=share_threshold(n_tri, options))
+            return (*build.finish_top(), float(build.scale), build.root_area)
 
     lead, (top, deferred, depths, scale, root_area) = pool.run("top", top_phase)
     t_top = time.perf_counter()
@@ -278,9 +278,10 @@ def shared_build(triangles: np.ndarray, options: BuildOptions, devices: list[Dev
         roots = np.stack([np.cumsum(counts) - counts, counts], axis=1).astype(_I32)
         forest = Forest(order=positions, roots=roots, scale=scale, root_area=root_area)
         try:
-            build = DeviceBuild(triangles, options, device, forest)
-            build.run_levels(level_method(build, triangles), cancel, depth_offset=depth_offset)
-            return build.finish()
+            with DeviceBuild(triangles, options, device, forest) as build:
+                build.run_levels(level_method(build, triangles), cancel,
+                                 depth_offset=depth_offset)
+                return build.finish()
         except cl.Error as exc:
             raise DeviceError(f"OpenCL error in a shared build: {exc}",
                               device=device.name) from exc

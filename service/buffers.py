@@ -1,0 +1,109 @@
+"""Device buffers kept for reuse between builds, one pool per device.
+
+Why: a fresh PoCL buffer is fresh host memory, so a build's kernels take a page fault on
+every first touch of its gigabyte-scale scratch (and on a busy machine transparent-huge-page
+compaction stalls); reusing the last builds' buffers skips that: igea_loop1's build 428 ->
+376 ms, its levels 181 -> 141 ms, in steady state. Small buffers (under ``MIN_POOLED_BYTES``)
+are cheap to make and are not pooled.
+
+Buffers come in size classes four to a power of two (at most 19% larger than asked), so a
+build of a similar mesh finds the buffers of the one before. A build takes its buffers with
+:meth:`BufferPool.take` and gives them back with :meth:`BufferPool.give` only after its
+queue has finished every command on them (``builder.DeviceBuild.release``); a build that
+fails gives nothing back. The free buffers of a pool stay under ``POOL_MAX_BYTES``; beyond
+that a given-back buffer is dropped (freed with its last reference).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import weakref
+from collections import defaultdict
+
+import pyopencl as cl
+
+#: Buffers at least this large are pooled.
+MIN_POOLED_BYTES = 1 << 20
+#: Most bytes of free buffers one device's pool keeps (``CLBVH_BUFFER_POOL_BYTES``; 0 turns
+#: pooling off). A 1M-triangle build holds about 0.45 GB.
+POOL_MAX_BYTES = int(os.environ.get("CLBVH_BUFFER_POOL_BYTES", 1 << 30))
+_PAGE = 4096
+
+
+def _class_size(step: int) -> int:
+    """Size class ``step``: 2^(step/4) bytes rounded up to whole pages."""
+    return -(-math.ceil(2.0 ** (step / 4)) // _PAGE) * _PAGE
+
+
+def size_class(nbytes: int) -> int:
+    """The pooled size for a request of ``nbytes``: the smallest class that holds it."""
+    step = math.ceil(4 * math.log2(max(nbytes, 1)))
+    while step > 0 and _class_size(step - 1) >= nbytes:
+        step -= 1
+    while _class_size(step) < nbytes:
+        step += 1
+    return _class_size(step)
+
+
+class BufferPool:
+    """The free buffers of one context, by size class."""
+
+    def __init__(self, context: object, max_bytes: int | None = None) -> None:
+        self.context = context
+        self.max_bytes = POOL_MAX_BYTES if max_bytes is None else max_bytes
+        self._free: dict[int, list[cl.Buffer]] = defaultdict(list)
+        self._free_bytes = 0
+        self._lock = threading.Lock()
+
+    @property
+    def free_bytes(self) -> int:
+        return self._free_bytes
+
+    def take(self, nbytes: int) -> cl.Buffer:
+        """A read-write buffer of at least ``nbytes`` (its contents are undefined)."""
+        size = size_class(nbytes)
+        with self._lock:
+            free = self._free[size]
+            if free:
+                self._free_bytes -= size
+                return free.pop()
+        return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size)
+
+    def give(self, buffers: list[cl.Buffer]) -> None:
+        """Keep ``buffers`` (taken from this pool, no command pending on them) for reuse."""
+        with self._lock:
+            for buffer in buffers:
+                size = int(buffer.size)
+                if self._free_bytes + size > self.max_bytes:
+                    continue
+                self._free[size].append(buffer)
+                self._free_bytes += size
+
+    def clear(self) -> None:
+        with self._lock:
+            self._free.clear()
+            self._free_bytes = 0
+
+
+_pools: dict[int, tuple[weakref.ref, BufferPool]] = {}
+_pools_lock = threading.Lock()
+
+
+def pool_for(device: object) -> BufferPool:
+    """The buffer pool of ``device`` (a ``device.Device``), made on first use and dropped
+    with the device."""
+    with _pools_lock:
+        entry = _pools.get(id(device))
+        if entry is None or entry[0]() is not device:
+            entry = (weakref.ref(device), BufferPool(device.context))  # type: ignore[attr-defined]
+            _pools[id(device)] = entry
+            weakref.finalize(device, _drop, id(device), entry[1])
+        return entry[1]
+
+
+def _drop(key: int, pool: BufferPool) -> None:
+    with _pools_lock:
+        if key in _pools and _pools[key][1] is pool:
+            del _pools[key]

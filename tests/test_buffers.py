@@ -1,0 +1,95 @@
+"""The device buffer pool (``service/buffers.py``): reused buffers never change a build."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+import pytest
+from clbvh.service import engine
+from clbvh.service.buffers import MIN_POOLED_BYTES, BufferPool, pool_for, size_class
+from clbvh.service.builder import DeviceBuild
+from clbvh.service.device import Device, default_device
+from clbvh.service.options import BuildOptions
+from conftest import random_soup
+from invariants import assert_same_arrays
+
+#: Large enough that the build's per-primitive buffers are pooled (16 B x 70k > 1 MiB).
+MESH = random_soup(70_000, seed=3)
+OPTIONS = [BuildOptions(), BuildOptions(method="sweep"), BuildOptions(subtree_threshold=0),
+           BuildOptions(bins=64, adaptive_bins=False)]
+
+
+@pytest.mark.parametrize("nbytes", [1, 4095, 4096, 1 << 20, (1 << 20) + 1, 3_000_001,
+                                    123_456_789])
+def test_size_classes_fit_and_waste_little(nbytes: int) -> None:
+    size = size_class(nbytes)
+    assert size >= nbytes and size % 4096 == 0
+    assert size <= max(1.19 * nbytes, nbytes + 4096) + 4096
+    assert size_class(size) == size  # a class is its own class
+
+
+def test_the_pool_reuses_and_stays_under_its_cap(device: Device) -> None:
+    pool = BufferPool(device.context, max_bytes=3 * MIN_POOLED_BYTES)
+    a, b = pool.take(MIN_POOLED_BYTES), pool.take(MIN_POOLED_BYTES + 10)
+    assert a.size == MIN_POOLED_BYTES and b.size >= MIN_POOLED_BYTES + 10
+    pool.give([a, b])
+    assert pool.free_bytes == a.size + b.size
+    assert pool.take(MIN_POOLED_BYTES) is a and pool.take(MIN_POOLED_BYTES + 10) is b
+    assert pool.free_bytes == 0
+    pool.give([pool.take(2 * MIN_POOLED_BYTES), pool.take(2 * MIN_POOLED_BYTES)])
+    assert pool.free_bytes == 2 * MIN_POOLED_BYTES  # the second one is over the cap
+
+
+@pytest.fixture(scope="module")
+def device() -> Device:
+    return default_device()
+
+
+def _poison(pool: BufferPool, queue: cl.CommandQueue) -> int:
+    """Fill every free buffer of ``pool`` with 0xff bytes (NaN floats, -1 ints)."""
+    buffers = [b for free in pool._free.values() for b in free]
+    for buffer in buffers:
+        cl.enqueue_fill_buffer(queue, buffer, np.uint8(0xFF), 0, buffer.size)
+    queue.finish()
+    return len(buffers)
+
+
+@pytest.mark.parametrize("options", OPTIONS, ids=lambda o: f"{o.method}-{o.subtree_threshold}"
+                         f"-{o.bins}")
+def test_poisoned_reused_buffers_give_the_same_bytes(options: BuildOptions,
+                                                     device: Device) -> None:
+    pool = pool_for(device)
+    pool.clear()
+    fresh = engine.build(MESH, options, device)  # every buffer new
+    assert pool.free_bytes > 0, "the build gave no buffer back"
+    assert _poison(pool, device.queue) > 0
+    reused = engine.build(MESH, options, device)
+    assert_same_arrays(reused, fresh)
+    # A smaller mesh in the larger one's buffers, and a batch, equally poisoned.
+    small = MESH[:30_000]
+    _poison(pool, device.queue)
+    assert_same_arrays(engine.build(small, options, device),
+                       engine.build(small, options, default_device_fresh(device)))
+    _poison(pool, device.queue)
+    batch = engine.build_batch([MESH[:9000], MESH[9000:18000]], options, device)
+    for part, got in zip((MESH[:9000], MESH[9000:18000]), batch, strict=True):
+        assert_same_arrays(got, engine.build(part, options, default_device_fresh(device)))
+
+
+def default_device_fresh(device: Device) -> Device:
+    """``device`` with an empty pool (the reference build takes fresh buffers)."""
+    pool_for(device).clear()
+    return device
+
+
+def test_a_failed_build_gives_nothing_back(device: Device) -> None:
+    pool = pool_for(device)
+    pool.clear()
+    with pytest.raises(RuntimeError, match="simulated"), \
+            DeviceBuild(MESH, BuildOptions(), device) as build:
+        assert build._taken, "the build should hold pooled buffers"
+        raise RuntimeError("simulated failure mid-build")
+    assert pool.free_bytes == 0
+    with DeviceBuild(MESH, BuildOptions(), device) as build:
+        held = sum(b.size for b in build._taken)
+    assert pool.free_bytes == held > 0
