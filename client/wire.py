@@ -32,6 +32,7 @@ Padding bytes are zero and readers check it, so every tree has exactly one encod
 from __future__ import annotations
 
 import json
+import math
 import mmap
 import struct
 import zlib
@@ -117,6 +118,16 @@ def new_buffer(size: int) -> memoryview:
         except (AttributeError, TypeError, ValueError, OSError):  # not Linux, or refused
             pass
     return memoryview(bytearray(size))
+
+
+def new_array(shape: tuple[int, ...], dtype: object) -> np.ndarray:
+    """An uninitialised array, in :func:`new_buffer` memory when it is large (no page faults
+    or compaction stalls on its first touches); ``np.empty`` when it is small."""
+    dtype = np.dtype(dtype)
+    size = math.prod(shape) * dtype.itemsize
+    if size < _MAPPED_BUFFER_BYTES:
+        return np.empty(shape, dtype)
+    return np.frombuffer(new_buffer(size), dtype).reshape(shape)
 
 
 def _align(offset: int) -> int:

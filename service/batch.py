@@ -40,6 +40,7 @@ from .builder import (
     Forest,
     _area_scale,
     _half_area32,
+    forest_trees,
     launch,
     level_method,
     rounded_count,
@@ -61,26 +62,6 @@ def root_box(triangles: np.ndarray) -> np.ndarray:
 def area_scale_of(box: np.ndarray) -> float:
     """The power-of-two area scale the own build of a mesh of root ``box`` uses."""
     return float(_F32(_area_scale(box[0], box[1])))
-
-
-def forest_trees(left: np.ndarray, n_roots: int) -> np.ndarray:
-    """Which root (0..n_roots-1) each node of a forest descends from, and each node's depth:
-    an (2, N) int64 array. Children always follow their parents."""
-    tree = np.full(left.shape[0], -1, dtype=np.int64)
-    depth = np.zeros(left.shape[0], dtype=np.int64)
-    frontier = np.arange(n_roots)
-    tree[frontier] = frontier
-    level = 0
-    while frontier.size:
-        kids = left[frontier]
-        parents = frontier[kids >= 0]
-        kids = kids[kids >= 0].astype(np.int64)
-        level += 1
-        for child in (kids, kids + 1):
-            tree[child] = tree[parents]
-            depth[child] = level
-        frontier = np.concatenate([kids, kids + 1])
-    return np.stack([tree, depth])
 
 
 def build_batch_on_device(meshes: list[np.ndarray], options: BuildOptions, device: Device,

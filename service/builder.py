@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyopencl as cl
+from clbvh.client.wire import new_array
 
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
@@ -129,23 +130,6 @@ def launch(kernel: cl.Kernel, queue: cl.CommandQueue, n: int, *args: object) -> 
 
 def rounded_count(n: int) -> int:
     return (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
-
-
-#: Host arrays at least this large get their pages mapped when made (see host_array).
-MAPPED_ARRAY_BYTES = 1 << 20
-
-
-def host_array(shape: tuple[int, ...], dtype: type) -> np.ndarray:
-    """An uninitialised host array for a download. Large ones live in anonymous memory whose
-    pages are all mapped up front (``wire.new_buffer``): the first touches of a large
-    ``np.empty`` take page faults, and on a busy machine transparent-huge-page compaction
-    stalls, inside the build's download."""
-    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    if nbytes < MAPPED_ARRAY_BYTES:
-        return np.empty(shape, dtype=dtype)
-    from clbvh.client.wire import new_buffer
-
-    return np.frombuffer(new_buffer(nbytes), dtype=dtype).reshape(shape)
 
 
 def _area_scale(lo: np.ndarray, hi: np.ndarray) -> float:
@@ -413,7 +397,7 @@ class DeviceBuild:
         self.phases["subtrees"] = time.perf_counter() - t_sub
 
         self.deferred = np.empty(n_small, dtype=_I32)
-        extra = ((self.deferred, self.small_nodes),) if n_small and not sums else ()
+        extra = ((self.deferred, self.small_nodes),) if n_small else ()
         return self._download(n_nodes, n_small, extra, sums=sums)
 
     def _download(self, n_nodes: int, n_small: int, extra: tuple = (),
@@ -428,12 +412,12 @@ class DeviceBuild:
             launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
 
         t_down = time.perf_counter()
-        lo4 = host_array((n_nodes, 4), _F32)
-        hi4 = host_array((n_nodes, 4), _F32)
-        left = host_array((n_nodes,), _I32)
-        first = host_array((n_nodes,), _I32)
-        count = host_array((n_nodes,), _I32)
-        prim_index = host_array((self.n_tri,), _I32)
+        lo4 = new_array((n_nodes, 4), _F32)
+        hi4 = new_array((n_nodes, 4), _F32)
+        left = new_array((n_nodes,), _I32)
+        first = new_array((n_nodes,), _I32)
+        count = new_array((n_nodes,), _I32)
+        prim_index = new_array((self.n_tri,), _I32)
         totals = np.zeros(2, dtype=_F32)
         copies = [(lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
                   (first, self.node_first), (count, self.node_count),
@@ -448,10 +432,10 @@ class DeviceBuild:
 
         if self.index_buffer is not self.idx and self.forest is not None:
             prim_index = self.forest.order[prim_index]  # sweep lists hold positions
-        right = host_array((n_nodes,), _I32)
+        right = new_array((n_nodes,), _I32)
         np.add(left, 1, out=right)
         right[left < 0] = -1
-        node_min, node_max = host_array((n_nodes, 3), _F32), host_array((n_nodes, 3), _F32)
+        node_min, node_max = new_array((n_nodes, 3), _F32), new_array((n_nodes, 3), _F32)
         np.copyto(node_min, lo4[:, :3])
         np.copyto(node_max, hi4[:, :3])
         result = BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
@@ -484,6 +468,26 @@ class Forest:
     roots: np.ndarray
     scale: float
     root_area: float
+
+
+def forest_trees(left: np.ndarray, n_roots: int) -> np.ndarray:
+    """Which root (0..n_roots-1) each node of a forest descends from, and each node's depth:
+    an (2, N) int64 array. Children always follow their parents."""
+    tree = np.full(left.shape[0], -1, dtype=np.int64)
+    depth = np.zeros(left.shape[0], dtype=np.int64)
+    frontier = np.arange(n_roots)
+    tree[frontier] = frontier
+    level = 0
+    while frontier.size:
+        kids = left[frontier]
+        parents = frontier[kids >= 0]
+        kids = kids[kids >= 0].astype(np.int64)
+        level += 1
+        for child in (kids, kids + 1):
+            tree[child] = tree[parents]
+            depth[child] = level
+        frontier = np.concatenate([kids, kids + 1])
+    return np.stack([tree, depth])
 
 
 class LevelMethod:

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from clbvh.client.wire import new_array
 
 from .errors import (
     CoordinateOutOfRange,
@@ -540,19 +541,6 @@ _PLY_TYPES = {
 }
 
 
-def _empty(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
-    """``np.empty``, but large arrays live in memory mapped up front (``wire.new_buffer``):
-    the first touches of a large numpy allocation on a busy machine stall now and then in
-    transparent-huge-page compaction (a 38 MB gather: ~20 ms, at times 250 ms)."""
-    dtype = np.dtype(dtype)
-    size = math.prod(shape) * dtype.itemsize
-    if size < 1 << 20:
-        return np.empty(shape, dtype)
-    from clbvh.client.wire import new_buffer
-
-    return np.frombuffer(new_buffer(size), dtype).reshape(shape)
-
-
 def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | None:
     """``(vertices, faces)`` of a binary PLY of the common layout, read as numpy views of
     ``data``; None for any other PLY (trimesh reads those).
@@ -614,11 +602,11 @@ def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | Non
         return None
     coordinates = [records[axis] for axis in ("x", "y", "z")]
     float32 = all(c.dtype.kind == "f" and c.dtype.itemsize == 4 for c in coordinates)
-    vertices = _empty((vertex_count, 3), np.float32 if float32 else np.float64)
+    vertices = new_array((vertex_count, 3), np.float32 if float32 else np.float64)
     for axis, values in enumerate(coordinates):
         vertices[:, axis] = values
     index_type = faces.dtype["indices"].base
-    indices = _empty((face_count, 3), np.int32 if index_type.kind == "i" and
+    indices = new_array((face_count, 3), np.int32 if index_type.kind == "i" and
                      index_type.itemsize <= 4 else np.int64)
     indices[...] = faces["indices"]
     return vertices, indices
@@ -731,7 +719,7 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
 
     def gather(keep: np.ndarray | None) -> np.ndarray:
         chosen = faces if keep is None else faces[keep]
-        out = _empty(chosen.shape, items.dtype)
+        out = new_array(chosen.shape, items.dtype)
         np.take(items, chosen, out=out, mode="clip")  # in range (checked): no buffering
         return out.view(np.float32).reshape(-1, 3, 3)
 

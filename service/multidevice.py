@@ -65,6 +65,7 @@ from .builder import (
     Forest,
     build_on_device,
     device_cost_sums,
+    forest_trees,
     level_method,
 )
 from .device import Device
@@ -179,21 +180,6 @@ def assign_tasks(counts: np.ndarray, n_devices: int) -> list[list[int]]:
         load[target] += int(counts[task])
         groups[target].append(task)
     return [sorted(group) for group in groups]
-
-
-def tree_of_nodes(left: np.ndarray, n_roots: int) -> np.ndarray:
-    """Which root (0..n_roots-1) each node of a forest descends from."""
-    tree = np.full(left.shape[0], -1, dtype=np.int64)
-    frontier = np.arange(n_roots)
-    tree[frontier] = frontier
-    while frontier.size:
-        kids = left[frontier]
-        parents = frontier[kids >= 0]
-        kids = kids[kids >= 0].astype(np.int64)
-        tree[kids] = tree[parents]
-        tree[kids + 1] = tree[parents]
-        frontier = np.concatenate([kids, kids + 1])
-    return tree
 
 
 class _Pool:
@@ -368,7 +354,7 @@ def stitch(top: BuildResult, deferred: np.ndarray, task_first: np.ndarray,
     sizes = np.zeros(n_tasks, dtype=np.int64)
     trees = []
     for group, forest in parts:
-        tree = tree_of_nodes(forest.left, len(group))
+        tree = forest_trees(forest.left, len(group))[0]
         sizes[group] = np.bincount(tree, minlength=len(group))
         trees.append(tree)
     offsets = n_top + np.concatenate([[0], np.cumsum(sizes - 1)])[:-1]

@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 from clbvh.service import engine
-from clbvh.service.batch import area_scale_of, forest_trees, root_box
+from clbvh.service.batch import area_scale_of, root_box
+from clbvh.service.builder import forest_trees
 from clbvh.service.device import Device, default_device
 from clbvh.service.errors import DeviceError
 from clbvh.service.meshio import load_triangles
