@@ -374,20 +374,7 @@ class Scheduler:
                     self._finish(job, device, error=Cancelled("the build was cancelled"))
                 return
             self._mark_unhealthy(device, exc)
-            with self._lock:
-                retried = []
-                for job in batch:
-                    self._let_go(job)
-                    retried.append(self._reroute(job))
-            self._set_in_flight_metric(device)
-            for job, again in zip(batch, retried, strict=True):
-                if not again:
-                    _fail(job, exc)
-                elif self.metrics is not None:
-                    self.metrics.retries.labels("build").inc()
-            if any(retried):
-                log.warning("retrying a batch of %d builds on other devices after %s",
-                            len(batch), exc)
+            self._retry_elsewhere(batch, [device], exc)
             return
         except BaseException:  # not the device: let every job meet its own fate alone
             log.exception("a batch of %d builds failed; building them one by one", len(batch))
@@ -395,10 +382,7 @@ class Scheduler:
                 self._run(job, device)
             return
         for job, result in zip(batch, results, strict=True):
-            if job.cancel.is_set():
-                self._finish(job, device, error=Cancelled("the build was cancelled"))
-            else:
-                self._finish(job, device, result=result)
+            self._deliver(job, device, result)
 
     def _batch_fn(self) -> BatchFn:
         if self._batch_build is None:
@@ -466,17 +450,7 @@ class Scheduler:
             for lost in failed or [device]:
                 self._mark_unhealthy(lost, exc)
                 job.tried.add(lost.index)
-            with self._lock:
-                self._let_go(job)
-                retried = self._reroute(job)
-            for held in pool:
-                self._set_in_flight_metric(held)
-            if retried:
-                log.warning("retrying a build on another device after %s", exc)
-                if self.metrics is not None:
-                    self.metrics.retries.labels("build").inc()
-            else:
-                _fail(job, exc)
+            self._retry_elsewhere([job], pool, exc)
             return
         except BaseException as exc:  # the job's own error (bad mesh, options, …)
             cancelled = job.cancel.is_set()
@@ -485,10 +459,33 @@ class Scheduler:
             return
         if job.shared:
             self._after_shared(result, pool)
+        self._deliver(job, device, result)
+
+    def _deliver(self, job: _Job, device: Device, result: BuildResult) -> None:
+        """A finished build's result to its job, unless the job was cancelled meanwhile."""
         if job.cancel.is_set():
             self._finish(job, device, error=Cancelled("the build was cancelled"))
-            return
-        self._finish(job, device, result=result)
+        else:
+            self._finish(job, device, result=result)
+
+    def _retry_elsewhere(self, jobs: list[_Job], held: list[Device],
+                         exc: DeviceError) -> None:
+        """Jobs whose build failed on a device (taken out of rotation already): give back
+        ``held``, move each job to a healthy device it has not tried, fail the others."""
+        with self._lock:
+            retried = []
+            for job in jobs:
+                self._let_go(job)
+                retried.append(self._reroute(job))
+        for device in held:
+            self._set_in_flight_metric(device)
+        for job, again in zip(jobs, retried, strict=True):
+            if again:
+                log.warning("retrying a build on another device after %s", exc)
+                if self.metrics is not None:
+                    self.metrics.retries.labels("build").inc()
+            else:
+                _fail(job, exc)
 
     def _after_shared(self, result: BuildResult, pool: list[Device]) -> None:
         """Devices a successful shared build lost (its share redone elsewhere): out of
