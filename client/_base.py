@@ -327,46 +327,80 @@ BLOB_MEDIA_TYPES = frozenset({wire.BVH_MEDIA_TYPE, wire.INSTANCED_MEDIA_TYPE, FI
 
 
 class BlobSink:
-    """A binary answer written into one buffer of its ``Content-Length`` as its chunks
-    arrive (no list of chunks joined at the end), its CRC-32 computed on the way over
-    every byte but the last 4 (the stored checksum), while each chunk is still in cache,
-    so the decoder compares checksums instead of reading the whole blob again."""
+    """A binary answer written into one buffer as its chunks arrive (no list of chunks
+    joined at the end), its CRC-32 computed on the way over every byte but the last 4 (the
+    stored checksum), while each chunk is still in cache, so the decoder compares
+    checksums instead of reading the whole blob again.
 
-    def __init__(self, length: int) -> None:
+    ``length``: the answer's ``Content-Length``; ``None`` for a streamed answer of unknown
+    length (a version 2 blob sent while its statistics are computed): the buffer is then
+    sized from the blob's header (the arrays, plus room for the statistics) and grows if
+    it must.
+    """
+
+    def __init__(self, length: int | None) -> None:
         self.length = length
-        self.buffer = wire.new_buffer(length)
+        self.buffer: memoryview | None = wire.new_buffer(length) if length is not None else None
         self.received = 0
-        #: CRC-32 of bytes ``[0, min(received, length - 4))``.
+        #: CRC-32 of bytes ``[0, _crc_end)``: all but the last 4 once the answer is complete.
         self.crc = 0
-        self._crc_end = max(length - wire.CHECKSUM_SIZE, 0)
+        self._crc_end = 0
+        self._head = bytearray()  # unknown length: the first bytes, until the header is in
 
     def write(self, chunk: bytes) -> None:
         start, end = self.received, self.received + len(chunk)
-        if end > self.length:
-            raise FormatError(f"the answer is longer than its Content-Length {self.length}")
+        if self.length is not None:
+            if end > self.length:
+                raise FormatError(f"the answer is longer than its Content-Length {self.length}")
+            crc_end = min(end, self.length - wire.CHECKSUM_SIZE)
+        else:
+            crc_end = end - wire.CHECKSUM_SIZE  # the last 4 bytes so far may be the checksum
+            if (self.buffer is None or end > len(self.buffer)) and not self._reserve(chunk, end):
+                return  # the header is not complete yet
+        assert self.buffer is not None
         self.buffer[start:end] = chunk
-        if start < self._crc_end:
-            self.crc = zlib.crc32(chunk[: self._crc_end - start] if end > self._crc_end
-                                  else chunk, self.crc)
         self.received = end
+        if crc_end > self._crc_end:
+            self.crc = zlib.crc32(self.buffer[self._crc_end:crc_end], self.crc)
+            self._crc_end = crc_end
+
+    def _reserve(self, chunk: bytes, end: int) -> bool:
+        """Make room for ``end`` bytes; False while the header is still incomplete (the
+        chunk is kept aside until it is)."""
+        if self.buffer is None:
+            self._head += chunk
+            if len(self._head) < wire.HEADER_SIZE:
+                return False
+            head, self._head = bytes(self._head), bytearray()
+            self.buffer = wire.new_buffer(max(wire.expected_length(head), len(head)))
+            self.received = 0
+            self.write(head)
+            return False
+        grown = wire.new_buffer(max(end, 2 * len(self.buffer)))
+        grown[: self.received] = self.buffer[: self.received]
+        self.buffer = grown
+        return True
 
     def result(self) -> memoryview:
         """The whole answer (read-only); ``FormatError`` if it ended early."""
-        if self.received != self.length:
+        if self.length is not None and self.received != self.length:
             raise FormatError(f"truncated: the answer ended after {self.received} of its "
                               f"{self.length} bytes")
-        return self.buffer.toreadonly()
+        if self.buffer is None:  # shorter than a header: the decoder says what is wrong
+            return memoryview(bytes(self._head))
+        return self.buffer[: self.received].toreadonly()
 
     @classmethod
     def for_response(cls, response: httpx.Response) -> BlobSink | None:
-        """A sink for a successful binary answer of known length and no content coding;
-        None for anything else (read as usual)."""
-        length = response.headers.get("Content-Length", "")
+        """A sink for a successful binary answer without content coding, of known length
+        or streamed; None for anything else (read as usual)."""
+        length = response.headers.get("Content-Length")
         coding = response.headers.get("Content-Encoding", "identity").strip().lower()
-        if (not response.is_success or not length.isdigit() or coding != "identity"
+        if (not response.is_success or coding != "identity"
+                or (length is not None and not length.isdigit())
                 or _media_type(response) not in BLOB_MEDIA_TYPES):
             return None
-        return cls(int(length))
+        return cls(None if length is None else int(length))
 
 
 class ClientCore:

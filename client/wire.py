@@ -3,12 +3,12 @@
 Why a custom format rather than ``.npz``: the service streams it, the client decodes it with
 ``np.frombuffer`` views (no copy of the node records or the primitive index, so a 2M-node
 tree decodes in milliseconds), and every field is little-endian and fixed so that non-Python
-readers can map it directly. Version 1 layout, all integers little-endian::
+readers can map it directly. Version 2 layout, all integers little-endian::
 
     offset  size  field
     0       8     magic            b"\\x89BVH\\r\\n\\x1a\\n" (PNG-style: catches 7-bit and
                                    text-mode line-ending corruption)
-    8       2     version          u16, 1
+    8       2     version          u16, 2 (1: statistics first, still read; docs/FORMAT.md)
     10      2     byte_order       u16 0xFEFF, i.e. bytes FF FE (little-endian; the only one)
     12      4     reserved         u32, 0
     16      8     layout           b"bvh2\\0\\0\\0\\0" (node record layout, below)
@@ -16,15 +16,16 @@ readers can map it directly. Version 1 layout, all integers little-endian::
     28      4     interior_count   u32, I = (N - 1) / 2
     32      4     prim_count       u32, M (length of the primitive index)
     36      4     triangle_count   u32, T (input triangles; every prim index is < T)
-    40      8     stats_length     u64, S (bytes of UTF-8 JSON)
-    48      8     total_length     u64, L (the whole blob, checksum included)
-    56      8     reserved         u64, 0
-    64      S     statistics       a JSON object, UTF-8; zero padding to 16 bytes
-    ...     32·N  nodes            ``NODE_DTYPE`` records (16-byte aligned)
+    40      24    reserved         0 (version 1: stats_length u64, total_length u64, 0)
+    64      32·N  nodes            ``NODE_DTYPE`` records (16-byte aligned)
     ...     4·I   interior_first   i32, ``first`` of each interior node in node order; zero
                                    padding to 16 bytes
-    ...     4·M   prim_index       i32 (16-byte aligned)
-    L - 4   4     checksum         u32, CRC-32 (zlib.crc32) of bytes [0, L - 4)
+    ...     4·M   prim_index       i32 (16-byte aligned); zero padding to 16 bytes
+    ...     S     statistics       a JSON object, UTF-8; zero padding to 16 bytes
+    L - 16  8     stats_length     u64, S        } the trailer: everything before it is
+    L - 8   4     reserved         u32, 0        } known without the statistics, so a
+    L - 4   4     checksum         u32, CRC-32   } writer sends the arrays while it
+                                                   computes them (CRC of bytes [0, L - 4))
 
 Padding bytes are zero and readers check it, so every tree has exactly one encoding.
 """
@@ -32,8 +33,6 @@ Padding bytes are zero and readers check it, so every tree has exactly one encod
 from __future__ import annotations
 
 import json
-import math
-import mmap
 import struct
 import zlib
 from collections.abc import Callable, Mapping
@@ -42,11 +41,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import FormatError
+from .memory import host_array, host_buffer
 
 #: First 8 bytes of every blob. Same design as PNG's signature: a high-bit byte (7-bit
 #: channels), CR LF (CRLF -> LF conversion), ^Z (DOS ``type``), LF (LF -> CRLF conversion).
 MAGIC = b"\x89BVH\r\n\x1a\n"
-FORMAT_VERSION = 1
+#: The version this writer writes. Version 2 puts the statistics after the arrays, so a
+#: writer can send a tree's arrays before its statistics exist (docs/FORMAT.md).
+FORMAT_VERSION = 2
+#: Versions this reader decodes.
+READ_VERSIONS = (1, 2)
 #: u16 0xFEFF written little-endian. Read as FE FF it means a big-endian writer.
 BYTE_ORDER_MARK = b"\xff\xfe"
 #: The node layout tag of version 1 (32-byte records, see ``NODE_DTYPE``).
@@ -62,6 +66,11 @@ TRIANGLES_MEDIA_TYPE = "application/x-clbvh-triangles"
 
 ALIGNMENT = 16
 CHECKSUM_SIZE = 4
+#: Version 2 ends in a 16-byte trailer: u64 stats_length, u32 reserved (0), u32 checksum.
+_TRAILER = struct.Struct("<QII")
+TRAILER_SIZE = _TRAILER.size  # 16
+#: Room a version 2 writer leaves for the statistics before it knows them (more is copied).
+_STATS_ROOM = 64 << 10
 _HEADER = struct.Struct("<8sH2sI8sIIIIQQQ")
 HEADER_SIZE = _HEADER.size  # 64
 _UINT32_MAX = 2**32 - 1
@@ -98,36 +107,17 @@ assert NODE_DTYPE.itemsize == 32
 ARRAY_NAMES = ("node_min", "node_max", "left", "right", "first", "count", "prim_index")
 
 
-#: Buffers at least this large are anonymous memory mapped with their pages up front.
-_MAPPED_BUFFER_BYTES = 1 << 20
-
-
 def new_buffer(size: int) -> memoryview:
-    """A writable, zero-filled buffer of ``size`` bytes for a blob (or a request body).
-
-    Large ones are anonymous memory with every page mapped when it is made (Linux
-    ``MAP_POPULATE``): filling it then takes no page faults, and none of the stalls that
-    transparent-huge-page compaction puts into the first touches of a large numpy
-    allocation on a busy machine (seen as a 60 MB copy taking 130 ms instead of 15 ms).
-    Small ones, and other systems, are a ``bytearray``.
-    """
-    if size >= _MAPPED_BUFFER_BYTES:
-        try:
-            flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | mmap.MAP_POPULATE
-            return memoryview(mmap.mmap(-1, size, flags=flags))
-        except (AttributeError, TypeError, ValueError, OSError):  # not Linux, or refused
-            pass
-    return memoryview(bytearray(size))
+    """A writable buffer of ``size`` bytes for a blob (or a request body), contents
+    undefined: the caller writes every byte it uses. Large ones come from the host pool
+    (``memory.host_buffer``: pages mapped up front, reused once let go)."""
+    return host_buffer(size)
 
 
 def new_array(shape: tuple[int, ...], dtype: object) -> np.ndarray:
-    """An uninitialised array, in :func:`new_buffer` memory when it is large (no page faults
-    or compaction stalls on its first touches); ``np.empty`` when it is small."""
-    dtype = np.dtype(dtype)
-    size = math.prod(shape) * dtype.itemsize
-    if size < _MAPPED_BUFFER_BYTES:
-        return np.empty(shape, dtype)
-    return np.frombuffer(new_buffer(size), dtype).reshape(shape)
+    """An uninitialised array, from the host pool when it is large (``memory.host_array``:
+    no page faults on its first touches)."""
+    return host_array(shape, dtype)
 
 
 def _align(offset: int) -> int:
@@ -143,27 +133,51 @@ class SectionLayout:
     nodes_offset: int
     interior_first_offset: int
     prim_index_offset: int
+    #: End of the prim_index section: version 2 knows every byte before it without the
+    #: statistics.
+    arrays_end: int
     checksum_offset: int
     total_length: int
+    version: int = FORMAT_VERSION
+
+    @property
+    def trailer_offset(self) -> int:
+        """Version 2: where the trailer starts (``total_length - 16``)."""
+        return self.total_length - TRAILER_SIZE
 
 
 def section_layout(
-    node_count: int, interior_count: int, prim_count: int, stats_length: int
+    node_count: int, interior_count: int, prim_count: int, stats_length: int,
+    version: int = FORMAT_VERSION,
 ) -> SectionLayout:
-    """Where each section starts for these counts (the single source of the layout)."""
-    stats_offset = HEADER_SIZE
-    nodes_offset = _align(stats_offset + stats_length)
+    """Where each section starts for these counts (the single source of the layout).
+
+    Version 1: header, statistics, nodes, interior_first, prim_index, checksum.
+    Version 2: header, nodes, interior_first, prim_index, statistics, trailer.
+    """
+    if version == 1:
+        stats_offset = HEADER_SIZE
+        nodes_offset = _align(stats_offset + stats_length)
+    else:
+        nodes_offset = HEADER_SIZE
     interior_first_offset = nodes_offset + NODE_DTYPE.itemsize * node_count
     prim_index_offset = _align(interior_first_offset + 4 * interior_count)
-    checksum_offset = prim_index_offset + 4 * prim_count
+    arrays_end = prim_index_offset + 4 * prim_count
+    if version == 1:
+        checksum_offset = arrays_end
+    else:
+        stats_offset = _align(arrays_end)
+        checksum_offset = _align(stats_offset + stats_length) + TRAILER_SIZE - CHECKSUM_SIZE
     return SectionLayout(
         stats_offset=stats_offset,
         stats_length=stats_length,
         nodes_offset=nodes_offset,
         interior_first_offset=interior_first_offset,
         prim_index_offset=prim_index_offset,
+        arrays_end=arrays_end,
         checksum_offset=checksum_offset,
         total_length=checksum_offset + CHECKSUM_SIZE,
+        version=version,
     )
 
 
@@ -221,6 +235,7 @@ def encode(
     *,
     triangle_count: int | None = None,
     check_tree: bool = True,
+    version: int = FORMAT_VERSION,
 ) -> bytes:
     """Serialise the engine's seven arrays and statistics as one wire blob.
 
@@ -233,11 +248,13 @@ def encode(
     has just built (the service does; readers always check): the per-node layout checks
     still run.
 
+    ``version``: the format version to write (``FORMAT_VERSION``, or 1 for old readers).
+
     The blob as ``bytes``; :func:`encode_buffer` gives the same bytes without that final
     copy (what the service sends).
     """
     return bytes(encode_buffer(arrays, stats, triangle_count=triangle_count,
-                               check_tree=check_tree))
+                               check_tree=check_tree, version=version))
 
 
 def encode_buffer(
@@ -246,24 +263,32 @@ def encode_buffer(
     *,
     triangle_count: int | None = None,
     check_tree: bool = True,
+    version: int = FORMAT_VERSION,
 ) -> memoryview:
     """:func:`encode`, as a read-only ``memoryview`` of the one buffer the blob is written
     into (:class:`BlobWriter`): every section is assigned in place (the node records field
     by field from the engine's arrays), so no part is copied twice. Same arguments, checks
     and bytes as :func:`encode`."""
-    return BlobWriter(arrays, stats, triangle_count=triangle_count,
-                      check_tree=check_tree).write()
+    return BlobWriter(arrays, {} if stats is None else stats, triangle_count=triangle_count,
+                      check_tree=check_tree, version=version).write()
 
 
 class BlobWriter:
-    """One blob, encoded in two steps so that it can be sent while it is written.
+    """One blob, written in steps so that it can be sent while it is written.
 
     The constructor checks the arrays (as :func:`encode` does; :class:`FormatError` if they
-    are not a bvh2 tree) and fixes the layout, so ``total_length`` is known before a byte is
-    written. :meth:`write` then fills one buffer (``new_buffer``) front to back, a range of
-    ``chunk_nodes`` node records at a time, computing the checksum on the way, and calls
-    ``progress(end)`` whenever bytes ``[0, end)`` are final (``view`` is the buffer by
-    then), so a sender can pass them on at once; ``end == total_length`` last.
+    are not a bvh2 tree) and fixes the layout of the arrays. The buffer (``new_buffer``) is
+    filled front to back, a range of ``chunk_nodes`` node records at a time, the checksum
+    computed on the way, and ``progress(end)`` is called whenever bytes ``[0, end)`` are
+    final (``view`` is the buffer by then), so a sender can pass them on at once;
+    ``end == total_length`` last.
+
+    Version 2 (the default) writes the arrays before the statistics: :meth:`write_arrays`
+    needs no statistics, :meth:`finish` adds them (so a service sends the arrays while it
+    computes the statistics); ``total_length`` is known once ``finish`` has them.
+    :meth:`write` does both with the constructor's ``stats``. Version 1 puts the statistics
+    first: they go to the constructor, ``total_length`` is known from the start, and
+    :meth:`write` is the only step.
     """
 
     def __init__(
@@ -274,7 +299,10 @@ class BlobWriter:
         triangle_count: int | None = None,
         check_tree: bool = True,
         chunk_nodes: int = 1 << 16,
+        version: int = FORMAT_VERSION,
     ) -> None:
+        if version not in READ_VERSIONS:
+            raise ValueError(f"format version {version} is not one of {READ_VERSIONS}")
         left = _wire_array(arrays, "left", np.int32, (-1,))
         node_count = left.shape[0]
         self._node_min = _wire_array(arrays, "node_min", np.float32, (node_count, 3))
@@ -309,39 +337,96 @@ class BlobWriter:
         self._leaf, self._interior = leaf, interior
         self._right, self._first, self._count = right, first, count
         self._prim_index = prim_index
-        self._stats = encode_stats(stats)
+        self.version = version
+        if version == 1 and stats is None:
+            raise ValueError("version 1 puts the statistics first: pass them here")
+        self._stats = None if stats is None else encode_stats(stats)
         self._counts = (node_count, int(np.count_nonzero(interior)), prim_count,
                         triangle_count)
-        self.layout = section_layout(node_count, self._counts[1], prim_count,
-                                     len(self._stats))
-        self.total_length = self.layout.total_length
+        stats_length = 0 if self._stats is None else len(self._stats)
+        self.layout = section_layout(node_count, self._counts[1], prim_count, stats_length,
+                                     version)
+        #: The blob's length: from the start for version 1 or with ``stats``, else once
+        #: :meth:`finish` has the statistics.
+        self.total_length: int | None = (self.layout.total_length
+                                         if self._stats is not None else None)
         self.chunk_nodes = max(1, int(chunk_nodes))
-        #: The buffer (writable while :meth:`write` runs), once writing has begun.
+        #: The buffer (writable while writing runs), once writing has begun.
         self.view: memoryview | None = None
+        self._crc = 0
+        self._progress: Callable[[int], None] | None = None
+
+    def _final(self, start: int, end: int) -> None:
+        """Bytes ``[start, end)`` are written: into the checksum, and tell the sender."""
+        assert self.view is not None
+        self._crc = zlib.crc32(self.view[start:end], self._crc)
+        if self._progress is not None:
+            self._progress(end)
 
     def write(self, progress: Callable[[int], None] | None = None) -> memoryview:
-        """Write the blob; its buffer, read-only. ``progress(end)``: see the class."""
+        """Write the whole blob (with the constructor's statistics); its buffer, read-only."""
+        if self._stats is None:
+            raise ValueError("no statistics: call write_arrays, then finish(stats)")
+        if self.version == 1:
+            return self._write_v1(progress)
+        self.write_arrays(progress)
+        return self.finish(None)
+
+    def write_arrays(self, progress: Callable[[int], None] | None = None) -> None:
+        """Version 2: the header and the arrays, bytes ``[0, layout.arrays_end)``."""
+        if self.version != 2:
+            raise ValueError("only version 2 writes its arrays before its statistics")
         layout = self.layout
         node_count, interior_count, prim_count, triangle_count = self._counts
-        view = self.view = new_buffer(layout.total_length)
-        buffer = np.frombuffer(view, np.uint8)
-        crc = 0
-
-        def final(start: int, end: int) -> None:
-            nonlocal crc
-            crc = zlib.crc32(view[start: min(end, layout.checksum_offset)], crc)
-            if progress is not None:
-                progress(end)
-
+        room = (self.total_length if self.total_length is not None
+                else _align(layout.arrays_end) + _STATS_ROOM + TRAILER_SIZE)
+        self.view = new_buffer(room)
+        self._progress = progress
+        buffer = np.frombuffer(self.view, np.uint8)
+        # Version 2 keeps no lengths in the header: they are in the trailer.
         _HEADER.pack_into(
-            buffer, 0, MAGIC, FORMAT_VERSION, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
-            interior_count, prim_count, triangle_count, len(self._stats),
-            layout.total_length, 0,
+            buffer, 0, MAGIC, 2, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
+            interior_count, prim_count, triangle_count, 0, 0, 0,
         )
-        stats_end = layout.stats_offset + len(self._stats)
-        buffer[layout.stats_offset: stats_end] = np.frombuffer(self._stats, np.uint8)
-        buffer[stats_end: layout.nodes_offset] = 0
-        final(0, layout.nodes_offset)
+        self._final(0, HEADER_SIZE)
+        self._write_arrays(buffer)
+        self._final(layout.prim_index_offset, layout.arrays_end)
+
+    def finish(self, stats: Mapping[str, object] | None) -> memoryview:
+        """Version 2: the statistics (``None``: the constructor's) and the trailer after
+        :meth:`write_arrays`; the whole blob, read-only."""
+        if self.view is None:
+            raise ValueError("write_arrays comes first")
+        encoded = encode_stats(stats) if stats is not None else self._stats
+        if encoded is None:
+            raise ValueError("no statistics given")
+        node_count, interior_count, prim_count, _ = self._counts
+        layout = self.layout = section_layout(node_count, interior_count, prim_count,
+                                              len(encoded), 2)
+        total = layout.total_length
+        if total > len(self.view):  # more statistics than the room left for them
+            grown = new_buffer(total)
+            grown[: layout.arrays_end] = self.view[: layout.arrays_end]
+            self.view = grown
+        buffer = np.frombuffer(self.view, np.uint8)
+        stats_end = layout.stats_offset + len(encoded)
+        buffer[layout.arrays_end: layout.stats_offset] = 0
+        buffer[layout.stats_offset: stats_end] = np.frombuffer(encoded, np.uint8)
+        buffer[stats_end: layout.trailer_offset] = 0
+        struct.pack_into("<QI", buffer, layout.trailer_offset, len(encoded), 0)
+        self.total_length = total
+        progress, self._progress = self._progress, None
+        self._final(layout.arrays_end, layout.checksum_offset)
+        struct.pack_into("<I", buffer, layout.checksum_offset, self._crc)
+        if progress is not None:
+            progress(total)
+        return self.view[:total].toreadonly()
+
+    def _write_arrays(self, buffer: np.ndarray) -> None:
+        """Node records, interior firsts and prim_index where ``self.layout`` puts them,
+        each range passed to ``_final`` as it is done (prim_index is left to the caller)."""
+        layout = self.layout
+        node_count, interior_count, _, _ = self._counts
         records = buffer[layout.nodes_offset: layout.interior_first_offset].view(NODE_DTYPE)
         for a in range(0, node_count, self.chunk_nodes):
             b = min(a + self.chunk_nodes, node_count)
@@ -352,7 +437,7 @@ class BlobWriter:
                                       np.where(self._leaf[a:b], self._first[a:b],
                                                self._right[a:b]))
             part["count"] = self._count[a:b]
-            final(layout.nodes_offset + 32 * a, layout.nodes_offset + 32 * b)
+            self._final(layout.nodes_offset + 32 * a, layout.nodes_offset + 32 * b)
         end_of_interior_first = layout.interior_first_offset + 4 * interior_count
         interior_first = buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")
         if self._interior_first is not None:
@@ -360,14 +445,32 @@ class BlobWriter:
         else:
             np.compress(self._interior, self._first, out=interior_first)
         buffer[end_of_interior_first: layout.prim_index_offset] = 0
-        final(layout.interior_first_offset, layout.prim_index_offset)
-        buffer[layout.prim_index_offset: layout.checksum_offset].view("<i4")[:] = (
-            self._prim_index)
-        crc = zlib.crc32(view[layout.prim_index_offset: layout.checksum_offset], crc)
-        struct.pack_into("<I", buffer, layout.checksum_offset, crc)
+        self._final(layout.interior_first_offset, layout.prim_index_offset)
+        buffer[layout.prim_index_offset: layout.arrays_end].view("<i4")[:] = self._prim_index
+
+    def _write_v1(self, progress: Callable[[int], None] | None) -> memoryview:
+        layout = self.layout
+        node_count, interior_count, prim_count, triangle_count = self._counts
+        assert self._stats is not None
+        self.view = new_buffer(layout.total_length)
+        self._progress = progress
+        buffer = np.frombuffer(self.view, np.uint8)
+        _HEADER.pack_into(
+            buffer, 0, MAGIC, 1, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
+            interior_count, prim_count, triangle_count, len(self._stats),
+            layout.total_length, 0,
+        )
+        stats_end = layout.stats_offset + len(self._stats)
+        buffer[layout.stats_offset: stats_end] = np.frombuffer(self._stats, np.uint8)
+        buffer[stats_end: layout.nodes_offset] = 0
+        self._final(0, layout.nodes_offset)
+        self._write_arrays(buffer)
+        self._progress = None
+        self._final(layout.prim_index_offset, layout.checksum_offset)
+        struct.pack_into("<I", buffer, layout.checksum_offset, self._crc)
         if progress is not None:
             progress(layout.total_length)
-        return view.toreadonly()
+        return self.view.toreadonly()
 
 
 def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: int) -> np.ndarray:
@@ -499,9 +602,10 @@ def _check_preamble(view: memoryview) -> bytes:
         if byte_order == BYTE_ORDER_MARK[::-1]:
             raise FormatError("big-endian blob: the format is little-endian only")
         raise FormatError(f"bad byte-order mark {byte_order!r}, expected {BYTE_ORDER_MARK!r}")
-    if version != FORMAT_VERSION:
+    if version not in READ_VERSIONS:
+        known = ", ".join(str(v) for v in READ_VERSIONS)
         raise FormatError(
-            f"format version {version} is not supported (this reader knows {FORMAT_VERSION})"
+            f"format version {version} is not supported (this reader knows {known})"
         )
     return bytes(layout)
 
@@ -517,14 +621,54 @@ def read_header(data: bytes | bytearray | memoryview) -> Header:
                           "tree: decode it with decode_instanced (InstancedBVH.from_bytes)")
     if layout != LAYOUT_BVH2:
         raise FormatError(f"unknown node layout {layout!r}, expected {LAYOUT_BVH2!r}")
-    if reserved0 or reserved1:
+    if reserved0 or reserved1 or (version == 2 and (stats_length or total_length)):
         raise FormatError("reserved header fields are not zero")
     for label, value in (("node", node_count), ("prim", prim_count),
                          ("triangle", triangle_count)):
         if value > _INT32_MAX:
             raise FormatError(f"{label} count {value} exceeds the int32 indices of the format")
+    if version == 2:  # the lengths are in the trailer, at the end of the whole blob
+        stats_length, total_length = _read_trailer(view, node_count, interior_count,
+                                                   prim_count)
     return Header(version, layout, node_count, interior_count, prim_count, triangle_count,
                   stats_length, total_length)
+
+
+def _read_trailer(view: memoryview, node_count: int, interior_count: int,
+                  prim_count: int) -> tuple[int, int]:
+    """Version 2: ``(stats_length, total_length)`` from the trailer (the last 16 bytes),
+    checked against the blob's length, which it must give exactly."""
+    arrays = section_layout(node_count, interior_count, prim_count, 0, 2)
+    smallest = arrays.total_length  # with no statistics at all
+    if len(view) < smallest:
+        raise FormatError(f"truncated: {len(view)} bytes, the header's counts need at least "
+                          f"{smallest}")
+    stats_length, reserved, _ = _TRAILER.unpack_from(view, len(view) - TRAILER_SIZE)
+    total = section_layout(node_count, interior_count, prim_count, stats_length,
+                           2).total_length
+    if total != len(view):
+        raise FormatError(
+            f"inconsistent counts or length: the blob has {len(view)} bytes, the header's "
+            f"counts and the trailer's statistics length ({stats_length}) make {total} "
+            "(truncated, trailing bytes, or wrong counts)")
+    if reserved:
+        raise FormatError("the trailer's reserved field is not zero")
+    return stats_length, total
+
+
+def expected_length(head: bytes | bytearray | memoryview) -> int:
+    """From a blob's first ``HEADER_SIZE`` bytes, how long it will probably be: exact for
+    version 1 and containers (their ``total_length``); for version 2 its arrays plus room
+    for the statistics. Only a size for a receive buffer: nothing is checked but the
+    preamble (``FormatError`` if it is not a blob)."""
+    view = _byte_view(head)
+    layout_tag = _check_preamble(view)
+    (_, version, _, _, _, node_count, interior_count, prim_count, _, _, total_length,
+     _) = _HEADER.unpack_from(view, 0)
+    if version == 1 or layout_tag != LAYOUT_BVH2:
+        return int(total_length)
+    arrays = section_layout(node_count, interior_count, prim_count, 0, 2)
+    return arrays.total_length + _STATS_ROOM
 
 
 def _byte_view(data: bytes | bytearray | memoryview) -> memoryview:
@@ -566,7 +710,7 @@ def decode(
         problem = "truncated" if len(view) < header.total_length else "trailing bytes"
         raise FormatError(f"{problem}: {len(view)} bytes, the header says {header.total_length}")
     layout = section_layout(header.node_count, header.interior_count, header.prim_count,
-                            header.stats_length)
+                            header.stats_length, header.version)
     if layout.total_length != header.total_length:
         raise FormatError(
             f"inconsistent counts: nodes={header.node_count}, interior={header.interior_count}, "
@@ -577,7 +721,12 @@ def decode(
         _check_checksum(view, layout.checksum_offset, checksum)
     if header.node_count == 0:
         raise FormatError("a BVH needs at least one node (the root)")
-    _check_padding(view, layout.stats_offset + layout.stats_length, layout.nodes_offset)
+    stats_end = layout.stats_offset + layout.stats_length
+    if header.version == 1:
+        _check_padding(view, stats_end, layout.nodes_offset)
+    else:
+        _check_padding(view, layout.arrays_end, layout.stats_offset)
+        _check_padding(view, stats_end, layout.trailer_offset)
     _check_padding(view, layout.interior_first_offset + 4 * header.interior_count,
                    layout.prim_index_offset)
     stats = _decode_stats(view[layout.stats_offset : layout.stats_offset + layout.stats_length])

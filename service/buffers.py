@@ -16,37 +16,19 @@ that a given-back buffer is dropped (freed with its last reference).
 
 from __future__ import annotations
 
-import math
 import os
 import threading
 import weakref
 from collections import defaultdict
 
 import pyopencl as cl
+from clbvh.client.memory import size_class  # the host pool's classes too
 
 #: Buffers at least this large are pooled.
 MIN_POOLED_BYTES = 1 << 20
 #: Most bytes of free buffers one device's pool keeps (``CLBVH_BUFFER_POOL_BYTES``; 0 turns
 #: pooling off). A 1M-triangle build holds about 0.45 GB.
 POOL_MAX_BYTES = int(os.environ.get("CLBVH_BUFFER_POOL_BYTES", 1 << 30))
-_PAGE = 4096
-
-
-def _class_size(step: int) -> int:
-    """Size class ``step``: 2^(step/4) bytes rounded up to whole pages."""
-    return -(-math.ceil(2.0 ** (step / 4)) // _PAGE) * _PAGE
-
-
-def size_class(nbytes: int) -> int:
-    """The pooled size for a request of ``nbytes``: the smallest class that holds it."""
-    step = math.ceil(4 * math.log2(max(nbytes, 1)))
-    while step > 0 and _class_size(step - 1) >= nbytes:
-        step -= 1
-    while _class_size(step) < nbytes:
-        step += 1
-    return _class_size(step)
-
-
 class BufferPool:
     """The free buffers of one context, by size class."""
 
