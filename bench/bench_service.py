@@ -65,6 +65,9 @@ from common import (
 DEFAULT_MESHES = "suzanne,bunny,igea_loop1"
 #: Meshes at least this large get ``--repeats-large`` samples instead of ``--repeats``.
 LARGE_TRIANGLES = 500_000
+#: Answers of at least this many triangles are streamed (service/app.py STREAM_TRIANGLES;
+#: the report is rendered without importing the service, so it is repeated here).
+STREAM_TRIANGLES = 65_536
 STARTUP_TIMEOUT = 180.0  # PoCL compiles the kernels at warm-up; the machine is shared
 OVERHEAD_TARGET = 0.25
 THROUGHPUT_TARGET = 200.0
@@ -774,8 +777,10 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
             parse = (phases["parse"]["median"] if measured
                      else ip["parse_ply" if key == "ply" else "parse_raw"]["median"])
             build = s["build_seconds"]["median"]
-            # The host statistics after the path the server takes (shared for large meshes).
-            host = ip["shared_host_stats" if ip["shared_build"]["n"] else "host_stats"]["median"]
+            # The host statistics after the path the server takes (shared for large meshes);
+            # a streamed answer computes them during its download, outside the server time.
+            host = (0.0 if mesh["triangles"] >= STREAM_TRIANGLES else
+                    ip["shared_host_stats" if ip["shared_build"]["n"] else "host_stats"]["median"])
             enc = (phases["encode"]["median"] + phases["store"]["median"] if measured
                    else ip["encode"]["median"] + ip["tree_store"]["median"])
             server = s["server"]["median"]
@@ -811,8 +816,10 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         "app does it and `refit.Topology.of`); host statistics* (`engine.build` wall − "
         "`build_seconds`) is always such an in-process estimate (*: not measured inside the "
         "server). Answers of builds of at least 65,536 triangles are sent while the server "
-        "writes them, so their encode phase is the checks and layout only and the writing "
-        "of the blob is in the download; **queue + other** = "
+        "writes them and computes their host statistics (format version 2 puts the "
+        "statistics last), so their encode phase is the checks only, and the writing of "
+        "the blob and the host statistics (shown as 0) overlap the download; "
+        "**queue + other** = "
         "server − those (the thread-pool and scheduler hand-offs, the shared-path "
         "difference on large meshes, the access log; negative = the estimates ran slower "
         "in-process than in the server).\n\n"

@@ -57,7 +57,7 @@ from .options import BuildOptions, resolve_options
 from .scheduler import Busy, Cancelled, Scheduler
 from .settings import Settings
 from .stats import plain_json
-from .store import StoredTree, TreeStore
+from .store import StoredTree, TreeStore, new_tree_id
 
 log = logging.getLogger("clbvh.service")
 access_log = logging.getLogger("clbvh.access")
@@ -89,8 +89,9 @@ INLINE_PARSE_BYTES = 256 * 1024
 #: their cache keys hashed there (a few hundred microseconds at most).
 INLINE_TRIANGLES = 8192
 #: Blob answers of builds of at least this many triangles are sent while they are written
-#: (``wire.BlobWriter``): the client receives the first records while the last ones are
-#: encoded, instead of waiting for the whole blob (60 MB, ~80 ms, for 1M triangles).
+#: (``wire.BlobWriter``) and while their host statistics are computed (format version 2
+#: puts them last): the client receives the records meanwhile, instead of waiting for the
+#: statistics (~60 ms) and the whole blob (60 MB, ~50 ms) for 1M triangles.
 STREAM_TRIANGLES = 65536
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
@@ -408,8 +409,10 @@ def create_app(settings: Settings | None = None, *,
                 return await _answer(request, state, cached, as_json, "hit", timing)
         state.cache.miss()
 
-        result = await _schedule(request, state, triangles, options)
-        timing.lap("build", "queue wait + build + host statistics")
+        # A large tree goes out while its host statistics are computed (_streamed_answer).
+        stream = not as_json and triangles.count >= STREAM_TRIANGLES
+        result = await _schedule(request, state, triangles, options, statistics=not stream)
+        timing.lap("build", "queue wait + build" + ("" if stream else " + host statistics"))
         state.metrics.builds.labels("ok").inc()
         state.metrics.triangles.observe(triangles.count)
         seconds = result.stats.get("build_seconds")
@@ -418,7 +421,7 @@ def create_app(settings: Settings | None = None, *,
             timing.add("device", float(seconds), "device build (part of build)")
 
         encode = state.cache.enabled or not as_json
-        if not as_json and triangles.count >= STREAM_TRIANGLES:
+        if stream:
             return await _streamed_answer(state, result, triangles.count, options,
                                           [key, triangles_key], timing)
         if triangles.count <= INLINE_TRIANGLES:
@@ -630,11 +633,13 @@ class Timing:
 
 
 async def _schedule(request: Request, state: ServiceState, triangles: Any,
-                    options: BuildOptions) -> Any:
-    """Submit to the scheduler; if the client disconnects first, cancel the job."""
+                    options: BuildOptions, statistics: bool = True) -> Any:
+    """Submit to the scheduler; if the client disconnects first, cancel the job.
+    ``statistics=False``: the result comes without its host statistics."""
     if state.scheduler is None:
         raise state.startup_error or DeviceError("no device is available")
-    build = asyncio.ensure_future(state.scheduler.submit(triangles, options))
+    build = asyncio.ensure_future(state.scheduler.submit(triangles, options,
+                                                         statistics=statistics))
     gone = asyncio.ensure_future(_disconnected(request))
     try:
         await asyncio.wait({build, gone}, return_when=asyncio.FIRST_COMPLETED)
@@ -698,59 +703,73 @@ def _keep(state: ServiceState, result: Any, triangle_count: int, options: BuildO
 async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int,
                            options: BuildOptions, keys: list[str | None],
                            timing: Timing) -> Response:
-    """A fresh build's blob, sent while a worker thread writes it (``wire.BlobWriter``).
+    """A fresh build's blob, sent while worker threads write it and compute its statistics.
 
-    The checks and the layout come first (so ``Content-Length`` is known and bad arrays are
-    refused before a byte is sent); then every range of the buffer goes out as soon as it
-    is final. The cache keeps the blob once it is complete. ``Server-Timing`` ends where the
-    answer starts: its ``encode`` is the checks, the writing overlaps the transfer.
+    ``result`` comes without its host statistics (``engine.build(statistics=False)``). The
+    array checks come first, so bad arrays are refused before a byte is sent. Then one
+    thread writes the header and the arrays (``wire.BlobWriter.write_arrays``) while another
+    computes the float64 statistics (``engine.finish_statistics``); every range of the
+    buffer goes out as soon as it is final, and the statistics and the trailer last (format
+    version 2 puts them after the arrays). The length is not known when the answer starts,
+    so it is sent chunked. The tree store and the cache take the tree once its statistics
+    exist; its id is drawn before, for the header. ``Server-Timing`` ends where the answer
+    starts: its ``encode`` is the checks; the writing and the statistics overlap the
+    transfer.
     """
     from clbvh.client.wire import BlobWriter
 
+    from .engine import finish_statistics
     from .refit import Topology
 
-    stats = plain_json(result.stats)
     writer = await run_in_threadpool(functools.partial(
-        BlobWriter, result.arrays(), stats, triangle_count=triangle_count, check_tree=False))
-    timing.lap("encode", "statistics + wire encode checks (the blob is written as it is sent)")
-    tree_id = state.trees.put(Topology.of(result, triangle_count), options, stats)
+        BlobWriter, result.arrays(), None, triangle_count=triangle_count, check_tree=False))
+    timing.lap("encode", "wire encode checks (the blob and its statistics are made as it "
+               "is sent)")
+    topology = Topology.of(result, triangle_count)
+    tree_id = new_tree_id() if state.trees.admits(topology.nbytes) else None
     timing.lap("store", "tree store")
-    entry = CacheEntry(b"", stats, triangle_count, tree_id)
-    total = writer.total_length
     loop = asyncio.get_running_loop()
     ready: asyncio.Queue[int | None] = asyncio.Queue()
 
-    def report(end: int) -> None:  # in the writer's thread
+    def report(end: int) -> None:  # in the writer's thread, or on the loop for the last
         loop.call_soon_threadsafe(ready.put_nowait, end)
 
-    written = loop.run_in_executor(None, writer.write, report)
+    def statistics() -> dict[str, Any]:
+        finish_statistics(result, options)
+        return plain_json(result.stats)
 
-    def finished(future: asyncio.Future) -> None:
-        ready.put_nowait(None)
-        if future.cancelled() or future.exception() is not None:
-            log.error("writing a blob failed", exc_info=None if future.cancelled()
-                      else future.exception())
-        else:
-            entry.blob = future.result()
-            state.cache.put(keys, entry)
+    arrays = loop.run_in_executor(None, writer.write_arrays, report)
+    stats = loop.run_in_executor(None, statistics)
 
-    written.add_done_callback(finished)
+    async def complete() -> None:
+        try:
+            await arrays
+            done = await stats
+            blob = writer.finish(done)  # statistics, trailer, checksum: microseconds
+        finally:
+            ready.put_nowait(None)
+        if tree_id is not None:
+            state.trees.put(topology, options, done, tree_id)
+        state.cache.put(keys, CacheEntry(blob, done, triangle_count, tree_id))
+
+    completion = asyncio.ensure_future(complete())
 
     async def body() -> AsyncIterator[memoryview]:
         sent = 0
-        while sent < total:
+        while True:
             end = await ready.get()
-            if end is None:  # the writer stopped: the rest, or nothing if it failed
-                if written.cancelled() or written.exception() is not None:
-                    raise RuntimeError("the blob could not be written")
-                end = total
+            if end is None:
+                break
             assert writer.view is not None
             if end > sent:
                 yield writer.view[sent:end]
                 sent = end
+        await completion  # raises if writing or the statistics failed: the answer is cut
+        assert writer.total_length is not None and writer.view is not None
+        if sent < writer.total_length:
+            yield writer.view[sent: writer.total_length]
 
-    response = StreamingResponse(body(), media_type=BVH_MEDIA_TYPE,
-                                 headers={"Content-Length": str(total)})
+    response = StreamingResponse(body(), media_type=BVH_MEDIA_TYPE)
     return _timed(response, timing, tree_id, "miss")
 
 

@@ -41,7 +41,7 @@ def on_host(n_triangles: int, options: BuildOptions) -> bool:
 
 def build(triangles: object, options: BuildOptions | None = None, device: Device | None = None,
           cancel: threading.Event | None = None,
-          devices: list[Device] | None = None) -> BuildResult:
+          devices: list[Device] | None = None, statistics: bool = True) -> BuildResult:
     """Build the SAH BVH of ``triangles`` (see README, "Options").
 
     ``device``: one device builds the whole tree (default: the process default device);
@@ -50,6 +50,8 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     built as the pool's policy says (``multidevice.pool_build``: shared by the pool, or on
     its device with the most compute; the output is the same for a pool of any size),
     smaller ones on the first device.
+    ``statistics=False`` leaves out the float64 host statistics (``finish_statistics``
+    adds them later, with the same result): the service sends the tree while they run.
     """
     from .builder import build_on_device
 
@@ -65,9 +67,10 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
         result = pool_build(array, options, list(devices), cancel)
     else:
         result = build_on_device(array, options, device or default_device(), cancel)
-    finish_statistics(result, options)
-    dropped = getattr(triangles, "dropped", 0)
-    result.stats["dropped_triangles"] = int(dropped)
+    # Before the host statistics, so that the keys keep one order however they are added.
+    result.stats["dropped_triangles"] = int(getattr(triangles, "dropped", 0))
+    if statistics:
+        finish_statistics(result, options)
     return result
 
 
@@ -110,8 +113,8 @@ def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,
         trees = build_batch_on_device([arrays[i] for i in members], options, device, cancel,
                                       [boxes[i] for i in members])
         for i, result in zip(members, trees, strict=True):
-            finish_statistics(result, options)
             result.stats["dropped_triangles"] = int(getattr(meshes[i], "dropped", 0))
+            finish_statistics(result, options)
             results[i] = result
     for i, result in enumerate(results):
         if result is None:

@@ -118,6 +118,9 @@ class _Job:
     shared: bool = False
     #: The devices the running job holds (counted in their ``in_flight``).
     pool: list[Device] = field(default_factory=list)
+    #: False: the engine leaves the host statistics to the caller (``engine.build``'s
+    #: ``statistics``), who computes them while it sends the tree.
+    statistics: bool = True
 
 
 def triangle_count(triangles: object) -> int:
@@ -213,24 +216,26 @@ class Scheduler:
 
     # ------------------------------------------------------------------ submission
 
-    async def submit(self, triangles: np.ndarray, options: BuildOptions | None = None
-                     ) -> BuildResult:
+    async def submit(self, triangles: np.ndarray, options: BuildOptions | None = None,
+                     *, statistics: bool = True) -> BuildResult:
         """Build on the least-loaded healthy device without blocking the event loop.
+        ``statistics=False``: without the host statistics (``engine.build``'s).
 
         Raises :class:`Busy` when the queue is full, :class:`DeviceError` when no device is
         healthy, and whatever the engine raises for the job itself. Cancelling the awaiting
         task cancels the job (see the module docstring).
         """
-        job = self.enqueue(triangles, options or BuildOptions())
+        job = self.enqueue(triangles, options or BuildOptions(), statistics=statistics)
         try:
             return await asyncio.wrap_future(job.future)
         except asyncio.CancelledError:
             self.cancel(job)
             raise
 
-    def enqueue(self, triangles: np.ndarray, options: BuildOptions) -> _Job:
+    def enqueue(self, triangles: np.ndarray, options: BuildOptions, *,
+                statistics: bool = True) -> _Job:
         """Admit a job (or raise :class:`Busy`) and queue it on a device."""
-        job = _Job(triangles, options)
+        job = _Job(triangles, options, statistics=statistics)
         with self._lock:
             if self._stopping:
                 raise ShuttingDown("the service is shutting down",
@@ -339,14 +344,14 @@ class Scheduler:
         from .engine import BATCH_TOTAL_TRIANGLES, batchable
 
         total = triangle_count(job.triangles)
-        if not batchable(total, job.options):
+        if not job.statistics or not batchable(total, job.options):  # batches finish them
             return []
         taken: list[_Job] = []
         for other in list(queue):
             if len(taken) + 1 >= self.batch_max_jobs:
                 break
             n = triangle_count(other.triangles)
-            if (other.options != job.options or other.cancel.is_set()
+            if (other.options != job.options or other.cancel.is_set() or not other.statistics
                     or not batchable(n, other.options) or total + n > BATCH_TOTAL_TRIANGLES):
                 continue
             queue.remove(other)
@@ -519,6 +524,8 @@ class Scheduler:
             kwargs["cancel"] = job.cancel
         if job.shared:
             kwargs["devices"] = list(job.pool)
+        if not job.statistics:  # only asked of the engine's build (never of a batch)
+            kwargs["statistics"] = False
         return build(job.triangles, job.options, device, **kwargs)
 
     def _build_fn(self) -> BuildFn:

@@ -29,6 +29,11 @@ from .options import BuildOptions
 from .refit import Topology
 
 
+def new_tree_id() -> str:
+    """A fresh, unguessable tree id."""
+    return uuid.uuid4().hex
+
+
 @dataclass
 class StoredTree:
     tree_id: str
@@ -68,16 +73,22 @@ class TreeStore:
     def __len__(self) -> int:
         return len(self._trees)
 
+    def admits(self, nbytes: int) -> bool:
+        """Whether :meth:`put` keeps a tree of ``nbytes``."""
+        return self.enabled and nbytes <= self.max_bytes
+
     def put(self, topology: Topology, options: BuildOptions,
-            build_stats: dict[str, object]) -> str | None:
-        """Keep a tree; its new id, or None when the store is off or the tree is larger
-        than the whole store."""
+            build_stats: dict[str, object], tree_id: str | None = None) -> str | None:
+        """Keep a tree; its id (``tree_id``, or a new one), or None when the store is off or
+        the tree is larger than the whole store. A streamed answer names its tree before
+        its statistics exist: it draws the id first and puts the tree once they do."""
         nbytes = topology.nbytes
-        if not self.enabled or nbytes > self.max_bytes:
+        if not self.admits(nbytes):
             return None
         keep = {key: build_stats[key] for key in build_stats
                 if key not in ("phase_seconds", "levels")}
-        tree = StoredTree(uuid.uuid4().hex, topology, options, keep, nbytes, self._clock())
+        tree = StoredTree(tree_id or new_tree_id(), topology, options, keep, nbytes,
+                          self._clock())
         with self._lock:
             self._expire()
             while self._trees and self._bytes + nbytes > self.max_bytes:

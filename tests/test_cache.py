@@ -16,7 +16,7 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
-from clbvh.client import Client
+from clbvh.client import Client, wire
 from clbvh.client.wire import decode
 from clbvh.service.cache import (
     CacheEntry,
@@ -108,13 +108,17 @@ def test_a_streamed_answer_is_cached_once_it_is_complete(server: Server) -> None
     triangles = random_soup(STREAM_TRIANGLES + 500, seed=43)
     first = _post(server.url, triangles.tobytes())
     assert first.headers["X-Clbvh-Cache"] == "miss"
-    assert int(first.headers["Content-Length"]) == len(first.content)
+    # Sent before its statistics existed: no length up front, the arrays first.
+    assert "Content-Length" not in first.headers
+    assert first.headers["Transfer-Encoding"] == "chunked"
+    assert wire.read_header(first.content).version == 2
     assert_same_arrays(decode(first.content)[0], _local(triangles))
     deadline = time.monotonic() + 10  # the cache takes the blob when its writer is done
     while (again := _post(server.url, triangles.tobytes())).headers["X-Clbvh-Cache"] != "hit":
         assert time.monotonic() < deadline, "the streamed answer never reached the cache"
         time.sleep(0.1)
     assert again.content == first.content
+    assert int(again.headers["Content-Length"]) == len(again.content)  # a whole blob now
     assert again.headers["X-Clbvh-Tree-Id"] == first.headers["X-Clbvh-Tree-Id"]
 
 

@@ -493,6 +493,36 @@ def test_the_blob_sink_assembles_chunks_and_their_checksum(chunk):
     assert_same_tree(BVH.from_bytes(sink.result(), checksum=sink.crc))
 
 
+@pytest.mark.parametrize("chunk", [1, 5, 63, 64, 65, 1000, 10**6])
+@pytest.mark.parametrize("stats", [STATS, {"big": list(range(20000))}])
+def test_a_streamed_answer_of_unknown_length_is_assembled_too(chunk, stats):
+    """No Content-Length (the service's chunked version 2 answers): the sink sizes its
+    buffer from the header, grows it when the statistics outgrow the room, and keeps the
+    checksum of all but the last 4 bytes received."""
+    import zlib
+
+    from clbvh.client._base import BlobSink
+
+    blob = wire.encode(TREE, stats)
+    sink = BlobSink(None)
+    for start in range(0, len(blob), chunk):
+        sink.write(blob[start:start + chunk])
+    assert bytes(sink.result()) == blob and sink.result().readonly
+    assert sink.crc == zlib.crc32(blob[:-4])
+    bvh = BVH.from_bytes(sink.result(), checksum=sink.crc)
+    for name, expected in TREE.items():
+        assert getattr(bvh, name).tobytes() == expected.tobytes(), name
+    assert bvh.stats == stats
+    cut = BlobSink(None)
+    cut.write(blob[:-3])
+    with pytest.raises(FormatError, match="truncated"):  # the length no longer adds up
+        BVH.from_bytes(cut.result(), checksum=cut.crc)
+    tiny = BlobSink(None)
+    tiny.write(blob[:10])
+    with pytest.raises(FormatError, match="truncated"):
+        BVH.from_bytes(tiny.result())
+
+
 def test_the_blob_sink_refuses_short_and_long_answers():
     from clbvh.client._base import BlobSink
 

@@ -644,3 +644,20 @@ def test_corpus_options_against_twin(corpus: Path, path: Path, options: BuildOpt
     check_tree(result, tri, options)
     twin = build_twin(tri, options)
     assert relative(result.stats["sah_cost"], twin.stats["sah_cost"]) < TWIN_COST_RTOL
+
+
+def test_statistics_left_for_later_are_the_same_statistics():
+    """``build(statistics=False)`` + ``finish_statistics`` (the service's streamed answers)
+    gives the statistics of ``build``, keys in the same order; only timings differ."""
+    from clbvh.service.engine import build, finish_statistics
+
+    triangles = np.random.default_rng(11).random((6000, 3, 3), dtype=np.float32)
+    options = BuildOptions(max_leaf_size=6)
+    whole = build(triangles, options)
+    later = build(triangles, options, statistics=False)
+    assert "sah_cost" not in later.stats
+    finish_statistics(later, options)
+    assert list(later.stats) == list(whole.stats)
+    timing = {"build_seconds", "phase_seconds"}
+    assert {k: v for k, v in later.stats.items() if k not in timing} == {
+        k: v for k, v in whole.stats.items() if k not in timing}

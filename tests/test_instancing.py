@@ -415,7 +415,8 @@ def test_container_sections_sit_at_the_documented_offsets(built):
     blob = built.to_bytes()
     magic, version, bom, _, layout, blas, count, _, _, stats_length, total, _ = \
         struct.unpack_from("<8sH2sI8sIIIIQQQ", blob, 0)
-    assert (magic, version, bom, layout) == (wire.MAGIC, 1, b"\xff\xfe", b"inst\0\0\0\0")
+    assert (magic, version, bom, layout) == (wire.MAGIC, wire.FORMAT_VERSION, b"\xff\xfe",
+                                             b"inst\0\0\0\0")
     assert (blas, count, total) == (2, SPHERES + BOXES, len(blob))
     instances_at = (64 + stats_length + 15) // 16 * 16
     directory_at = instances_at + 128 * count

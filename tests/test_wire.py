@@ -176,14 +176,24 @@ def test_decoding_a_bytearray_or_memoryview_gives_the_same_arrays():
         wire.decode(memoryview(blob + blob)[::2])
 
 
+@pytest.mark.parametrize("version", [1, 2])
 @pytest.mark.parametrize("stats_length", [0, 1, 15, 16, 17, 100])
 @pytest.mark.parametrize(("nodes", "interior"), [(1, 0), (3, 1), (7, 3), (9, 4)])
-def test_array_sections_start_on_16_byte_boundaries(stats_length, nodes, interior):
-    layout = wire.section_layout(nodes, interior, 5, stats_length)
-    for offset in (layout.nodes_offset, layout.interior_first_offset, layout.prim_index_offset):
+def test_array_sections_start_on_16_byte_boundaries(stats_length, nodes, interior, version):
+    layout = wire.section_layout(nodes, interior, 5, stats_length, version)
+    for offset in (layout.nodes_offset, layout.interior_first_offset, layout.prim_index_offset,
+                   layout.stats_offset):
         assert offset % 16 == 0
-    assert layout.nodes_offset >= wire.HEADER_SIZE + stats_length
-    assert layout.total_length == layout.prim_index_offset + 4 * 5 + 4
+    assert layout.arrays_end == layout.prim_index_offset + 4 * 5
+    if version == 1:  # statistics, arrays, checksum
+        assert layout.nodes_offset >= wire.HEADER_SIZE + stats_length
+        assert layout.total_length == layout.arrays_end + 4
+    else:  # arrays, statistics, 16-byte trailer ending in the checksum
+        assert layout.nodes_offset == wire.HEADER_SIZE
+        assert layout.arrays_end <= layout.stats_offset < layout.arrays_end + 16
+        assert layout.trailer_offset == (layout.stats_offset + stats_length + 15) // 16 * 16
+        assert layout.total_length == layout.trailer_offset + 16
+    assert layout.checksum_offset == layout.total_length - 4
 
 
 def test_decoded_views_sit_at_aligned_offsets_of_the_blob():
@@ -199,19 +209,58 @@ def test_decoded_views_sit_at_aligned_offsets_of_the_blob():
     assert decoded["prim_index"].ctypes.data - base == layout.prim_index_offset
 
 
-def test_header_fields_sit_at_the_documented_offsets():
+@pytest.mark.parametrize("version", [1, 2])
+def test_header_fields_sit_at_the_documented_offsets(version):
     arrays = small_tree(triangles=10, max_leaf_size=2)
-    blob = wire.encode(arrays, {"k": 1}, triangle_count=12)
+    blob = wire.encode(arrays, {"k": 1}, triangle_count=12, version=version)
     assert blob[:8] == b"\x89BVH\r\n\x1a\n"
-    assert struct.unpack_from("<H", blob, 8) == (1,)
+    assert struct.unpack_from("<H", blob, 8) == (version,)
     assert blob[10:12] == b"\xff\xfe"
     assert blob[16:24] == b"bvh2\0\0\0\0"
     n = len(arrays["left"])
     assert struct.unpack_from("<IIII", blob, 24) == (n, (n - 1) // 2, 10, 12)
-    assert struct.unpack_from("<QQQ", blob, 40) == (7, len(blob), 0)
     assert struct.unpack_from("<I", blob, len(blob) - 4) == (zlib.crc32(blob[:-4]),)
-    record = np.frombuffer(blob, wire.NODE_DTYPE, 1, 80)[0]  # nodes at align16(64 + 7)
+    if version == 1:
+        assert struct.unpack_from("<QQQ", blob, 40) == (7, len(blob), 0)
+        nodes = 80  # align16(64 + 7)
+        assert blob[64:71] == b'{"k":1}'
+    else:
+        assert struct.unpack_from("<QQQ", blob, 40) == (0, 0, 0)  # lengths: in the trailer
+        nodes = 64
+        assert struct.unpack_from("<QI", blob, len(blob) - 16) == (7, 0)
+        prim_end = ((nodes + 32 * n + 4 * ((n - 1) // 2) + 15) // 16 * 16) + 4 * 10
+        stats_at = (prim_end + 15) // 16 * 16
+        assert blob[stats_at: stats_at + 7] == b'{"k":1}'
+        assert len(blob) == (stats_at + 7 + 15) // 16 * 16 + 16
+    record = np.frombuffer(blob, wire.NODE_DTYPE, 1, nodes)[0]
     assert record["right_or_first"] == arrays["right"][0] and record["count"] == 0
+
+
+def test_version_1_blobs_still_decode_to_the_same_tree():
+    arrays = small_tree(seed=3, triangles=40, max_leaf_size=3)
+    old = wire.encode(arrays, {"sah": 1.5}, version=1)
+    new = wire.encode(arrays, {"sah": 1.5})
+    assert wire.read_header(old).version == 1 and wire.read_header(new).version == 2
+    for blob in (old, new):
+        decoded, stats = wire.decode(blob)
+        assert_identical(decoded, arrays)
+        assert stats == {"sah": 1.5}
+    assert wire.encode(wire.decode(old)[0], {"sah": 1.5}) == new
+
+
+def test_arrays_first_then_statistics_gives_the_same_bytes():
+    """The service's order (the arrays sent before the statistics exist) writes the very
+    blob that ``encode`` writes, whatever the statistics' size."""
+    arrays = small_tree(seed=4, triangles=60, max_leaf_size=2)
+    for stats in ({"a": 1}, {"big": list(range(30000))}):  # the second outgrows the room
+        writer = wire.BlobWriter(arrays, None, chunk_nodes=7)
+        assert writer.total_length is None
+        ends: list[int] = []
+        writer.write_arrays(ends.append)
+        assert ends[-1] == writer.layout.arrays_end
+        blob = writer.finish(stats)
+        assert ends == sorted(ends) and ends[-1] == len(blob) == writer.total_length
+        assert bytes(blob) == wire.encode(arrays, stats)
 
 
 # ---------------------------------------------------------------------------------------
@@ -236,8 +285,8 @@ def test_text_mode_damage_is_named(blob):
 
 
 def test_unknown_version_is_refused(blob):
-    with pytest.raises(FormatError, match="version 2 is not supported"):
-        wire.decode(patched(blob, 8, "<H", 2))
+    with pytest.raises(FormatError, match="version 3 is not supported"):
+        wire.decode(patched(blob, 8, "<H", 3))
 
 
 def test_big_endian_and_unknown_byte_order_marks_are_refused(blob):
@@ -361,10 +410,13 @@ def test_structural_damage_behind_a_valid_checksum_is_refused(blob):
         wire.decode(patched(blob, node_offset(blob, leaf, 28), "<i", -1))
 
 
-def test_bad_statistics_and_padding_behind_a_valid_checksum_are_refused():
+@pytest.mark.parametrize("version", [1, 2])
+def test_bad_statistics_and_padding_behind_a_valid_checksum_are_refused(version):
     arrays = small_tree()
-    blob = wire.encode(arrays, {"a": 1})  # '{"a":1}' is 7 bytes
-    start = wire.HEADER_SIZE
+    blob = wire.encode(arrays, {"a": 1}, version=version)  # '{"a":1}' is 7 bytes
+    header = wire.read_header(blob)
+    start = wire.section_layout(header.node_count, header.interior_count, header.prim_count,
+                                7, version).stats_offset
     assert blob[start : start + 7] == b'{"a":1}'
     not_object = with_checksum(blob[:start] + b"[1,2,3]" + blob[start + 7 :])
     with pytest.raises(FormatError, match="JSON object"):
@@ -489,7 +541,7 @@ def test_without_the_tree_walk_every_non_structural_rejection_remains(blob):
     ``check_tree=False`` too; only the walk over the tree is left out."""
     cases = [
         (b"PK\x03\x04" + blob[4:], "not a clbvh BVH blob"),
-        (patched(blob, 8, "<H", 2), "version 2"),
+        (patched(blob, 8, "<H", 3), "version 3"),
         (blob[:-1], "truncated"),
         (blob + b"\0", "trailing bytes"),
         (blob[:-1] + bytes([blob[-1] ^ 1]), "checksum mismatch"),
