@@ -30,10 +30,12 @@ body length and ``max_triangles`` before anything is parsed, so a 100-byte body 
 
 from __future__ import annotations
 
+import concurrent.futures
 import io
 import math
 import os
 import re
+import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -602,9 +604,13 @@ def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | Non
         return None
     coordinates = [records[axis] for axis in ("x", "y", "z")]
     float32 = all(c.dtype.kind == "f" and c.dtype.itemsize == 4 for c in coordinates)
-    vertices = new_array((vertex_count, 3), np.float32 if float32 else np.float64)
-    for axis, values in enumerate(coordinates):
-        vertices[:, axis] = values
+    if names == ["x", "y", "z"] and float32 and order == "<":
+        # The common file: a vertex is exactly three float32, so the records are the array.
+        vertices = np.frombuffer(data, np.float32, 3 * vertex_count, offset).reshape(-1, 3)
+    else:
+        vertices = new_array((vertex_count, 3), np.float32 if float32 else np.float64)
+        for axis, values in enumerate(coordinates):
+            vertices[:, axis] = values
     index_type = faces.dtype["indices"].base
     indices = new_array((face_count, 3), np.int32 if index_type.kind == "i" and
                      index_type.itemsize <= 4 else np.int64)
@@ -720,10 +726,34 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
     def gather(keep: np.ndarray | None) -> np.ndarray:
         chosen = faces if keep is None else faces[keep]
         out = new_array(chosen.shape, items.dtype)
-        np.take(items, chosen, out=out, mode="clip")  # in range (checked): no buffering
+        _parallel_take(items, chosen, out)
         return out.view(np.float32).reshape(-1, 3, 3)
 
     return _finish(gather, count, nonfinite, out_of_range, drop_invalid, fmt)
+
+
+#: Gathers of at least this many faces are split over two threads (numpy's take releases
+#: the GIL): igea_loop1's 1M faces 15 -> 8 ms when the other core is free.
+PARALLEL_GATHER_FACES = 1 << 18
+_gather_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_gather_pool_lock = threading.Lock()
+
+
+def _parallel_take(items: np.ndarray, faces: np.ndarray, out: np.ndarray) -> None:
+    """``np.take(items, faces, out=out)`` for in-range ``faces``, in two halves at once when
+    it is large."""
+    global _gather_pool
+    count = faces.shape[0]
+    if count < PARALLEL_GATHER_FACES:
+        np.take(items, faces, out=out, mode="clip")  # in range (checked): no buffering
+        return
+    with _gather_pool_lock:
+        if _gather_pool is None:
+            _gather_pool = concurrent.futures.ThreadPoolExecutor(1, "clbvh-gather")
+    half = count // 2
+    second = _gather_pool.submit(np.take, items, faces[half:], out=out[half:], mode="clip")
+    np.take(items, faces[:half], out=out[:half], mode="clip")
+    second.result()
 
 
 def _from_array(array: np.ndarray, drop_invalid: bool, max_triangles: int | None,
