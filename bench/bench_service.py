@@ -240,8 +240,13 @@ class _TimedStream(httpx.SyncByteStream):
         self._record = record
 
     def __iter__(self) -> Iterator[bytes]:
-        yield from self._stream
+        received = 0
+        for chunk in self._stream:
+            received += len(chunk)
+            yield chunk
         self._record["body_end"] = time.perf_counter()
+        # Streamed answers (chunked, version 2) have no Content-Length: count the bytes.
+        self._record["content_length"] = received
 
     def close(self) -> None:
         self._stream.close()
