@@ -746,6 +746,9 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
             await arrays
             done = await stats
             blob = writer.finish(done)  # statistics, trailer, checksum: microseconds
+        except Exception:  # logged here: a client that went away never awaits this
+            log.exception("writing a blob or its statistics failed")
+            raise
         finally:
             ready.put_nowait(None)
         if tree_id is not None:
