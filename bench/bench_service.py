@@ -65,9 +65,6 @@ from common import (
 DEFAULT_MESHES = "suzanne,bunny,igea_loop1"
 #: Meshes at least this large get ``--repeats-large`` samples instead of ``--repeats``.
 LARGE_TRIANGLES = 500_000
-#: Answers of at least this many triangles are streamed (service/app.py STREAM_TRIANGLES;
-#: the report is rendered without importing the service, so it is repeated here).
-STREAM_TRIANGLES = 65_536
 STARTUP_TIMEOUT = 180.0  # PoCL compiles the kernels at warm-up; the machine is shared
 OVERHEAD_TARGET = 0.25
 THROUGHPUT_TARGET = 200.0
@@ -271,6 +268,8 @@ def _make_transport() -> Any:
             record["server_timing"] = response.headers.get("server-timing")
             length = response.headers.get("content-length")
             record["content_length"] = int(length) if length and length.isdigit() else -1
+            # No length up front: an answer sent while the server computes its statistics.
+            record["streamed"] = length is None
             self.last = record
             return httpx.Response(status_code=response.status_code, headers=response.headers,
                                   stream=_TimedStream(response.stream, record),
@@ -293,6 +292,8 @@ class Sample:
     cache: str | None
     response_bytes: int
     stats: dict[str, Any]
+    #: Sent chunked, while the server computed the host statistics (format version 2).
+    streamed: bool = False
     #: CPU seconds the server process (all threads) used during the request, and the
     #: client process (this one); NaN when no server pid is given.
     server_cpu: float = math.nan
@@ -334,6 +335,7 @@ def timed_build(client: Any, transport: Any, mesh: object,
                   download=body_end - rec["headers"], decode=end - body_end,
                   build_seconds=float(bvh.stats.get("build_seconds", math.nan)),
                   cache=rec["cache"], response_bytes=rec["content_length"],
+                  streamed=rec.get("streamed", False),
                   stats=dict(bvh.stats), server_cpu=server_cpu, client_cpu=client_cpu,
                   phases=server_phases(rec.get("server_timing")))
 
@@ -661,6 +663,7 @@ def _sample_summary(samples: list[Sample]) -> dict[str, Any]:
                    for name in sorted({n for s in samples for n in s.phases})},
         "cache": sorted({s.cache or "none" for s in samples}),
         "response_bytes": samples[-1].response_bytes if samples else 0,
+        "streamed": bool(samples) and samples[-1].streamed,
         "samples": [{k: v for k, v in s.__dict__.items() if k != "stats"} for s in samples],
     }
 
@@ -784,7 +787,7 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
             build = s["build_seconds"]["median"]
             # The host statistics after the path the server takes (shared for large meshes);
             # a streamed answer computes them during its download, outside the server time.
-            host = (0.0 if mesh["triangles"] >= STREAM_TRIANGLES else
+            host = (0.0 if s.get("streamed") else
                     ip["shared_host_stats" if ip["shared_build"]["n"] else "host_stats"]["median"])
             enc = (phases["encode"]["median"] + phases["store"]["median"] if measured
                    else ip["encode"]["median"] + ip["tree_store"]["median"])

@@ -107,17 +107,12 @@ assert NODE_DTYPE.itemsize == 32
 ARRAY_NAMES = ("node_min", "node_max", "left", "right", "first", "count", "prim_index")
 
 
-def new_buffer(size: int) -> memoryview:
-    """A writable buffer of ``size`` bytes for a blob (or a request body), contents
-    undefined: the caller writes every byte it uses. Large ones come from the host pool
-    (``memory.host_buffer``: pages mapped up front, reused once let go)."""
-    return host_buffer(size)
-
-
-def new_array(shape: tuple[int, ...], dtype: object) -> np.ndarray:
-    """An uninitialised array, from the host pool when it is large (``memory.host_array``:
-    no page faults on its first touches)."""
-    return host_array(shape, dtype)
+#: ``new_buffer(size)``: a writable ``memoryview`` for a blob (or a request body) and
+#: ``new_array(shape, dtype)``: an uninitialised array; large ones from the host pool
+#: (``memory.py``: pages mapped up front, reused once let go), contents undefined, so the
+#: caller writes every byte it uses.
+new_buffer = host_buffer
+new_array = host_array
 
 
 def _align(offset: int) -> int:
@@ -377,17 +372,12 @@ class BlobWriter:
         if self.version != 2:
             raise ValueError("only version 2 writes its arrays before its statistics")
         layout = self.layout
-        node_count, interior_count, prim_count, triangle_count = self._counts
         room = (self.total_length if self.total_length is not None
                 else _align(layout.arrays_end) + _STATS_ROOM + TRAILER_SIZE)
         self.view = new_buffer(room)
         self._progress = progress
         buffer = np.frombuffer(self.view, np.uint8)
-        # Version 2 keeps no lengths in the header: they are in the trailer.
-        _HEADER.pack_into(
-            buffer, 0, MAGIC, 2, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
-            interior_count, prim_count, triangle_count, 0, 0, 0,
-        )
+        self._pack_header(buffer, 0, 0)  # version 2: the lengths are in the trailer
         self._final(0, HEADER_SIZE)
         self._write_arrays(buffer)
         self._final(layout.prim_index_offset, layout.arrays_end)
@@ -413,7 +403,7 @@ class BlobWriter:
         buffer[layout.arrays_end: layout.stats_offset] = 0
         buffer[layout.stats_offset: stats_end] = np.frombuffer(encoded, np.uint8)
         buffer[stats_end: layout.trailer_offset] = 0
-        struct.pack_into("<QI", buffer, layout.trailer_offset, len(encoded), 0)
+        _TRAILER.pack_into(buffer, layout.trailer_offset, len(encoded), 0, 0)  # CRC below
         self.total_length = total
         progress, self._progress = self._progress, None
         self._final(layout.arrays_end, layout.checksum_offset)
@@ -421,6 +411,12 @@ class BlobWriter:
         if progress is not None:
             progress(total)
         return self.view[:total].toreadonly()
+
+    def _pack_header(self, buffer: np.ndarray, stats_length: int, total_length: int) -> None:
+        node_count, interior_count, prim_count, triangle_count = self._counts
+        _HEADER.pack_into(buffer, 0, MAGIC, self.version, BYTE_ORDER_MARK, 0, LAYOUT_BVH2,
+                          node_count, interior_count, prim_count, triangle_count,
+                          stats_length, total_length, 0)
 
     def _write_arrays(self, buffer: np.ndarray) -> None:
         """Node records, interior firsts and prim_index where ``self.layout`` puts them,
@@ -450,16 +446,11 @@ class BlobWriter:
 
     def _write_v1(self, progress: Callable[[int], None] | None) -> memoryview:
         layout = self.layout
-        node_count, interior_count, prim_count, triangle_count = self._counts
         assert self._stats is not None
         self.view = new_buffer(layout.total_length)
         self._progress = progress
         buffer = np.frombuffer(self.view, np.uint8)
-        _HEADER.pack_into(
-            buffer, 0, MAGIC, 1, BYTE_ORDER_MARK, 0, LAYOUT_BVH2, node_count,
-            interior_count, prim_count, triangle_count, len(self._stats),
-            layout.total_length, 0,
-        )
+        self._pack_header(buffer, len(self._stats), layout.total_length)
         stats_end = layout.stats_offset + len(self._stats)
         buffer[layout.stats_offset: stats_end] = np.frombuffer(self._stats, np.uint8)
         buffer[stats_end: layout.nodes_offset] = 0
