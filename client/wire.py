@@ -423,16 +423,23 @@ class BlobWriter:
         each range passed to ``_final`` as it is done (prim_index is left to the caller)."""
         layout = self.layout
         node_count, interior_count, _, _ = self._counts
-        records = buffer[layout.nodes_offset: layout.interior_first_offset].view(NODE_DTYPE)
+        # Each record field as a strided view of the buffer, and each box as one 12-byte
+        # item: copying whole boxes is about twice as fast as numpy's field-wise copy of
+        # 3 floats (igea_loop1's 1.6M records: 14 instead of 25 ms).
+        def field(offset: int, dtype: np.dtype) -> np.ndarray:
+            return np.ndarray((node_count,), dtype, buffer, layout.nodes_offset + offset,
+                              (NODE_DTYPE.itemsize,))
+
+        box_min, box_max = field(0, _BOX_ITEM), field(12, _BOX_ITEM)
+        link, count = field(24, np.dtype("<i4")), field(28, np.dtype("<i4"))
+        mins, maxs = _box_items(self._node_min), _box_items(self._node_max)
         for a in range(0, node_count, self.chunk_nodes):
             b = min(a + self.chunk_nodes, node_count)
-            part = records[a:b]
-            part["min"] = self._node_min[a:b]
-            part["max"] = self._node_max[a:b]
-            part["right_or_first"] = (self._link[a:b] if self._link is not None else
-                                      np.where(self._leaf[a:b], self._first[a:b],
-                                               self._right[a:b]))
-            part["count"] = self._count[a:b]
+            box_min[a:b] = mins[a:b]
+            box_max[a:b] = maxs[a:b]
+            link[a:b] = (self._link[a:b] if self._link is not None else
+                         np.where(self._leaf[a:b], self._first[a:b], self._right[a:b]))
+            count[a:b] = self._count[a:b]
             self._final(layout.nodes_offset + 32 * a, layout.nodes_offset + 32 * b)
         end_of_interior_first = layout.interior_first_offset + 4 * interior_count
         interior_first = buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")
@@ -462,6 +469,18 @@ class BlobWriter:
         if progress is not None:
             progress(layout.total_length)
         return self.view.toreadonly()
+
+
+#: A box corner (3 × f32) as one opaque item, for copies of whole corners.
+_BOX_ITEM = np.dtype((np.void, 12))
+
+
+def _box_items(corners: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 corners as N 12-byte items (a view when each corner is contiguous,
+    as the engine's arrays and decoded records are)."""
+    if corners.strides[1] != 4:
+        corners = np.ascontiguousarray(corners)
+    return corners.view(_BOX_ITEM)[:, 0]
 
 
 def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: int) -> np.ndarray:
