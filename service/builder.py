@@ -435,9 +435,7 @@ class DeviceBuild:
         right = new_array((n_nodes,), _I32)
         np.add(left, 1, out=right)
         right[left < 0] = -1
-        node_min, node_max = new_array((n_nodes, 3), _F32), new_array((n_nodes, 3), _F32)
-        np.copyto(node_min, lo4[:, :3])
-        np.copyto(node_max, hi4[:, :3])
+        node_min, node_max = _xyz(lo4), _xyz(hi4)
         result = BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
                              first=first, count=count, prim_index=prim_index)
         root_area = self.root_area or 1.0  # unit areas: the root counts 1
@@ -454,6 +452,21 @@ class DeviceBuild:
                 "leaf_area_count_sum": float(totals[1]) / root_area,
             }
         return result
+
+
+#: The x, y, z of a float4 as one opaque 12-byte item.
+_XYZ = np.dtype((np.void, 12))
+
+
+def _xyz(float4s: np.ndarray) -> np.ndarray:
+    """The (N, 3) float32 x, y, z of (N, 4) float4 corners (a contiguous array), each corner
+    copied as one 12-byte item: numpy's copy of 3 of every 4 floats is ~2.5x slower
+    (igea_loop1: 12 -> 5 ms per array)."""
+    count = float4s.shape[0]
+    out = new_array((count, 3), _F32)
+    if count:
+        out.view(_XYZ)[:, 0] = np.ndarray((count,), _XYZ, float4s, 0, (16,))
+    return out
 
 
 @dataclass
