@@ -153,8 +153,11 @@ __kernel void place_subtrees(__global int *level, int n_small, int n_level_nodes
 }
 
 /* Move each subtree's descendants from scratch to their final slots (local l >= 1 goes to
- * offset + l - 1); the small node itself keeps its index and gets its child link and count. */
-__kernel void relocate_subtrees(__global const int *small_nodes, int n_small,
+ * offset + l - 1); the small node itself keeps its index and gets its child link and count.
+ * node_depth: every descendant's depth (the small node's is small_depth[k]; the host fills
+ * in the level nodes'), so the statistics need no walk over the tree. */
+__kernel void relocate_subtrees(__global const int *small_nodes,
+                                __global const int *small_depth, int n_small,
                                 __global const int *subtree_size,
                                 __global const int *subtree_offset,
                                 __global const float4 *t_lo, __global const float4 *t_hi,
@@ -162,7 +165,7 @@ __kernel void relocate_subtrees(__global const int *small_nodes, int n_small,
                                 __global const int *t_left,
                                 __global float4 *node_lo, __global float4 *node_hi,
                                 __global int *node_first, __global int *node_count,
-                                __global int *node_left) {
+                                __global int *node_left, __global int *node_depth) {
     int k = get_global_id(0);
     if (k >= n_small) return;
     int root = small_nodes[k];
@@ -171,10 +174,17 @@ __kernel void relocate_subtrees(__global const int *small_nodes, int n_small,
     int root_left = t_left[base];
     node_left[root] = root_left >= 0 ? shift + root_left : -1;
     node_count[root] = t_count[base];
+    if (root_left >= 0) {
+        node_depth[shift + root_left] = node_depth[shift + root_left + 1] = small_depth[k] + 1;
+    }
+    // Children get later local slots than their parent, so this pass in slot order has
+    // every parent's depth before it gives its children theirs.
     for (int l = 1; l <= subtree_size[k]; ++l) {
         int slot = base + l, dst = shift + l;
         node_lo[dst] = t_lo[slot]; node_hi[dst] = t_hi[slot];
         node_first[dst] = t_first[slot]; node_count[dst] = t_count[slot];
-        node_left[dst] = t_left[slot] >= 0 ? shift + t_left[slot] : -1;
+        int child = t_left[slot];
+        node_left[dst] = child >= 0 ? shift + child : -1;
+        if (child >= 0) node_depth[shift + child] = node_depth[shift + child + 1] = node_depth[dst] + 1;
     }
 }

@@ -227,6 +227,11 @@ class DeviceBuild:
         self.node_axis, self.node_plane = ints(capacity), ints(capacity)
         self.node_chunk_begin, self.node_chunk_end = ints(capacity), ints(capacity)
         self.node_n_left = ints(capacity)
+        #: Depths of the subtree nodes (relocate_subtrees); the level nodes' come from
+        #: ``level_ranges`` (a level's nodes are one index range).
+        self.node_depth = ints(capacity)
+        self.level_ranges: list[tuple[int, int, int]] = []
+        self.n_roots = n_roots
         self.node_odd = self.buffer(capacity)
         self.small_nodes, self.small_depth = ints(n_tri), ints(n_tri)
         self.level_host = np.array([0, 0, 0, 0, n_roots, 0, 0, 0], dtype=_I32)
@@ -337,6 +342,7 @@ class DeviceBuild:
             n_chunks = int(self.level_host[2])
             if end == begin:
                 break
+            self.level_ranges.append((begin, end, depth))
             if depth >= MAX_DEPTH:  # cannot happen: index splits end every branch before this
                 raise DeviceError("tree depth limit exceeded", device=self.device.name)
             method.split_level(end - begin, n_chunks, odd)
@@ -387,9 +393,10 @@ class DeviceBuild:
             self.method.finish()
             launch(kern.place_subtrees, queue, 1, self.level, ns, _I32(n_level_nodes),
                    subtree_size, subtree_offset)
-            launch(kern.relocate_subtrees, queue, n_small, self.small_nodes, ns, subtree_size,
-                   subtree_offset, t_lo, t_hi, t_first, t_count, t_left, self.node_lo,
-                   self.node_hi, self.node_first, self.node_count, self.node_left)
+            launch(kern.relocate_subtrees, queue, n_small, self.small_nodes, self.small_depth,
+                   ns, subtree_size, subtree_offset, t_lo, t_hi, t_first, t_count, t_left,
+                   self.node_lo, self.node_hi, self.node_first, self.node_count,
+                   self.node_left, self.node_depth)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             n_nodes = int(self.level_host[5])
         else:
@@ -422,6 +429,11 @@ class DeviceBuild:
         copies = [(lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
                   (first, self.node_first), (count, self.node_count),
                   (prim_index, self.index_buffer), *extra]
+        # One whole tree: its depths for the statistics (forests split their trees first).
+        depth = None
+        if self.forest is None and self.n_roots == 1:
+            depth = new_array((n_nodes,), _I32)
+            copies.append((depth, self.node_depth))
         if sums:
             copies.append((totals, partial))
         for host, dev in copies:
@@ -436,8 +448,11 @@ class DeviceBuild:
         np.add(left, 1, out=right)
         right[left < 0] = -1
         node_min, node_max = _xyz(lo4), _xyz(hi4)
+        if depth is not None:
+            for begin, end, level_depth in self.level_ranges:  # the subtrees' are in place
+                depth[begin:end] = level_depth
         result = BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
-                             first=first, count=count, prim_index=prim_index)
+                             first=first, count=count, prim_index=prim_index, depth=depth)
         root_area = self.root_area or 1.0  # unit areas: the root counts 1
         result.stats = {
             "build_seconds": t_end - self.t_start,

@@ -70,7 +70,7 @@ def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, obj
     """The float64 statistics (README, "Statistics") of a tree."""
     is_leaf = result.left < 0
     leaf_sizes = result.count[is_leaf].astype(np.int64)
-    depth = node_depths(result.left)
+    depth = result.depth if result.depth is not None else node_depths(result.left)
     leaf_depth = depth[is_leaf]
     return {
         **cost_statistics(result, options),

@@ -661,3 +661,25 @@ def test_statistics_left_for_later_are_the_same_statistics():
     timing = {"build_seconds", "phase_seconds"}
     assert {k: v for k, v in later.stats.items() if k not in timing} == {
         k: v for k, v in whole.stats.items() if k not in timing}
+
+
+@pytest.mark.parametrize("options", [
+    BuildOptions(),
+    BuildOptions(subtree_threshold=0),  # every node from the level loop
+    BuildOptions(subtree_threshold=4096, max_leaf_size=1),  # nearly all from subtrees
+    BuildOptions(method="sweep"),
+    BuildOptions(adaptive_bins=False, bins=4),
+])
+def test_device_depths_match_the_tree_walk(options):
+    """The builder's depths (level ranges + relocate_subtrees) against their numpy twin,
+    ``stats.node_depths``; the statistics use them instead of walking the tree."""
+    from clbvh.service.engine import build
+    from clbvh.service.stats import node_depths
+
+    rng = np.random.default_rng(21)
+    for triangles in (rng.random((20_000, 3, 3), dtype=np.float32),
+                      np.repeat(rng.random((1, 3, 3), dtype=np.float32), 3000, axis=0)):
+        result = build(triangles, options)
+        assert result.depth is not None and result.depth.dtype == np.int32
+        np.testing.assert_array_equal(result.depth, node_depths(result.left))
+        assert result.stats["max_depth"] == int(node_depths(result.left).max())

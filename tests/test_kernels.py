@@ -990,9 +990,11 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
     level = dev.buf(np.zeros(8, I32))
     dev.call(bins, "place_subtrees", 1, level=level, n_small=n_small,
              n_level_nodes=I32(n_level_nodes), subtree_size=size, subtree_offset=offset)
-    dev.call(bins, "relocate_subtrees", len(small), small_nodes=small_buf, n_small=n_small,
+    node_depth_buf = dev.buf(np.full(capacity, -7, I32))
+    dev.call(bins, "relocate_subtrees", len(small), small_nodes=small_buf,
+             small_depth=dev.buf(ints(depths)), n_small=n_small,
              subtree_size=size, subtree_offset=offset, **scratch, **nodes,
-             node_left=node_left_buf)
+             node_left=node_left_buf, node_depth=node_depth_buf)
     sizes = dev.read(size, np.zeros(len(small), I32))
     n_nodes = int(dev.read(level, np.zeros(8, I32))[5])
     assert n_nodes == n_level_nodes + sizes.sum()
@@ -1008,6 +1010,12 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
                        first=dev.read(nodes["node_first"], np.zeros(capacity, I32))[:n_nodes],
                        count=dev.read(nodes["node_count"], np.zeros(capacity, I32))[:n_nodes],
                        prim_index=dev.read(idx, np.zeros(n_tri, I32)))
+    # The descendants' depths (the host gives the level nodes theirs) against the tree
+    # walk, shifted by the depth the small nodes were said to have.
+    walked = node_depths(left)
+    shift = depths[0] - int(walked[small[0]])
+    got = dev.read(node_depth_buf, np.zeros(capacity, I32))[:n_nodes]
+    np.testing.assert_array_equal(got[n_level_nodes:], walked[n_level_nodes:] + shift)
     return SubtreeRun(tree, sizes, dev.read(pos_lo, np.zeros((n_tri, 4), F32))[:, :3],
                       dev.read(pos_hi, np.zeros((n_tri, 4), F32))[:, :3])
 
