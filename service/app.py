@@ -44,6 +44,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
+from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -741,21 +742,28 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
     arrays = loop.run_in_executor(None, writer.write_arrays, report)
     stats = loop.run_in_executor(None, statistics)
 
-    async def complete() -> None:
+    async def complete() -> tuple[memoryview, dict[str, Any]]:
         try:
             await arrays
             done = await stats
-            blob = writer.finish(done)  # statistics, trailer, checksum: microseconds
+            return writer.finish(done), done  # statistics, trailer, checksum: microseconds
         except Exception:  # logged here: a client that went away never awaits this
             log.exception("writing a blob or its statistics failed")
             raise
         finally:
             ready.put_nowait(None)
-        if tree_id is not None:
-            state.trees.put(topology, options, done, tree_id)
-        state.cache.put(keys, CacheEntry(blob, done, triangle_count, tree_id))
 
     completion = asyncio.ensure_future(complete())
+    # Its failure is logged in complete(); mark it seen, for a client that went away.
+    completion.add_done_callback(lambda task: task.cancelled() or task.exception())
+
+    async def keep() -> None:
+        """After the answer's last byte: the tree store (which copies the topology) and
+        the cache take the tree, off the answer's path."""
+        blob, done = await completion
+        if tree_id is not None:
+            await run_in_threadpool(state.trees.put, topology, options, done, tree_id)
+        state.cache.put(keys, CacheEntry(blob, done, triangle_count, tree_id))
 
     async def body() -> AsyncIterator[memoryview]:
         sent = 0
@@ -772,7 +780,8 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
         if sent < writer.total_length:
             yield writer.view[sent: writer.total_length]
 
-    response = StreamingResponse(body(), media_type=BVH_MEDIA_TYPE)
+    response = StreamingResponse(body(), media_type=BVH_MEDIA_TYPE,
+                                 background=BackgroundTask(keep))
     return _timed(response, timing, tree_id, "miss")
 
 

@@ -116,6 +116,13 @@ class Topology:
                    triangle_count=int(prim_index.shape[0] if triangle_count is None
                                       else triangle_count))
 
+    def detached(self) -> Topology:
+        """The same topology in arrays of its own (not views of a build's pooled buffers,
+        which go back to the host pool only when nothing refers to them)."""
+        return Topology(left=self.left.copy(), first=self.first.copy(),
+                        count=self.count.copy(), prim_index=self.prim_index.copy(),
+                        triangle_count=self.triangle_count, _plan=self._plan)
+
     @property
     def node_count(self) -> int:
         return int(self.left.shape[0])

@@ -85,6 +85,10 @@ class TreeStore:
         nbytes = topology.nbytes
         if not self.admits(nbytes):
             return None
+        # Copies, not the build's arrays: those are pooled host buffers (client/memory.py)
+        # that a tree kept for minutes would hold out of the pool, so every later build of
+        # that size would map and fault in fresh memory inside its device time.
+        topology = topology.detached()
         keep = {key: build_stats[key] for key in build_stats
                 if key not in ("phase_seconds", "levels")}
         tree = StoredTree(tree_id or new_tree_id(), topology, options, keep, nbytes,

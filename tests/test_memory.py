@@ -120,3 +120,29 @@ def test_host_arrays_have_the_asked_shape_and_type(shape, dtype) -> None:
     assert array.shape == shape and array.dtype == dtype and array.flags.c_contiguous
     array[...] = 7
     assert (array == 7).all()
+
+
+def test_the_tree_store_keeps_copies_so_the_build_buffers_go_back() -> None:
+    """A stored tree must not hold the build's pooled arrays for its lifetime (every later
+    build of that size would otherwise map fresh memory inside its device time)."""
+    from clbvh.service.options import BuildOptions
+    from clbvh.service.refit import Topology
+    from clbvh.service.store import TreeStore
+
+    pool = HostPool(1 << 30)
+    n = MIN_POOLED_BYTES  # int32 arrays of 4 MiB each
+    arrays = {}
+    for name in ("left", "first", "count", "prim_index"):
+        lease = pool.take(4 * n).view(np.int32)
+        lease[:] = np.arange(n, dtype=np.int32) % 1000 - (name == "left")
+        arrays[name] = lease
+    expected = {name: value.copy() for name, value in arrays.items()}
+    store = TreeStore(1 << 30, 600.0)
+    tree_id = store.put(Topology.of(arrays), BuildOptions(), {"sah_cost": 1.0})
+    del arrays, lease
+    gc.collect()
+    assert pool.free_bytes == 4 * size_class(4 * n)  # every build buffer is back
+    kept = store.get(tree_id)
+    assert kept is not None
+    for name, value in expected.items():
+        np.testing.assert_array_equal(getattr(kept.topology, name), value)
