@@ -614,7 +614,13 @@ def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | Non
     index_type = faces.dtype["indices"].base
     indices = new_array((face_count, 3), np.int32 if index_type.kind == "i" and
                      index_type.itemsize <= 4 else np.int64)
-    indices[...] = faces["indices"]
+    if index_type == indices.dtype and face_count:
+        # Each face's three indices as one item: ~2.5x faster than numpy's copy of the
+        # field's 3 ints from records of odd size (igea_loop1: 8 -> 3 ms).
+        item = np.dtype((np.void, 3 * index_type.itemsize))
+        indices.view(item)[:, 0] = faces["indices"].view(item)[:, 0]
+    else:
+        indices[...] = faces["indices"]
     return vertices, indices
 
 
