@@ -21,6 +21,7 @@ from ._base import (
     transport_error,
 )
 from .bvh import BVH
+from .transport import AsyncLargeReadTransport
 
 
 class AsyncClient:
@@ -47,7 +48,7 @@ class AsyncClient:
     ) -> None:
         self._core = ClientCore(base_url, api_key=api_key, retries=retries,
                                 check_tree=check_tree)
-        self._http = httpx.AsyncClient(transport=transport,
+        self._http = httpx.AsyncClient(transport=transport or AsyncLargeReadTransport(),
                                        **self._core.http_options(timeout, headers))
         #: Injectable for tests: how to wait between retries, and the clock that bounds them.
         self._sleep: Callable[[float], Awaitable[None]] = asyncio.sleep

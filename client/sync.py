@@ -20,6 +20,7 @@ from ._base import (
     transport_error,
 )
 from .bvh import BVH
+from .transport import LargeReadTransport
 
 
 class Client:
@@ -49,7 +50,8 @@ class Client:
     ) -> None:
         self._core = ClientCore(base_url, api_key=api_key, retries=retries,
                                 check_tree=check_tree)
-        self._http = httpx.Client(transport=transport, **self._core.http_options(timeout, headers))
+        self._http = httpx.Client(transport=transport or LargeReadTransport(),
+                                  **self._core.http_options(timeout, headers))
         #: Injectable for tests: how to wait between retries, and the clock that bounds them.
         self._sleep: Callable[[float], None] = time.sleep
         self._clock: Callable[[], float] = time.monotonic
