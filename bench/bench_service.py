@@ -250,9 +250,12 @@ class _TimedStream(httpx.SyncByteStream):
 
 
 def _make_transport() -> Any:
-    class TimedTransport(httpx.HTTPTransport):
-        """``httpx.HTTPTransport`` with a clock: when the request was handed over, when its
-        response headers arrived, when its body ended, and the timing headers."""
+    # The client's own default transport (imported here: after --code's path is set).
+    from clbvh.client.transport import LargeReadTransport
+
+    class TimedTransport(LargeReadTransport):
+        """The client's default transport with a clock: when the request was handed over,
+        when its response headers arrived, when its body ended, and the timing headers."""
 
         def __init__(self) -> None:
             super().__init__()
