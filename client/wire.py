@@ -743,7 +743,8 @@ def decode(
 
     records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
     # A contiguous copy of the link field: ``first`` is built in place from it.
-    link = np.array(records["right_or_first"], dtype=np.int32)
+    link = new_array((header.node_count,), np.int32)
+    link[...] = records["right_or_first"]
     interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
     prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
     if check_tree:
@@ -759,8 +760,14 @@ def decode(
                 f"{interior_nodes.shape[0]} interior nodes"
             )
 
-    right = np.where(leaf, np.int32(-1), link)
-    left = np.where(leaf, np.int32(-1), link - np.int32(1))
+    # right = link, -1 for leaves; left = right - 1, -1 for leaves (right - 1 + 1). Into
+    # pooled arrays, with no temporaries: about twice as fast as np.where.
+    right = new_array(link.shape, np.int32)
+    np.copyto(right, link)
+    np.copyto(right, np.int32(-1), where=leaf)
+    left = new_array(link.shape, np.int32)
+    np.subtract(right, np.int32(1), out=left)
+    np.add(left, leaf, out=left, casting="unsafe")
     first = link  # the leaves' firsts are already in place
     first[interior_nodes] = interior_first
     arrays = {
