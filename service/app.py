@@ -722,6 +722,14 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
     from .engine import finish_statistics
     from .refit import Topology
 
+    loop = asyncio.get_running_loop()
+
+    def statistics() -> dict[str, Any]:
+        finish_statistics(result, options)
+        return plain_json(result.stats)
+
+    # The statistics first: they take longest, and need nothing but the result.
+    stats = loop.run_in_executor(None, statistics)
     writer = await run_in_threadpool(functools.partial(
         BlobWriter, result.arrays(), None, triangle_count=triangle_count, check_tree=False))
     timing.lap("encode", "wire encode checks (the blob and its statistics are made as it "
@@ -729,18 +737,12 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
     topology = Topology.of(result, triangle_count)
     tree_id = new_tree_id() if state.trees.admits(topology.nbytes) else None
     timing.lap("store", "tree store")
-    loop = asyncio.get_running_loop()
     ready: asyncio.Queue[int | None] = asyncio.Queue()
 
     def report(end: int) -> None:  # in the writer's thread, or on the loop for the last
         loop.call_soon_threadsafe(ready.put_nowait, end)
 
-    def statistics() -> dict[str, Any]:
-        finish_statistics(result, options)
-        return plain_json(result.stats)
-
     arrays = loop.run_in_executor(None, writer.write_arrays, report)
-    stats = loop.run_in_executor(None, statistics)
 
     async def complete() -> tuple[memoryview, dict[str, Any]]:
         try:
