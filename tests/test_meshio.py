@@ -496,3 +496,77 @@ def test_raw_triangles_in_a_handed_over_buffer_are_used_in_place():
     dropped = load_triangles(bad, "raw", copy=False, drop_invalid=True)
     assert dropped.count == 29 and not np.shares_memory(dropped.array,
                                                           np.frombuffer(bad, np.uint8))
+
+
+# -- PlyStream: triangles gathered while a body arrives -----------------------------------
+
+def _streamed(data: bytes, chunk: int, max_triangles: int | None = None):
+    """Feed ``data`` to a PlyStream ``chunk`` bytes at a time, as the service does."""
+    from clbvh.service.meshio import PlyStream
+
+    buffer = memoryview(bytearray(len(data)))
+    stream = PlyStream(buffer, len(data), max_triangles)
+    for start in range(0, len(data), chunk):
+        end = min(start + chunk, len(data))
+        buffer[start:end] = data[start:end]
+        stream.feed(end)
+    return stream
+
+
+PLAIN = (["float", "float", "float"], ["list uchar int vertex_indices"])
+
+
+def _plain_ply(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    return _write_ply("binary_little_endian", [("float", "x"), ("float", "y"), ("float", "z")],
+                      ["list uchar int vertex_indices"], vertices, faces)
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64, 1000, 1 << 16, 1 << 30])
+def test_a_streamed_ply_gives_the_triangles_of_the_regular_parse(chunk: int) -> None:
+    rng = np.random.default_rng(9)
+    data = _plain_ply(rng.standard_normal((300, 3)), rng.integers(0, 300, (2000, 3)))
+    stream = _streamed(data, chunk)
+    result, expected = stream.result(), load_triangles(data, "ply")
+    assert result is not None and not stream.stopped
+    assert result.array.tobytes() == expected.array.tobytes()
+    assert (result.dropped, result.source_triangles, result.format, result.kept) == (
+        expected.dropped, expected.source_triangles, expected.format, expected.kept)
+
+
+def test_every_corpus_ply_streams_to_its_regular_triangles(corpus) -> None:
+    for path in sorted(corpus.glob("*.ply")):
+        data = path.read_bytes()
+        result = _streamed(data, 1 << 18).result()
+        assert result is not None, path.name
+        assert result.array.tobytes() == load_triangles(data, "ply").array.tobytes(), path.name
+
+
+def test_the_stream_stops_at_anything_but_the_plainest_valid_mesh() -> None:
+    """Then the regular parse runs: the same triangles, or the same error, by construction."""
+    rng = np.random.default_rng(10)
+    vertices, faces = rng.standard_normal((50, 3)), rng.integers(0, 50, (80, 3))
+    plain = _plain_ply(vertices, faces)
+    nan = vertices.copy()
+    nan[7, 1] = np.nan
+    out_of_range = faces.copy()
+    out_of_range[40, 2] = 50
+    cases = {
+        "big-endian": _write_ply("binary_big_endian", [("float", n) for n in "xyz"],
+                                 ["list uchar int vertex_indices"], vertices, faces),
+        "double coordinates": _write_ply("binary_little_endian", [("double", n) for n in "xyz"],
+                                         ["list uchar int vertex_indices"], vertices, faces),
+        "extra vertex property": _write_ply(
+            "binary_little_endian", [("float", "x"), ("float", "y"), ("float", "z"),
+                                     ("uchar", "red")], ["list uchar int vertex_indices"],
+            vertices, faces),
+        "a NaN vertex": _plain_ply(nan, faces),
+        "an index out of range": _plain_ply(vertices, out_of_range),
+        "quads": _plain_ply(vertices, rng.integers(0, 50, (80, 4))),
+        "not a PLY": b"solid cube\n" + bytes(5000),
+    }
+    for name, data in cases.items():
+        stream = _streamed(data, 100)
+        assert stream.result() is None and stream.stopped, name
+    assert _streamed(plain, 100, max_triangles=79).result() is None  # over the limit
+    truncated = _streamed(plain[:-5], 100)
+    assert truncated.result() is None  # the body never completed its layout
