@@ -378,7 +378,12 @@ def create_app(settings: Settings | None = None, *,
                 stream = PlyStream(buffer, length, settings.max_triangles)
             return stream
 
-        body = await _read_body(request, settings.max_body_bytes, body_hash, ply_stream)
+        try:
+            body = await _read_body(request, settings.max_body_bytes, body_hash, ply_stream)
+        except BaseException:
+            if stream is not None:
+                stream.close()
+            raise
         timing.body_complete("read", "read body")
         scene, answer = await _instanced(request, state, body, fmt, options, instancing,
                                          dedupe, as_json, timing)
@@ -388,6 +393,8 @@ def create_app(settings: Settings | None = None, *,
         key = response_cache.body_key(body_digest, fmt, options) if body_digest else None
         cached = state.cache.get(key, "body")
         if cached is not None:
+            if stream is not None:
+                stream.close()  # nothing to parse
             timing.lap("cache", "cache lookup")
             return await _answer(request, state, cached, as_json, "hit", timing)
         try:

@@ -668,6 +668,9 @@ class PlyStream:
     same triangles, or names the problem), so it never decides what a mesh is.
     """
 
+    #: New bytes the worker waits for before it gathers again (a few ms of upload).
+    BATCH_BYTES = 1 << 20
+
     def __init__(self, buffer: memoryview, length: int, max_triangles: int | None) -> None:
         self._buffer, self._length, self._max_triangles = buffer, length, max_triangles
         self._layout: _PlyLayout | None = None
@@ -676,15 +679,44 @@ class PlyStream:
         self._out: np.ndarray | None = None
         self._gathered = 0
         self.stopped = False
+        # The gathering runs on a thread of its own (numpy releases the GIL), not where the
+        # body is received: there it would hold up the reading of the socket.
+        self._received = 0
+        self._closed = False
+        self._wake = threading.Condition()
+        self._worker = threading.Thread(target=self._work, name="clbvh-ply-stream",
+                                        daemon=True)
+        self._worker.start()
 
     def feed(self, received: int) -> None:
-        """Bytes ``[0, received)`` of the body are in: gather every face they complete."""
-        if self.stopped:
-            return
-        try:
-            self._advance(received)
-        except Exception:  # whatever it is, the regular parse will say it properly
-            self.stopped = True
+        """Bytes ``[0, received)`` of the body are in (cheap: the worker gathers)."""
+        with self._wake:
+            self._received = received
+            if received >= self._length or received - self._seen >= self.BATCH_BYTES:
+                self._wake.notify()
+
+    def close(self) -> None:
+        """No more bytes will come (the body ended early or failed): stop the worker."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+
+    _seen = 0  # bytes the worker has looked at
+
+    def _work(self) -> None:
+        while True:
+            with self._wake:
+                while not self._closed and self._received < self._length and (
+                        self._received - self._seen < self.BATCH_BYTES):
+                    self._wake.wait(1.0)
+                received, closed = self._received, self._closed
+            self._seen = received
+            try:
+                self._advance(received)
+            except Exception:  # whatever it is, the regular parse will say it properly
+                self.stopped = True
+            if self.stopped or closed or received >= self._length:
+                return
 
     def _advance(self, received: int) -> None:
         data = self._buffer
@@ -744,7 +776,9 @@ class PlyStream:
         self._gathered = done
 
     def result(self) -> Triangles | None:
-        """The triangles, as ``load_triangles`` gives them, if the stream gathered them all."""
+        """The triangles, as ``load_triangles`` gives them, if the stream gathered them all
+        (waits for the worker's last batch)."""
+        self._worker.join()
         if self.stopped or self._layout is None or self._out is None \
                 or self._gathered != self._layout.face_count:
             return None

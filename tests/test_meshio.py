@@ -570,3 +570,16 @@ def test_the_stream_stops_at_anything_but_the_plainest_valid_mesh() -> None:
     assert _streamed(plain, 100, max_triangles=79).result() is None  # over the limit
     truncated = _streamed(plain[:-5], 100)
     assert truncated.result() is None  # the body never completed its layout
+
+
+def test_a_stream_closed_early_gives_nothing_and_its_worker_ends() -> None:
+    from clbvh.service.meshio import PlyStream
+
+    rng = np.random.default_rng(11)
+    data = _plain_ply(rng.standard_normal((3000, 3)), rng.integers(0, 3000, (200_000, 3)))
+    buffer = memoryview(bytearray(data))
+    stream = PlyStream(buffer, len(data), None)
+    stream.feed(len(data) // 2)  # the client went away halfway
+    stream.close()
+    assert stream.result() is None  # result() joins the worker: it has ended
+    assert not stream._worker.is_alive()
