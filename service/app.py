@@ -52,7 +52,7 @@ from . import cache as response_cache
 from .cache import CacheEntry, ResponseCache, ReuseCollector
 from .device import Device
 from .errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
-from .meshio import PlyStream, load_triangles, normalize_format
+from .meshio import load_triangles, normalize_format
 from .metrics import Metrics
 from .options import BuildOptions, resolve_options
 from .scheduler import Busy, Cancelled, Scheduler
@@ -94,9 +94,6 @@ INLINE_TRIANGLES = 8192
 #: puts them last): the client receives the records meanwhile, instead of waiting for the
 #: statistics (~60 ms) and the whole blob (60 MB, ~50 ms) for 1M triangles.
 STREAM_TRIANGLES = 65536
-#: Binary PLY bodies at least this large are gathered into triangles while they arrive
-#: (``meshio.PlyStream``); smaller ones parse in a few milliseconds after.
-STREAM_PLY_BYTES = 1 << 20
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
                  "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
@@ -369,21 +366,7 @@ def create_app(settings: Settings | None = None, *,
         # is answered as soon as it has arrived, before parsing (service/cache.py).
         timing = Timing()
         body_hash = response_cache.hasher() if state.cache.enabled else None
-        # A large binary PLY is gathered into triangles while it arrives (meshio.PlyStream).
-        stream: PlyStream | None = None
-
-        def ply_stream(buffer: memoryview, length: int) -> PlyStream | None:
-            nonlocal stream
-            if fmt == "ply" and length >= STREAM_PLY_BYTES:
-                stream = PlyStream(buffer, length, settings.max_triangles)
-            return stream
-
-        try:
-            body = await _read_body(request, settings.max_body_bytes, body_hash, ply_stream)
-        except BaseException:
-            if stream is not None:
-                stream.close()
-            raise
+        body = await _read_body(request, settings.max_body_bytes, body_hash)
         timing.body_complete("read", "read body")
         scene, answer = await _instanced(request, state, body, fmt, options, instancing,
                                          dedupe, as_json, timing)
@@ -393,8 +376,6 @@ def create_app(settings: Settings | None = None, *,
         key = response_cache.body_key(body_digest, fmt, options) if body_digest else None
         cached = state.cache.get(key, "body")
         if cached is not None:
-            if stream is not None:
-                stream.close()  # nothing to parse
             timing.lap("cache", "cache lookup")
             return await _answer(request, state, cached, as_json, "hit", timing)
         try:
@@ -402,10 +383,7 @@ def create_app(settings: Settings | None = None, *,
             parse_args = (source, fmt)
             parse_options = {"drop_invalid": options.drop_invalid,
                              "max_triangles": settings.max_triangles, "copy": False}
-            streamed = stream.result() if stream is not None and scene is None else None
-            if streamed is not None:  # gathered during the upload: nothing left to parse
-                triangles = streamed
-            elif scene is None and inline_parse(body, fmt):  # a thread hop costs more
+            if scene is None and inline_parse(body, fmt):  # a thread hop costs more
                 triangles = load_triangles(*parse_args, **parse_options)
             else:
                 triangles = await run_in_threadpool(
@@ -416,7 +394,6 @@ def create_app(settings: Settings | None = None, *,
             log.exception("mesh parsing raised an unexpected error")
             raise InternalError(f"unexpected error while reading the mesh: {exc}") from exc
         del body, source, parse_args
-        stream = None  # its view of the body goes with it
         timing.lap("parse", "parse + validate")
         request.state.triangles = triangles.count
         triangles_key = None
@@ -565,13 +542,10 @@ def _request_format(request: Request, given: str | None) -> str | None:
         f"{TRIANGLES_MEDIA_TYPE}", content_type=content_type)
 
 
-async def _read_body(request: Request, limit: int, hasher: Any = None,
-                     watcher: Callable[[memoryview, int], Any] | None = None
-                     ) -> bytes | memoryview:
+async def _read_body(request: Request, limit: int,
+                     hasher: Any = None) -> bytes | memoryview:
     """The body, refused with 413 as soon as it passes ``limit`` (never held whole first).
     ``hasher`` (a hashlib object), if given, is updated with every chunk as it arrives.
-    ``watcher(buffer, length)``, for a body of known length: what to tell (``.feed(n)``)
-    whenever bytes ``[0, n)`` of ``buffer`` are in, or None.
 
     With a ``Content-Length`` the chunks are written straight into one buffer of that
     size (``wire.new_buffer``; no list of chunks joined at the end): a writable ``memoryview``
@@ -592,7 +566,6 @@ async def _read_body(request: Request, limit: int, hasher: Any = None,
         from clbvh.client.wire import new_buffer
 
         buffer = new_buffer(length)
-        watch = watcher(buffer, length) if watcher is not None else None
         received = 0
         async for chunk in request.stream():
             size = len(chunk)
@@ -603,8 +576,6 @@ async def _read_body(request: Request, limit: int, hasher: Any = None,
             received += size
             if hasher is not None and size:
                 hasher.update(chunk)
-            if watch is not None:
-                watch.feed(received)
         return buffer[:received]
     chunks: list[bytes] = []
     received = 0

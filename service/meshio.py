@@ -543,26 +543,17 @@ _PLY_TYPES = {
 }
 
 
-@dataclass(frozen=True)
-class _PlyLayout:
-    """Where a binary PLY of the common layout keeps its vertices and faces."""
+def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(vertices, faces)`` of a binary PLY of the common layout, read as numpy views of
+    ``data``; None for any other PLY (trimesh reads those).
 
-    names: list[str]  # vertex property names, in record order
-    order: str  # "<" or ">"
-    vertex_type: np.dtype
-    face_type: np.dtype
-    vertex_count: int
-    face_count: int
-    offset: int  # first byte of the vertex records
-
-    @property
-    def faces_offset(self) -> int:
-        return self.offset + self.vertex_count * self.vertex_type.itemsize
-
-
-def _ply_layout(data: bytes | memoryview, length: int) -> _PlyLayout | None:
-    """The layout of a binary PLY of ``length`` bytes whose header is in ``data`` (all of
-    the file, or its beginning); None for any layout :func:`_binary_ply` leaves to trimesh."""
+    The layout: a ``vertex`` element of scalar properties among them ``x``, ``y``, ``z``,
+    then a ``face`` element whose one list is its vertex indices, every face a triangle,
+    and nothing after the faces. These are the triangles trimesh reads from such a file
+    (``process=False``: the file's vertices and faces as they are), at a fraction of the
+    cost; every other file (ASCII, polygons, other elements or lists, trailing bytes) takes
+    the trimesh path. Call after :func:`_check_ply_header`.
+    """
     header = _ply_header(data)
     if header is None:
         return None
@@ -605,28 +596,8 @@ def _ply_layout(data: bytes | memoryview, length: int) -> _PlyLayout | None:
         face_type = np.dtype(fields)
     except (TypeError, ValueError):  # e.g. a property named twice
         return None
-    if length - offset != vertex_count * vertex_type.itemsize + face_count * face_type.itemsize:
+    if len(data) - offset != vertex_count * vertex_type.itemsize + face_count * face_type.itemsize:
         return None  # polygons, or bytes after the faces
-    return _PlyLayout(names, order, vertex_type, face_type, vertex_count, face_count, offset)
-
-
-def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(vertices, faces)`` of a binary PLY of the common layout, read as numpy views of
-    ``data``; None for any other PLY (trimesh reads those).
-
-    The layout: a ``vertex`` element of scalar properties among them ``x``, ``y``, ``z``,
-    then a ``face`` element whose one list is its vertex indices, every face a triangle,
-    and nothing after the faces. These are the triangles trimesh reads from such a file
-    (``process=False``: the file's vertices and faces as they are), at a fraction of the
-    cost; every other file (ASCII, polygons, other elements or lists, trailing bytes) takes
-    the trimesh path. Call after :func:`_check_ply_header`.
-    """
-    layout = _ply_layout(data, len(data))
-    if layout is None:
-        return None
-    names, order, offset = layout.names, layout.order, layout.offset
-    vertex_type, face_type = layout.vertex_type, layout.face_type
-    vertex_count, face_count = layout.vertex_count, layout.face_count
     records = np.frombuffer(data, vertex_type, vertex_count, offset)
     faces = np.frombuffer(data, face_type, face_count, offset + records.nbytes)
     if face_count and not (faces["count"] == 3).all():
@@ -651,139 +622,6 @@ def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | Non
     else:
         indices[...] = faces["indices"]
     return vertices, indices
-
-
-class PlyStream:
-    """The triangles of a binary PLY body, gathered while the body arrives.
-
-    Why: parsing a 1M-triangle PLY after its upload costs ~15–25 ms that the upload could
-    hide. The vertices come before the faces in the file, so once they are in, every face
-    that arrives can be gathered at once. :meth:`feed` is told how much of the body is in;
-    :meth:`result` gives the triangles when the whole body has gone through.
-
-    Only the plainest case: the layout ``_binary_ply`` reads, with little-endian float32
-    ``x y z`` vertices and triangles of little-endian int32 indices, every coordinate valid
-    and every index in range, and at most ``max_triangles`` faces. At anything else the
-    stream stops, :meth:`result` is None, and the body is parsed as usual (which gives the
-    same triangles, or names the problem), so it never decides what a mesh is.
-    """
-
-    #: New bytes the worker waits for before it gathers again (a few ms of upload).
-    BATCH_BYTES = 1 << 20
-
-    def __init__(self, buffer: memoryview, length: int, max_triangles: int | None) -> None:
-        self._buffer, self._length, self._max_triangles = buffer, length, max_triangles
-        self._layout: _PlyLayout | None = None
-        self._items: np.ndarray | None = None  # vertices as 12-byte items, once all are in
-        self._faces: np.ndarray | None = None  # the face records (a view of the buffer)
-        self._out: np.ndarray | None = None
-        self._gathered = 0
-        self.stopped = False
-        # The gathering runs on a thread of its own (numpy releases the GIL), not where the
-        # body is received: there it would hold up the reading of the socket.
-        self._received = 0
-        self._closed = False
-        self._wake = threading.Condition()
-        self._worker = threading.Thread(target=self._work, name="clbvh-ply-stream",
-                                        daemon=True)
-        self._worker.start()
-
-    def feed(self, received: int) -> None:
-        """Bytes ``[0, received)`` of the body are in (cheap: the worker gathers)."""
-        with self._wake:
-            self._received = received
-            if received >= self._length or received - self._seen >= self.BATCH_BYTES:
-                self._wake.notify()
-
-    def close(self) -> None:
-        """No more bytes will come (the body ended early or failed): stop the worker."""
-        with self._wake:
-            self._closed = True
-            self._wake.notify()
-
-    _seen = 0  # bytes the worker has looked at
-
-    def _work(self) -> None:
-        while True:
-            with self._wake:
-                while not self._closed and self._received < self._length and (
-                        self._received - self._seen < self.BATCH_BYTES):
-                    self._wake.wait(1.0)
-                received, closed = self._received, self._closed
-            self._seen = received
-            try:
-                self._advance(received)
-            except Exception:  # whatever it is, the regular parse will say it properly
-                self.stopped = True
-            if self.stopped or closed or received >= self._length:
-                return
-
-    def _advance(self, received: int) -> None:
-        data = self._buffer
-        if self._layout is None:
-            head = bytes(data[:min(received, _MAX_PLY_HEADER + 64)])
-            end = head.find(b"end_header")
-            if not head.startswith(b"ply"[:len(head)]) or (
-                    (end < 0 or head.find(b"\n", end) < 0)  # the header is not all in yet
-                    and received >= min(self._length, _MAX_PLY_HEADER + 64)):
-                self.stopped = True
-                return
-            if end < 0 or head.find(b"\n", end) < 0:
-                return
-            layout = _ply_layout(data[:received], self._length)
-            if layout is None:  # a header that is in, but not of this layout
-                self.stopped = True
-                return
-            index = layout.face_type.fields["indices"][0].base if layout.face_type.names \
-                and "indices" in layout.face_type.names else None
-            plain = (layout.names == ["x", "y", "z"] and layout.order == "<"
-                     and all(layout.vertex_type[n] == np.dtype("<f4") for n in layout.names)
-                     and layout.face_type.names == ("count", "indices")
-                     and index == np.dtype("<i4")
-                     and (self._max_triangles is None
-                          or layout.face_count <= self._max_triangles))
-            if not plain:
-                self.stopped = True
-                return
-            self._layout = layout
-        layout = self._layout
-        if self._items is None:
-            if received < layout.faces_offset:
-                return
-            vertices = np.frombuffer(data, np.float32, 3 * layout.vertex_count,
-                                     layout.offset).reshape(-1, 3)
-            if any(mask is not None for mask in _coordinate_masks(vertices)):
-                self.stopped = True  # bad coordinates: refused or dropped by the regular path
-                return
-            self._items = vertices.view(np.dtype((np.void, 12))).reshape(-1)
-            self._faces = np.frombuffer(data, layout.face_type, layout.face_count,
-                                        layout.faces_offset)
-            self._out = new_array((layout.face_count, 3), self._items.dtype)
-        assert self._faces is not None and self._out is not None
-        done = min((received - layout.faces_offset) // layout.face_type.itemsize,
-                   layout.face_count)
-        if done <= self._gathered:
-            return
-        part = self._faces[self._gathered:done]
-        indices = np.empty((done - self._gathered, 3), np.int32)
-        indices.view(np.dtype((np.void, 12)))[:, 0] = part["indices"].view(
-            np.dtype((np.void, 12)))[:, 0]
-        if not (part["count"] == 3).all() or indices.min() < 0 \
-                or indices.max() >= layout.vertex_count:
-            self.stopped = True
-            return
-        np.take(self._items, indices, out=self._out[self._gathered:done], mode="clip")
-        self._gathered = done
-
-    def result(self) -> Triangles | None:
-        """The triangles, as ``load_triangles`` gives them, if the stream gathered them all
-        (waits for the worker's last batch)."""
-        self._worker.join()
-        if self.stopped or self._layout is None or self._out is None \
-                or self._gathered != self._layout.face_count:
-            return None
-        return Triangles(self._out.view(np.float32).reshape(-1, 3, 3), 0,
-                         self._layout.face_count, "ply")
 
 
 def _check_off_header(data: bytes, max_triangles: int | None) -> None:
