@@ -258,6 +258,20 @@ def _bad_ply_index() -> bytes:
             b"end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n3 0 1 7\n")
 
 
+def _big_bad_ply(problem: str) -> bytes:
+    """A binary PLY over 1 MiB (the numpy reader's layout) with one bad face: the answer
+    must name it as for a small one."""
+    data = bytearray(_ply_bytes(random_soup(40_000, seed=5)))
+    assert len(data) > 1 << 20 and data.startswith(b"ply")
+    faces_at = data.index(b"end_header\n") + 11 + 12 * 3 * 40_000
+    if problem == "index":  # face 31 names vertex 120000, one past the last
+        data[faces_at + 13 * 31 + 1: faces_at + 13 * 31 + 5] = np.int32(120_000).tobytes()
+    else:  # a NaN y of triangle 17's second corner
+        vertex_at = data.index(b"end_header\n") + 11 + 12 * (3 * 17 + 1) + 4
+        data[vertex_at: vertex_at + 4] = np.float32(np.nan).tobytes()
+    return bytes(data)
+
+
 def _nan_triangles() -> bytes:
     triangles = random_soup(20, seed=3)
     triangles[[4, 9], 1, 2] = np.nan
@@ -282,6 +296,10 @@ BAD_INPUTS = [
      {"triangles": [4, 9], "count": 2}),
     ("index", {"format": "ply"}, OCTET, _bad_ply_index(), 400, "index_out_of_range",
      "do not exist", {"triangles": [1]}),
+    ("index-big-ply", {"format": "ply"}, OCTET, _big_bad_ply("index"), 400,
+     "index_out_of_range", "do not exist", {"triangles": [31]}),
+    ("nan-big-ply", {"format": "ply"}, OCTET, _big_bad_ply("nan"), 400,
+     "non_finite_coordinates", "NaN", {"triangles": [17], "count": 1}),
     ("empty-mesh", {"format": "ply"}, OCTET,
      b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
      b"property float z\nelement face 0\nproperty list uchar int vertex_indices\n"
