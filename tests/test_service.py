@@ -202,6 +202,15 @@ def test_build_equals_local_engine_byte_for_byte(client: Client, tmp_path: Path,
     _assert_same_tree(from_array, reference)
 
 
+def test_a_large_ply_file_equals_the_local_build(client: Client, tmp_path: Path) -> None:
+    """Over 1 MiB: the numpy PLY reader, the streamed answer, the pooled buffers."""
+    triangles = random_soup(40_000, seed=12)
+    path = tmp_path / "big.ply"
+    path.write_bytes(_ply_bytes(triangles))
+    assert path.stat().st_size >= 1 << 20
+    _assert_same_tree(client.build(path), _local(triangles))
+
+
 def _server_timing(response: httpx.Response) -> dict[str, float]:
     """``Server-Timing`` as {name: milliseconds}, every span described."""
     spans = {}
