@@ -423,16 +423,16 @@ class BlobWriter:
         each range passed to ``_final`` as it is done (prim_index is left to the caller)."""
         layout = self.layout
         node_count, interior_count, _, _ = self._counts
-        # Each record field as a strided view of the buffer, and each box as one 12-byte
-        # item: copying whole boxes is about twice as fast as numpy's field-wise copy of
-        # 3 floats (igea_loop1's 1.6M records: 14 instead of 25 ms).
+        # Each record field as a strided view of the buffer, and each corner as one 12-byte
+        # item (``row_items``): igea_loop1's 1.6M records in 14 instead of 25 ms.
         def field(offset: int, dtype: np.dtype) -> np.ndarray:
             return np.ndarray((node_count,), dtype, buffer, layout.nodes_offset + offset,
                               (NODE_DTYPE.itemsize,))
 
-        box_min, box_max = field(0, _BOX_ITEM), field(12, _BOX_ITEM)
+        item = np.dtype((np.void, 12))
+        box_min, box_max = field(0, item), field(12, item)
         link, count = field(24, np.dtype("<i4")), field(28, np.dtype("<i4"))
-        mins, maxs = _box_items(self._node_min), _box_items(self._node_max)
+        mins, maxs = row_items(self._node_min), row_items(self._node_max)
         for a in range(0, node_count, self.chunk_nodes):
             b = min(a + self.chunk_nodes, node_count)
             box_min[a:b] = mins[a:b]
@@ -471,16 +471,15 @@ class BlobWriter:
         return self.view.toreadonly()
 
 
-#: A box corner (3 × f32) as one opaque item, for copies of whole corners.
-_BOX_ITEM = np.dtype((np.void, 12))
-
-
-def _box_items(corners: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 corners as N 12-byte items (a view when each corner is contiguous,
-    as the engine's arrays and decoded records are)."""
-    if corners.strides[1] != 4:
-        corners = np.ascontiguousarray(corners)
-    return corners.view(_BOX_ITEM)[:, 0]
+def row_items(rows: np.ndarray) -> np.ndarray:
+    """(N, 3) rows of 4-byte values (float32 corners, int32 faces) as N opaque 12-byte
+    items: a view, strided like the rows, for copies of whole rows. numpy copies an item in
+    one move but a row of 3 values one by one, so whole-row copies between differently
+    strided arrays (records, float4s, file records) run about 2.5x faster this way. Rows
+    whose 3 values are not adjacent are made so first."""
+    if rows.strides[1] != rows.itemsize:
+        rows = np.ascontiguousarray(rows)
+    return rows.view(np.dtype((np.void, 3 * rows.itemsize)))[:, 0]
 
 
 def _section(buffer: bytearray | memoryview, dtype: str, length: int, offset: int) -> np.ndarray:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyopencl as cl
-from clbvh.client.wire import new_array
+from clbvh.client.wire import new_array, row_items
 
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
@@ -469,18 +469,12 @@ class DeviceBuild:
         return result
 
 
-#: The x, y, z of a float4 as one opaque 12-byte item.
-_XYZ = np.dtype((np.void, 12))
-
-
 def _xyz(float4s: np.ndarray) -> np.ndarray:
-    """The (N, 3) float32 x, y, z of (N, 4) float4 corners (a contiguous array), each corner
-    copied as one 12-byte item: numpy's copy of 3 of every 4 floats is ~2.5x slower
-    (igea_loop1: 12 -> 5 ms per array)."""
-    count = float4s.shape[0]
-    out = new_array((count, 3), _F32)
-    if count:
-        out.view(_XYZ)[:, 0] = np.ndarray((count,), _XYZ, float4s, 0, (16,))
+    """The (N, 3) float32 x, y, z of (N, 4) float4 corners, copied as whole 12-byte items
+    (``wire.row_items``; igea_loop1: 12 -> 5 ms per array)."""
+    out = new_array((float4s.shape[0], 3), _F32)
+    if out.shape[0]:
+        row_items(out)[:] = row_items(float4s[:, :3])
     return out
 
 

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from clbvh.client.wire import new_array
+from clbvh.client.wire import new_array, row_items
 
 from .errors import (
     CoordinateOutOfRange,
@@ -614,11 +614,10 @@ def _binary_ply(data: bytes | memoryview) -> tuple[np.ndarray, np.ndarray] | Non
     index_type = faces.dtype["indices"].base
     indices = new_array((face_count, 3), np.int32 if index_type.kind == "i" and
                      index_type.itemsize <= 4 else np.int64)
-    if index_type == indices.dtype and face_count:
-        # Each face's three indices as one item: ~2.5x faster than numpy's copy of the
-        # field's 3 ints from records of odd size (igea_loop1: 8 -> 3 ms).
-        item = np.dtype((np.void, 3 * index_type.itemsize))
-        indices.view(item)[:, 0] = faces["indices"].view(item)[:, 0]
+    if index_type == indices.dtype and index_type.itemsize == 4 and face_count:
+        # Each face's three indices as one item (wire.row_items): from records of odd size
+        # ~2.5x faster than numpy's copy of the field (igea_loop1: 8 -> 3 ms).
+        row_items(indices)[:] = row_items(faces["indices"])
     else:
         indices[...] = faces["indices"]
     return vertices, indices
@@ -727,7 +726,7 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
         nonfinite is None and out_of_range is None) else _safe_float32(vertices))
     # Each vertex as one 12-byte item: a gather of items is ~2.5x faster than
     # ``vertices32[faces]``'s gather of rows (the same bytes).
-    items = vertices32.view(np.dtype((np.void, 12))).reshape(-1)
+    items = row_items(vertices32)
 
     def gather(keep: np.ndarray | None) -> np.ndarray:
         chosen = faces if keep is None else faces[keep]
