@@ -11,7 +11,6 @@ import functools
 import os
 import random
 import time
-import zlib
 from collections.abc import AsyncIterator, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 
 from . import wire
 from .bvh import BVH
+from .checksum import crc32
 from .errors import (
     MESH_ERROR_KINDS,
     OPTION_ERROR_KIND,
@@ -361,7 +361,7 @@ class BlobSink:
         self.buffer[start:end] = chunk
         self.received = end
         if crc_end > self._crc_end:
-            self.crc = zlib.crc32(self.buffer[self._crc_end:crc_end], self.crc)
+            self.crc = crc32(self.buffer[self._crc_end:crc_end], self.crc)
             self._crc_end = crc_end
 
     def _reserve(self, chunk: bytes, end: int) -> bool:

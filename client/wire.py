@@ -34,12 +34,12 @@ from __future__ import annotations
 
 import json
 import struct
-import zlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
+from .checksum import crc32
 from .errors import FormatError
 from .memory import host_array, host_buffer
 
@@ -354,7 +354,7 @@ class BlobWriter:
     def _final(self, start: int, end: int) -> None:
         """Bytes ``[start, end)`` are written: into the checksum, and tell the sender."""
         assert self.view is not None
-        self._crc = zlib.crc32(self.view[start:end], self._crc)
+        self._crc = crc32(self.view[start:end], self._crc)
         if self._progress is not None:
             self._progress(end)
 
@@ -498,7 +498,7 @@ def _check_checksum(view: memoryview, checksum_offset: int,
     """The CRC-32 stored in the last 4 bytes must be that of every byte before them
     (``computed``: that CRC, when the caller has it already)."""
     stored = int.from_bytes(bytes(view[checksum_offset:]), "little")
-    actual = zlib.crc32(view[:checksum_offset]) if computed is None else computed
+    actual = crc32(view[:checksum_offset]) if computed is None else computed
     if stored != actual:
         raise FormatError(
             f"checksum mismatch (stored {stored:08x}, computed {actual:08x}): corrupted"
@@ -1050,7 +1050,7 @@ def encode_instanced(
         end = offset + len(blob)
     checksum = 0
     for part in parts:
-        checksum = zlib.crc32(part, checksum)
+        checksum = crc32(part, checksum)
     out = b"".join([*parts, struct.pack("<I", checksum)])
     if len(out) != layout.total_length:  # pragma: no cover - guards instanced_layout
         raise AssertionError("instanced_layout disagrees with the encoder")
