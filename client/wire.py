@@ -271,8 +271,9 @@ def encode_buffer(
 class BlobWriter:
     """One blob, written in steps so that it can be sent while it is written.
 
-    The constructor checks the arrays (as :func:`encode` does; :class:`FormatError` if they
-    are not a bvh2 tree) and fixes the layout of the arrays. The buffer (``new_buffer``) is
+    The constructor fixes the layout of the arrays; :meth:`check` checks them (as
+    :func:`encode` does; :class:`FormatError` if they are not a bvh2 tree), and writing
+    calls it before any byte is final. The buffer (``new_buffer``) is
     filled front to back, a range of ``chunk_nodes`` node records at a time, the checksum
     computed on the way, and ``progress(end)`` is called whenever bytes ``[0, end)`` are
     final (``view`` is the buffer by then), so a sender can pass them on at once;
@@ -316,28 +317,19 @@ class BlobWriter:
             if not 0 <= value <= _INT32_MAX:
                 raise FormatError(f"{label} count {value} does not fit the format (int32)")
 
-        leaf = left == -1
-        interior = ~leaf
-        _fail_at(leaf & (right != -1), "is a leaf (left = -1) but right != -1")
-        _fail_at(leaf & (count < 1), "is a leaf but its count is < 1")
-        _fail_at(interior & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
-        _fail_at(interior & (count != 0), "is interior but its count is not 0")
-
+        self._left, self._right, self._first, self._count = left, right, first, count
+        self._prim_index = prim_index
+        self._check_tree = check_tree
         self._link: np.ndarray | None = None
         self._interior_first: np.ndarray | None = None
-        if check_tree:
-            self._link = np.where(leaf, first, right)
-            self._interior_first = np.compress(interior, first)
-            _check_tree(self._link, count, self._interior_first, prim_index, triangle_count)
-        self._leaf, self._interior = leaf, interior
-        self._right, self._first, self._count = right, first, count
-        self._prim_index = prim_index
+        self._leaf = self._interior = left  # the masks, made by ``check``
+        self._checked = False
         self.version = version
         if version == 1 and stats is None:
             raise ValueError("version 1 puts the statistics first: pass them here")
         self._stats = None if stats is None else encode_stats(stats)
-        self._counts = (node_count, int(np.count_nonzero(interior)), prim_count,
-                        triangle_count)
+        # A bvh2 tree of N nodes has (N - 1) / 2 interior ones (``check`` makes sure).
+        self._counts = (node_count, (node_count - 1) // 2, prim_count, triangle_count)
         stats_length = 0 if self._stats is None else len(self._stats)
         self.layout = section_layout(node_count, self._counts[1], prim_count, stats_length,
                                      version)
@@ -350,6 +342,32 @@ class BlobWriter:
         self.view: memoryview | None = None
         self._crc = 0
         self._progress: Callable[[int], None] | None = None
+
+    def check(self) -> None:
+        """Raise :class:`FormatError` unless the arrays are a bvh2 tree (with
+        ``check_tree``, every invariant a traversal relies on). Writing checks first, before
+        any byte is final; a service calls it before the answer when it can afford to."""
+        if self._checked:
+            return
+        left, right, first, count = self._left, self._right, self._first, self._count
+        node_count, interior_count = self._counts[:2]
+        leaf = left == -1
+        interior = ~leaf
+        found = int(np.count_nonzero(interior))
+        if found != interior_count or node_count % 2 == 0:
+            raise FormatError(f"{node_count} nodes with {found} interior nodes is not a "
+                              "binary tree (N must be 2·I + 1)")
+        _fail_at(leaf & (right != -1), "is a leaf (left = -1) but right != -1")
+        _fail_at(leaf & (count < 1), "is a leaf but its count is < 1")
+        _fail_at(interior & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
+        _fail_at(interior & (count != 0), "is interior but its count is not 0")
+        if self._check_tree:
+            self._link = np.where(leaf, first, right)
+            self._interior_first = np.compress(interior, first)
+            _check_tree(self._link, count, self._interior_first, self._prim_index,
+                        self._counts[3])
+        self._leaf, self._interior = leaf, interior
+        self._checked = True
 
     def _final(self, start: int, end: int) -> None:
         """Bytes ``[start, end)`` are written: into the checksum, and tell the sender."""
@@ -371,6 +389,7 @@ class BlobWriter:
         """Version 2: the header and the arrays, bytes ``[0, layout.arrays_end)``."""
         if self.version != 2:
             raise ValueError("only version 2 writes its arrays before its statistics")
+        self.check()
         layout = self.layout
         room = (self.total_length if self.total_length is not None
                 else _align(layout.arrays_end) + _STATS_ROOM + TRAILER_SIZE)
@@ -454,6 +473,7 @@ class BlobWriter:
     def _write_v1(self, progress: Callable[[int], None] | None) -> memoryview:
         layout = self.layout
         assert self._stats is not None
+        self.check()
         self.view = new_buffer(layout.total_length)
         self._progress = progress
         buffer = np.frombuffer(self.view, np.uint8)

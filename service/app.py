@@ -706,16 +706,17 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
                            timing: Timing) -> Response:
     """A fresh build's blob, sent while worker threads write it and compute its statistics.
 
-    ``result`` comes without its host statistics (``engine.build(statistics=False)``). The
-    array checks come first, so bad arrays are refused before a byte is sent. Then one
-    thread writes the header and the arrays (``wire.BlobWriter.write_arrays``) while another
+    ``result`` comes without its host statistics (``engine.build(statistics=False)``). One
+    thread checks and writes the header and the arrays (``wire.BlobWriter.write_arrays``;
+    arrays that fail the checks, an engine bug, cut the answer before its first byte, and
+    are logged) while another
     computes the float64 statistics (``engine.finish_statistics``); every range of the
     buffer goes out as soon as it is final, and the statistics and the trailer last (format
     version 2 puts them after the arrays). The length is not known when the answer starts,
     so it is sent chunked. The tree store and the cache take the tree once its statistics
     exist; its id is drawn before, for the header. ``Server-Timing`` ends where the answer
-    starts: its ``encode`` is the checks; the writing and the statistics overlap the
-    transfer.
+    starts: its ``encode`` is the layout; the checks, the writing and the statistics
+    overlap the transfer.
     """
     from clbvh.client.wire import BlobWriter
 
@@ -728,12 +729,12 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
         finish_statistics(result, options)
         return plain_json(result.stats)
 
-    # The statistics first: they take longest, and need nothing but the result.
+    # The statistics first: they take longest, and need nothing but the result. The
+    # writer's constructor only lays the blob out (microseconds); its checks of the arrays
+    # run in its thread before the first byte is final, so the answer starts at once.
     stats = loop.run_in_executor(None, statistics)
-    writer = await run_in_threadpool(functools.partial(
-        BlobWriter, result.arrays(), None, triangle_count=triangle_count, check_tree=False))
-    timing.lap("encode", "wire encode checks (the blob and its statistics are made as it "
-               "is sent)")
+    writer = BlobWriter(result.arrays(), None, triangle_count=triangle_count, check_tree=False)
+    timing.lap("encode", "wire layout (the blob and its statistics are made as it is sent)")
     topology = Topology.of(result, triangle_count)
     tree_id = new_tree_id() if state.trees.admits(topology.nbytes) else None
     timing.lap("store", "tree store")

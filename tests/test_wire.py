@@ -447,6 +447,30 @@ def test_encode_refuses_arrays_that_are_not_a_bvh2_tree(change, message):
         wire.encode(arrays, {})
 
 
+@pytest.mark.parametrize("check_tree", [False, True])
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda a: a.update(right=np.where(a["left"] >= 0, a["left"] + 2, -1).astype(np.int32)),
+     "siblings not adjacent"),
+    (lambda a: a["count"].__setitem__(np.flatnonzero(a["left"] == -1)[0], 0), "count is < 1"),
+    (lambda a: a["count"].__setitem__(0, 3), "interior but its count"),
+    (lambda a: a["right"].__setitem__(np.flatnonzero(a["left"] == -1)[0], 4), "right != -1"),
+    (lambda a: a.update({name: a[name][:-1] for name in wire.ARRAY_NAMES[:6]}),
+     "not a binary tree"),
+])
+def test_the_writer_checks_before_its_first_byte(change, message, check_tree):
+    """The constructor only lays the blob out (the service starts its answer right after
+    it); the checks run when writing starts, before any byte is reported final."""
+    arrays = {name: value.copy() for name, value in small_tree().items()}
+    change(arrays)
+    writer = wire.BlobWriter(arrays, None, check_tree=check_tree, chunk_nodes=3)
+    ends: list[int] = []
+    with pytest.raises(FormatError, match=message):
+        writer.write_arrays(ends.append)
+    assert ends == []
+    with pytest.raises(FormatError, match=message):
+        writer.check()
+
+
 def test_encode_refuses_an_empty_tree():
     empty = {name: np.zeros((0, 3) if name.startswith("node_") else 0,
                             np.float32 if name.startswith("node_") else np.int32)
