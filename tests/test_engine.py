@@ -683,3 +683,43 @@ def test_device_depths_match_the_tree_walk(options):
         assert result.depth is not None and result.depth.dtype == np.int32
         np.testing.assert_array_equal(result.depth, node_depths(result.left))
         assert result.stats["max_depth"] == int(node_depths(result.left).max())
+
+
+@pytest.mark.parametrize("options", [
+    BuildOptions(),
+    BuildOptions(subtree_threshold=0),
+    BuildOptions(subtree_threshold=4096, max_leaf_size=1),
+    BuildOptions(method="sweep"),
+])
+def test_device_records_are_the_wire_records_of_the_arrays(options):
+    """``write_records`` (kernels/records.cl) against its numpy twin ``wire.node_records``,
+    byte for byte; the boxes are views of the records; a blob written from the records
+    is the blob written from the arrays."""
+    from clbvh.client import wire
+
+    rng = np.random.default_rng(5)
+    for triangles in (rng.random((20_000, 3, 3), dtype=np.float32),
+                      np.repeat(rng.random((1, 3, 3), dtype=np.float32), 3000, axis=0)):
+        result = build(triangles, options)
+        assert result.records is not None and result.records.dtype == wire.NODE_DTYPE
+        twin = wire.node_records(result.arrays())
+        assert result.records.tobytes() == twin.tobytes()
+        assert np.shares_memory(result.node_min, result.records)
+        assert np.shares_memory(result.node_max, result.records)
+        stats = {"sah_cost": result.stats["sah_cost"]}
+        from_records = wire.encode_buffer(result.arrays(), stats, records=result.records)
+        assert bytes(from_records) == wire.encode(result.arrays(), stats)
+
+
+def test_only_whole_device_trees_carry_records():
+    """The host path (tiny meshes) and batches (forests split into trees, renumbered)
+    build their arrays without device records."""
+    from clbvh.service.engine import build_batch
+
+    rng = np.random.default_rng(6)
+    assert build(rng.random((8, 3, 3), dtype=np.float32)).records is None  # host path
+    meshes = [rng.random((3000, 3, 3), dtype=np.float32) for _ in range(3)]
+    batch = build_batch(meshes)
+    assert all(result.records is None for result in batch)
+    for result, triangles in zip(batch, meshes, strict=True):
+        check_tree(result, triangles)
