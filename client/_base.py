@@ -346,6 +346,9 @@ class BlobSink:
         self.crc = 0
         self._crc_end = 0
         self._head = bytearray()  # unknown length: the first bytes, until the header is in
+        #: Derives the tree's links while the records arrive (``wire.LinkDecoder``).
+        self.links: wire.LinkDecoder | None = None
+        self._links_tried = False
 
     def write(self, chunk: bytes) -> None:
         start, end = self.received, self.received + len(chunk)
@@ -363,6 +366,11 @@ class BlobSink:
         if crc_end > self._crc_end:
             self.crc = crc32(self.buffer[self._crc_end:crc_end], self.crc)
             self._crc_end = crc_end
+        if not self._links_tried and end >= wire.HEADER_SIZE:
+            self._links_tried = True
+            self.links = wire.LinkDecoder.start(self.buffer[: wire.HEADER_SIZE])
+        if self.links is not None:
+            self.links.feed(self.buffer, end)
 
     def _reserve(self, chunk: bytes, end: int) -> bool:
         """Make room for ``end`` bytes; False while the header is still incomplete (the
@@ -504,7 +512,8 @@ class ClientCore:
                 f"expected {wire.BVH_MEDIA_TYPE} from the service, got {media_type!r}"
             )
         bvh = BVH.from_bytes(data, check_tree=self.check_tree,
-                             checksum=sink.crc if sink is not None else None)
+                             checksum=sink.crc if sink is not None else None,
+                             links=sink.links if sink is not None else None)
         bvh.tree_id = response.headers.get(TREE_ID_HEADER)
         return bvh
 

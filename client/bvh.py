@@ -69,7 +69,8 @@ class BVH:
 
     @classmethod
     def from_bytes(cls, data: bytes | bytearray | memoryview, *, verify_checksum: bool = True,
-                   check_tree: bool = True, checksum: int | None = None) -> BVH:
+                   check_tree: bool = True, checksum: int | None = None,
+                   links: wire.LinkDecoder | None = None) -> BVH:
         """Decode a wire blob (docs/FORMAT.md); raises ``FormatError`` if it is invalid.
 
         The arguments are ``wire.decode``'s: ``check_tree=False`` leaves the structure
@@ -78,7 +79,7 @@ class BVH:
         checksum verified.
         """
         arrays, stats = wire.decode(data, verify_checksum=verify_checksum,
-                                    check_tree=check_tree, checksum=checksum)
+                                    check_tree=check_tree, checksum=checksum, links=links)
         bvh = cls(arrays, stats, triangle_count=wire.decode_triangle_count(data))
         bvh.tree_checked = check_tree
         return bvh

@@ -742,6 +742,7 @@ def decode(
     verify_checksum: bool = True,
     check_tree: bool = True,
     checksum: int | None = None,
+    links: LinkDecoder | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, object]]:
     """The seven arrays and the statistics of a blob; raises :class:`FormatError` if invalid.
 
@@ -755,6 +756,9 @@ def decode(
     the CRC-32. ``checksum``: the CRC-32 of bytes ``[0, L - 4)`` when the caller computed
     it already (the client does while the blob arrives), compared with the stored one
     instead of computing it again.
+
+    ``links``: a :class:`LinkDecoder` that was fed this very blob as it arrived: its
+    ``left``/``right``/``first`` are used when it completed (``check_tree=False`` only).
 
     ``check_tree`` (default): also the structure a traversal relies on (:func:`check_arrays`:
     a rooted binary tree, children after parents, ranges and indices in bounds), a walk over
@@ -790,11 +794,17 @@ def decode(
     stats = _decode_stats(view[layout.stats_offset : layout.stats_offset + layout.stats_length])
 
     records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
+    interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
+    prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
+    derived = links.arrays() if links is not None and not check_tree else None
+    if derived is not None and links is not None and links.matches(header, layout):
+        left, right, first = derived  # made as the blob arrived, from these very bytes
+        return {"node_min": records["min"], "node_max": records["max"], "left": left,
+                "right": right, "first": first, "count": records["count"],
+                "prim_index": prim_index}, stats
     # A contiguous copy of the link field: ``first`` is built in place from it.
     link = new_array((header.node_count,), np.int32)
     link[...] = records["right_or_first"]
-    interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
-    prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
     if check_tree:
         count = np.array(records["count"], dtype=np.int32)  # read several times
         interior_nodes, leaf = _check_tree(link, count, interior_first, prim_index,
@@ -828,6 +838,88 @@ def decode(
         "prim_index": prim_index,
     }
     return arrays, stats
+
+
+class LinkDecoder:
+    """``left``, ``right`` and ``first`` of a bvh2 blob, derived from its records range by
+    range while the blob arrives (the client's ``BlobSink`` feeds it), so that
+    :func:`decode` finds them made at the last byte instead of deriving them then (15 ms
+    for 1.6M nodes). Nothing here is trusted: ``decode`` takes the arrays only after it
+    has checked the whole blob, and only if they were derived from every record and the
+    interior count agrees with the header; otherwise it derives them itself.
+
+    ``head``: the blob's first ``HEADER_SIZE`` bytes; :meth:`start` returns None for
+    anything but a bvh2 blob of a known version (the decoder will say what is wrong).
+    """
+
+    #: Records per derivation step: few enough steps that their overhead stays small.
+    STEP_NODES = 1 << 16
+
+    def __init__(self, node_count: int, interior_count: int, layout: SectionLayout) -> None:
+        self.node_count, self.interior_count, self.layout = node_count, interior_count, layout
+        self.left = new_array((node_count,), np.int32)
+        self.right = new_array((node_count,), np.int32)
+        self.first = new_array((node_count,), np.int32)
+        self._interior = new_array((node_count,), np.bool_)
+        self._derived = 0  # records [0, _derived) are done
+        self._interiors = 0
+        #: The interior firsts are in ``first`` (every record done, counts consistent).
+        self.complete = False
+
+    @classmethod
+    def start(cls, head: bytes | bytearray | memoryview) -> LinkDecoder | None:
+        try:
+            tag = _check_preamble(_byte_view(head))
+        except FormatError:
+            return None
+        (_, version, _, _, _, node_count, interior_count, prim_count, _, stats_length, _,
+         _) = _HEADER.unpack_from(head, 0)
+        if tag != LAYOUT_BVH2 or not 0 < node_count <= _INT32_MAX \
+                or node_count != 2 * interior_count + 1:
+            return None
+        layout = section_layout(node_count, interior_count, prim_count,
+                                stats_length if version == 1 else 0, version)
+        return cls(node_count, interior_count, layout)
+
+    def feed(self, buffer: memoryview, received: int) -> None:
+        """Derive what bytes ``[0, received)`` of ``buffer`` (the blob so far) allow."""
+        if self.complete:
+            return
+        nodes_offset = self.layout.nodes_offset
+        ready = min(self.node_count, max(0, (received - nodes_offset) // NODE_DTYPE.itemsize))
+        while ready - self._derived >= self.STEP_NODES or (
+                ready == self.node_count and self._derived < ready):
+            a = self._derived
+            b = min(ready, a + self.STEP_NODES)
+            records = np.frombuffer(buffer, NODE_DTYPE, b - a, nodes_offset + 32 * a)
+            interior = self._interior[a:b]
+            np.equal(records["count"], 0, out=interior)
+            right, left = self.right[a:b], self.left[a:b]
+            self.first[a:b] = records["right_or_first"]  # a leaf's first; interiors below
+            np.copyto(right, self.first[a:b])
+            np.copyto(right, np.int32(-1), where=~interior)
+            np.subtract(right, np.int32(1), out=left)  # interior: right - 1; leaf: -1
+            np.add(left, ~interior, out=left, casting="unsafe")
+            self._interiors += int(np.count_nonzero(interior))
+            self._derived = b
+        if self._derived < self.node_count or self._interiors != self.interior_count:
+            return
+        start = self.layout.interior_first_offset
+        if received >= start + 4 * self.interior_count:
+            interior_first = np.frombuffer(buffer, "<i4", self.interior_count, start)
+            self.first[self._interior] = interior_first
+            self.complete = True
+
+    def matches(self, header: Header, layout: SectionLayout) -> bool:
+        """Whether this decoder read the records where ``header``/``layout`` put them."""
+        return (self.node_count, self.interior_count, self.layout.nodes_offset,
+                self.layout.interior_first_offset) == (
+                    header.node_count, header.interior_count, layout.nodes_offset,
+                    layout.interior_first_offset)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(left, right, first) once complete, else None."""
+        return (self.left, self.right, self.first) if self.complete else None
 
 
 def check_arrays(arrays: Mapping[str, np.ndarray], triangle_count: int | None = None) -> None:

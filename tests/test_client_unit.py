@@ -491,6 +491,12 @@ def test_the_blob_sink_assembles_chunks_and_their_checksum(chunk):
     assert bytes(sink.result()) == BLOB and sink.result().readonly
     assert sink.crc == zlib.crc32(BLOB[:-4])
     assert_same_tree(BVH.from_bytes(sink.result(), checksum=sink.crc))
+    # The links were derived on the way, and the decoder takes them.
+    assert sink.links is not None and sink.links.complete
+    with_links = BVH.from_bytes(sink.result(), checksum=sink.crc, check_tree=False,
+                                links=sink.links)
+    assert with_links.left is sink.links.left
+    assert_same_tree(with_links)
 
 
 @pytest.mark.parametrize("chunk", [1, 5, 63, 64, 65, 1000, 10**6])
@@ -509,10 +515,12 @@ def test_a_streamed_answer_of_unknown_length_is_assembled_too(chunk, stats):
         sink.write(blob[start:start + chunk])
     assert bytes(sink.result()) == blob and sink.result().readonly
     assert sink.crc == zlib.crc32(blob[:-4])
-    bvh = BVH.from_bytes(sink.result(), checksum=sink.crc)
-    for name, expected in TREE.items():
-        assert getattr(bvh, name).tobytes() == expected.tobytes(), name
-    assert bvh.stats == stats
+    assert sink.links is not None and sink.links.complete
+    for links in (None, sink.links):
+        bvh = BVH.from_bytes(sink.result(), checksum=sink.crc, check_tree=False, links=links)
+        for name, expected in TREE.items():
+            assert getattr(bvh, name).tobytes() == expected.tobytes(), name
+        assert bvh.stats == stats
     cut = BlobSink(None)
     cut.write(blob[:-3])
     with pytest.raises(FormatError, match="truncated"):  # the length no longer adds up

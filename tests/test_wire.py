@@ -278,6 +278,61 @@ def test_records_given_whole_give_the_same_bytes():
         wire.BlobWriter(arrays, None, records=records.view(np.uint8))
 
 
+def fed(blob: bytes, pieces: int, seed: int = 0, limit: int | None = None) -> wire.LinkDecoder:
+    """A LinkDecoder fed ``blob`` (up to ``limit`` bytes) in ``pieces`` random pieces, as a
+    receive buffer fills."""
+    links = wire.LinkDecoder.start(blob[: wire.HEADER_SIZE])
+    assert links is not None
+    limit = len(blob) if limit is None else limit
+    cuts = np.sort(np.random.default_rng(seed).integers(0, limit, pieces - 1))
+    for end in [*cuts.tolist(), limit]:
+        links.feed(memoryview(blob), end)
+    return links
+
+
+@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize("step", [1, 5, 1 << 16])
+def test_links_derived_while_arriving_are_the_decoders(version, step, monkeypatch):
+    """``LinkDecoder`` (what the client derives while an answer arrives) gives decode's
+    left/right/first, whatever the pieces and steps; decode uses them when complete."""
+    monkeypatch.setattr(wire.LinkDecoder, "STEP_NODES", step)
+    for seed, triangles in ((1, 1), (2, 60), (3, 333)):
+        arrays = small_tree(seed=seed, triangles=triangles, max_leaf_size=2)
+        blob = wire.encode(arrays, {"s": seed}, version=version)
+        for pieces in (1, 7, 50):
+            links = fed(blob, pieces, seed)
+            assert links.complete
+            decoded, stats = wire.decode(blob, check_tree=False, links=links)
+            assert_identical(decoded, arrays)
+            assert decoded["left"] is links.left and stats == {"s": seed}
+        half = fed(blob, 3, seed, limit=len(blob) // 2 if triangles > 1 else 70)
+        assert not half.complete and half.arrays() is None
+        assert_identical(wire.decode(blob, check_tree=False, links=half)[0], arrays)
+
+
+def test_links_of_a_damaged_blob_are_not_used(blob):
+    """Records whose interior count disagrees with the header never complete, so decode
+    derives (and refuses) as it would without them; with check_tree the walk runs."""
+    arrays, _ = wire.decode(blob)
+    leaf = int(np.flatnonzero(arrays["left"] == -1)[0])
+    damaged = patched(blob, node_offset(blob, leaf, 28), "<i", 0)  # a leaf turned interior
+    links = fed(damaged, 5)
+    assert not links.complete
+    with pytest.raises(FormatError, match="interior"):
+        wire.decode(damaged, check_tree=False, links=links)
+    good = fed(blob, 5)
+    assert good.complete
+    with pytest.raises(FormatError, match="interior"):
+        wire.decode(damaged, check_tree=True, links=good)  # never taken with check_tree
+
+
+def test_link_decoder_starts_only_for_bvh2_blobs(blob):
+    assert wire.LinkDecoder.start(blob[:64]) is not None
+    assert wire.LinkDecoder.start(b"PK\x03\x04" + blob[4:64]) is None
+    assert wire.LinkDecoder.start(patched(blob, 28, "<I", 1)[:64]) is None  # N != 2I + 1
+    assert wire.LinkDecoder.start(patched(blob, 16, "8s", wire.LAYOUT_INSTANCED)[:64]) is None
+
+
 # ---------------------------------------------------------------------------------------
 # rejections
 
