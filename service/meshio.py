@@ -740,13 +740,17 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
 #: Gathers of at least this many faces are split over two threads (numpy's take releases
 #: the GIL): igea_loop1's 1M faces 15 -> 8 ms when the other core is free.
 PARALLEL_GATHER_FACES = 1 << 18
+#: Pieces of a parallel gather, taken in turn by whichever thread is free: two fixed halves
+#: ran 6 and 19 ms side by side in the server (one thread slowed by what else runs), 8
+#: pieces end together (7.6-8.8 ms).
+GATHER_PIECES = 8
 _gather_pool: concurrent.futures.ThreadPoolExecutor | None = None
 _gather_pool_lock = threading.Lock()
 
 
 def _parallel_take(items: np.ndarray, faces: np.ndarray, out: np.ndarray) -> None:
-    """``np.take(items, faces, out=out)`` for in-range ``faces``, in two halves at once when
-    it is large."""
+    """``np.take(items, faces, out=out)`` for in-range ``faces``; when it is large, in
+    ``GATHER_PIECES`` pieces taken by this thread and a helper as each gets free."""
     global _gather_pool
     count = faces.shape[0]
     if count < PARALLEL_GATHER_FACES:
@@ -755,10 +759,22 @@ def _parallel_take(items: np.ndarray, faces: np.ndarray, out: np.ndarray) -> Non
     with _gather_pool_lock:
         if _gather_pool is None:
             _gather_pool = concurrent.futures.ThreadPoolExecutor(1, "clbvh-gather")
-    half = count // 2
-    second = _gather_pool.submit(np.take, items, faces[half:], out=out[half:], mode="clip")
-    np.take(items, faces[:half], out=out[:half], mode="clip")
-    second.result()
+    bounds = [count * k // GATHER_PIECES for k in range(GATHER_PIECES + 1)]
+    pieces = iter(range(GATHER_PIECES))
+    pieces_lock = threading.Lock()
+
+    def take_pieces() -> None:
+        while True:
+            with pieces_lock:
+                k = next(pieces, None)
+            if k is None:
+                return
+            a, b = bounds[k], bounds[k + 1]
+            np.take(items, faces[a:b], out=out[a:b], mode="clip")
+
+    helper = _gather_pool.submit(take_pieces)
+    take_pieces()
+    helper.result()
 
 
 def _from_array(array: np.ndarray, drop_invalid: bool, max_triangles: int | None,

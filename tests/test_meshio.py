@@ -496,3 +496,21 @@ def test_raw_triangles_in_a_handed_over_buffer_are_used_in_place():
     dropped = load_triangles(bad, "raw", copy=False, drop_invalid=True)
     assert dropped.count == 29 and not np.shares_memory(dropped.array,
                                                           np.frombuffer(bad, np.uint8))
+
+
+@pytest.mark.parametrize("faces", [37, 1000, 4099])
+def test_the_parallel_gather_is_the_serial_one(monkeypatch, faces):
+    """The two-thread gather of large meshes (pieces taken as threads get free) gives the
+    bytes of one ``np.take``, whatever the piece boundaries."""
+    from clbvh.service import meshio
+
+    rng = np.random.default_rng(faces)
+    vertices = rng.normal(size=(faces // 2 + 3, 3)).astype(np.float32)
+    indices = rng.integers(0, vertices.shape[0], (faces, 3)).astype(np.int32)
+    serial = meshio._from_indexed(vertices, indices, False, None, "ply").array.copy()
+    assert np.array_equal(serial, vertices[indices])
+    monkeypatch.setattr(meshio, "PARALLEL_GATHER_FACES", 8)
+    for pieces in (1, 3, 8, 64):
+        monkeypatch.setattr(meshio, "GATHER_PIECES", pieces)
+        parallel = meshio._from_indexed(vertices, indices, False, None, "ply").array
+        assert parallel.tobytes() == serial.tobytes()
