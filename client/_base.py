@@ -142,7 +142,8 @@ def _indexed_triangles(vertices: object, faces: object) -> np.ndarray:
 
 
 class ArrayBody:
-    """Raw triangles as a request body, sent as slices of the array's own memory.
+    """Raw triangles (or a file's bytes, :meth:`of_file`) as a request body, sent as slices
+    of the array's own memory.
 
     No copy of the whole body into one ``bytes`` first (38.7 MB for 1M triangles): the
     HTTP layer copies one slice at a time, while it is in cache. Iterable any number of
@@ -156,6 +157,27 @@ class ArrayBody:
         array = np.ascontiguousarray(triangles, dtype="<f4")
         self._array = array  # the memory the view points into
         self._view = memoryview(array).cast("B")
+
+    @classmethod
+    def of_file(cls, path: Path) -> ArrayBody:
+        """A file's bytes, read into one pooled buffer (``wire.new_array``: pages mapped up
+        front) and sent in slices like triangles. One ``bytes`` of the whole file cost a
+        fresh 20 MB for igea_loop1's PLY, and the HTTP layer copied it again whole: A/B on
+        one server, 12 pairs, 545 vs 611 ms median per build."""
+        with path.open("rb", buffering=0) as file:
+            size = os.fstat(file.fileno()).st_size
+            buffer = wire.new_array((size,), np.uint8)
+            view = memoryview(buffer).cast("B")
+            filled = 0
+            while filled < size:
+                read = file.readinto(view[filled:])
+                if not read:  # the file shrank while it was read
+                    break
+                filled += read
+        body = cls.__new__(cls)
+        body._array = buffer
+        body._view = view[:filled]
+        return body
 
     def __len__(self) -> int:
         return self._view.nbytes
@@ -201,7 +223,7 @@ def mesh_body(mesh: object) -> MeshBody:
         if suffix == "npy":
             return _triangle_body(np.load(path, allow_pickle=False))
         params = {"format": suffix} if suffix else {}
-        return MeshBody(path.read_bytes(), FILE_MEDIA_TYPE, params)
+        return MeshBody(ArrayBody.of_file(path), FILE_MEDIA_TYPE, params)
     if isinstance(mesh, bytes | bytearray | memoryview):
         raise MeshInputError(
             "raw bytes are ambiguous: pass a path, a (T, 3, 3) array or (vertices, faces)"

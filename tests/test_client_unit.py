@@ -202,6 +202,21 @@ def test_mesh_files_are_sent_verbatim_with_their_format(flavour, tmp_path):
 
 
 @FLAVOURS
+def test_large_mesh_files_go_in_slices_and_again_on_a_retry(flavour, tmp_path):
+    """A file over the 1 MiB slice size (read into a pooled buffer, sent in slices) arrives
+    whole with its Content-Length, and again whole when a 503 is retried."""
+    path = tmp_path / "big.ply"
+    data = np.random.default_rng(3).integers(0, 256, (5 << 20) // 2 + 7, np.uint8).tobytes()
+    path.write_bytes(data)
+    service = Service(error_response(503, "busy", headers={"Retry-After": "0"}), bvh_response)
+    run(flavour, service, "build", path)
+    assert len(service.requests) == 2
+    for request in service.requests:
+        assert request.content == data
+        assert request.headers["Content-Length"] == str(len(data))
+
+
+@FLAVOURS
 def test_options_become_query_parameters(flavour):
     service = Service(bvh_response)
     run(flavour, service, "build", TRIANGLES, bins=8, method="sweep", c_trav=0.25,
