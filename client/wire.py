@@ -259,14 +259,13 @@ def encode_buffer(
     triangle_count: int | None = None,
     check_tree: bool = True,
     version: int = FORMAT_VERSION,
-    records: np.ndarray | None = None,
 ) -> memoryview:
     """:func:`encode`, as a read-only ``memoryview`` of the one buffer the blob is written
     into (:class:`BlobWriter`): every section is assigned in place (the node records field
-    by field from the engine's arrays, or copied whole from ``records``), so no part is
-    copied twice. Same arguments, checks and bytes as :func:`encode`."""
+    by field from the engine's arrays), so no part is copied twice. Same arguments, checks
+    and bytes as :func:`encode`."""
     return BlobWriter(arrays, {} if stats is None else stats, triangle_count=triangle_count,
-                      check_tree=check_tree, version=version, records=records).write()
+                      check_tree=check_tree, version=version).write()
 
 
 class BlobWriter:
@@ -279,10 +278,6 @@ class BlobWriter:
     computed on the way, and ``progress(end)`` is called whenever bytes ``[0, end)`` are
     final (``view`` is the buffer by then), so a sender can pass them on at once;
     ``end == total_length`` last.
-
-    ``records``: the arrays' node records as the engine's device wrote them
-    (``BuildResult.records``, which must equal ``node_records(arrays)``): copied whole
-    instead of assembled field by field from the arrays, which are still checked.
 
     Version 2 (the default) writes the arrays before the statistics: :meth:`write_arrays`
     needs no statistics, :meth:`finish` adds them (so a service sends the arrays while it
@@ -301,7 +296,6 @@ class BlobWriter:
         check_tree: bool = True,
         chunk_nodes: int = 1 << 16,
         version: int = FORMAT_VERSION,
-        records: np.ndarray | None = None,
     ) -> None:
         if version not in READ_VERSIONS:
             raise ValueError(f"format version {version} is not one of {READ_VERSIONS}")
@@ -325,13 +319,6 @@ class BlobWriter:
 
         self._left, self._right, self._first, self._count = left, right, first, count
         self._prim_index = prim_index
-        if records is not None:
-            records = np.asarray(records)
-            if records.dtype != NODE_DTYPE or records.shape != (node_count,):
-                raise FormatError(f"records are {records.dtype} {records.shape}, expected "
-                                  f"NODE_DTYPE ({node_count},)")
-            records = np.ascontiguousarray(records).view(np.uint8)
-        self._records = records
         self._check_tree = check_tree
         self._link: np.ndarray | None = None
         self._interior_first: np.ndarray | None = None
@@ -467,16 +454,12 @@ class BlobWriter:
         mins, maxs = row_items(self._node_min), row_items(self._node_max)
         for a in range(0, node_count, self.chunk_nodes):
             b = min(a + self.chunk_nodes, node_count)
-            start, end = layout.nodes_offset + 32 * a, layout.nodes_offset + 32 * b
-            if self._records is not None:  # the device's records: one copy, ~3x faster
-                buffer[start:end] = self._records[32 * a: 32 * b]
-            else:
-                box_min[a:b] = mins[a:b]
-                box_max[a:b] = maxs[a:b]
-                link[a:b] = (self._link[a:b] if self._link is not None else
-                             np.where(self._leaf[a:b], self._first[a:b], self._right[a:b]))
-                count[a:b] = self._count[a:b]
-            self._final(start, end)
+            box_min[a:b] = mins[a:b]
+            box_max[a:b] = maxs[a:b]
+            link[a:b] = (self._link[a:b] if self._link is not None else
+                         np.where(self._leaf[a:b], self._first[a:b], self._right[a:b]))
+            count[a:b] = self._count[a:b]
+            self._final(layout.nodes_offset + 32 * a, layout.nodes_offset + 32 * b)
         end_of_interior_first = layout.interior_first_offset + 4 * interior_count
         interior_first = buffer[layout.interior_first_offset: end_of_interior_first].view("<i4")
         if self._interior_first is not None:
@@ -506,18 +489,6 @@ class BlobWriter:
         if progress is not None:
             progress(layout.total_length)
         return self.view.toreadonly()
-
-
-def node_records(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
-    """The (N,) ``NODE_DTYPE`` records of the engine's arrays, as a blob carries them (the
-    numpy twin of the device's ``write_records``, ``kernels/records.cl``); unchecked."""
-    left = np.asarray(arrays["left"])
-    records = np.empty(left.shape[0], NODE_DTYPE)
-    records["min"] = arrays["node_min"]
-    records["max"] = arrays["node_max"]
-    records["right_or_first"] = np.where(left < 0, arrays["first"], left + 1)
-    records["count"] = arrays["count"]
-    return records
 
 
 def row_items(rows: np.ndarray) -> np.ndarray:

@@ -670,8 +670,7 @@ def _encode(result: Any, triangle_count: int) -> memoryview:
 
     # The engine's own output: skip the encoder's whole-tree walk (clients check on decode).
     return encode_buffer(result.arrays(), plain_json(result.stats),
-                         triangle_count=triangle_count, check_tree=False,
-                         records=getattr(result, "records", None))
+                         triangle_count=triangle_count, check_tree=False)
 
 
 # ------------------------------------------------------------------------------ reuse
@@ -734,8 +733,7 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
     # writer's constructor only lays the blob out (microseconds); its checks of the arrays
     # run in its thread before the first byte is final, so the answer starts at once.
     stats = loop.run_in_executor(None, statistics)
-    writer = BlobWriter(result.arrays(), None, triangle_count=triangle_count, check_tree=False,
-                        records=result.records)
+    writer = BlobWriter(result.arrays(), None, triangle_count=triangle_count, check_tree=False)
     timing.lap("encode", "wire layout (the blob and its statistics are made as it is sent)")
     topology = Topology.of(result, triangle_count)
     tree_id = new_tree_id() if state.trees.admits(topology.nbytes) else None

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyopencl as cl
-from clbvh.client.wire import NODE_DTYPE, new_array, row_items
+from clbvh.client.wire import new_array, row_items
 
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
@@ -94,7 +94,6 @@ _SOURCES = {
     "partition.cl": ("emit_offsets", "partition_scatter", "finish_children", "gather_index"),
     "subtree.cl": ("build_subtrees", "place_subtrees", "relocate_subtrees"),
     "stats.cl": ("node_sums", "fold_sums", "tree_node_sums", "tree_fold_sums"),
-    "records.cl": ("write_records",),
     "sweep.cl": ("sweep_chunk_boxes", "sweep_node_scan", "sweep_chunk_eval", "sweep_decide",
                  "sweep_mark", "sweep_count", "sweep_emit", "sweep_scatter", "sweep_copy_back"),
 }
@@ -364,7 +363,7 @@ class DeviceBuild:
         deferred = np.empty(n_small, dtype=_I32)
         depths = np.empty(n_small, dtype=_I32)
         extra = ((deferred, self.small_nodes), (depths, self.small_depth)) if n_small else ()
-        result = self._download(n_level_nodes, n_small, extra, sums=False, records=False)
+        result = self._download(n_level_nodes, n_small, extra, sums=False)
         return result, deferred, depths
 
     def finish(self, sums: bool = True) -> BuildResult:
@@ -409,10 +408,8 @@ class DeviceBuild:
         return self._download(n_nodes, n_small, extra, sums=sums)
 
     def _download(self, n_nodes: int, n_small: int, extra: tuple = (),
-                  sums: bool = True, records: bool = True) -> BuildResult:
-        """Cost sums on the device (when ``sums``), then the one download. One whole tree
-        (not a forest, nor the top of a shared build: ``records=False``) comes down as the
-        wire format's node records, the boxes as views of them."""
+                  sums: bool = True) -> BuildResult:
+        """Cost sums on the device (when ``sums``), then the one download."""
         kern, queue, scale = self.kern, self.queue, self.scale
         n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
         partial = self.buffer(8 * rounded_count(n_sum_chunks))
@@ -420,34 +417,21 @@ class DeviceBuild:
             launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, _I32(self.root_area
                    == 0), self.node_lo, self.node_hi, self.node_left, self.node_count, partial)
             launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
-        # One whole tree: its final node indices are the wire's (forests renumber theirs when
-        # they split into trees), and its depths go to the statistics.
-        whole_tree = self.forest is None and self.n_roots == 1
-        # The records' bytes are the device's: little-endian ones only, as the format says.
-        records = records and whole_tree and bool(self.device.cl_device.endian_little)
-        if records:
-            record_buffer = self.buffer(NODE_DTYPE.itemsize * rounded_count(n_nodes))
-            launch(kern.write_records, queue, n_nodes, _I32(n_nodes), self.node_lo,
-                   self.node_hi, self.node_left, self.node_first, self.node_count,
-                   record_buffer)
 
         t_down = time.perf_counter()
+        lo4 = new_array((n_nodes, 4), _F32)
+        hi4 = new_array((n_nodes, 4), _F32)
         left = new_array((n_nodes,), _I32)
         first = new_array((n_nodes,), _I32)
         count = new_array((n_nodes,), _I32)
         prim_index = new_array((self.n_tri,), _I32)
         totals = np.zeros(2, dtype=_F32)
-        copies = [(left, self.node_left), (first, self.node_first), (count, self.node_count),
+        copies = [(lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
+                  (first, self.node_first), (count, self.node_count),
                   (prim_index, self.index_buffer), *extra]
-        node_records = lo4 = hi4 = None
-        if records:
-            node_records = new_array((n_nodes,), NODE_DTYPE)
-            copies.append((node_records, record_buffer))
-        else:
-            lo4, hi4 = new_array((n_nodes, 4), _F32), new_array((n_nodes, 4), _F32)
-            copies += [(lo4, self.node_lo), (hi4, self.node_hi)]
+        # One whole tree: its depths for the statistics (forests split their trees first).
         depth = None
-        if whole_tree:
+        if self.forest is None and self.n_roots == 1:
             depth = new_array((n_nodes,), _I32)
             copies.append((depth, self.node_depth))
         if sums:
@@ -463,17 +447,12 @@ class DeviceBuild:
         right = new_array((n_nodes,), _I32)
         np.add(left, 1, out=right)
         right[left < 0] = -1
-        if node_records is not None:  # (N, 3) views with a 32-byte stride, no copies
-            node_min, node_max = node_records["min"], node_records["max"]
-        else:
-            assert lo4 is not None and hi4 is not None
-            node_min, node_max = _xyz(lo4), _xyz(hi4)
+        node_min, node_max = _xyz(lo4), _xyz(hi4)
         if depth is not None:
             for begin, end, level_depth in self.level_ranges:  # the subtrees' are in place
                 depth[begin:end] = level_depth
         result = BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
-                             first=first, count=count, prim_index=prim_index, depth=depth,
-                             records=node_records)
+                             first=first, count=count, prim_index=prim_index, depth=depth)
         root_area = self.root_area or 1.0  # unit areas: the root counts 1
         result.stats = {
             "build_seconds": t_end - self.t_start,

@@ -16,9 +16,7 @@ prim_index     (M,)      int32    triangle indices into the input, leaf by leaf
 =============  ========  =======  =========================================================
 
 Siblings are adjacent (``right == left + 1``), which lets the 32-byte "bvh2" wire node store
-one child index (see docs/FORMAT.md). A tree built whole on one device also carries those
-records (``records``); its ``node_min``/``node_max`` are then views of them (row stride 32
-bytes, not C-contiguous: ``np.ascontiguousarray`` where a contiguous array is needed).
+one child index (see docs/FORMAT.md).
 """
 
 from __future__ import annotations
@@ -46,11 +44,6 @@ class BuildResult:
     #: a device); else None, and the statistics walk the tree (``stats.node_depths``). Not
     #: part of the wire format.
     depth: np.ndarray | None = None
-    #: (N,) ``wire.NODE_DTYPE``: the nodes as the wire format's 32-byte records, when the
-    #: device wrote them (one tree built on one device; ``kernels/records.cl``); then
-    #: ``node_min``/``node_max`` are views of them (stride 32). The blob writer sends these
-    #: bytes as they are instead of interleaving the arrays. Else None.
-    records: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in ARRAY_NAMES}

@@ -57,13 +57,11 @@ def area_scale(root_lo: np.ndarray, root_hi: np.ndarray) -> float:
 
 
 def half_area(lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
-    """Half the surface area of boxes (..., 3) after scaling; empty boxes (lo > hi) give 0.
-
-    Axis by axis: numpy runs each of the three as one flat loop whatever the rows' stride,
-    where a (..., 3) operation loops over rows of 3 when the rows are not contiguous (the
-    device's boxes are views of its 32-byte node records: 475 -> 285 us per 32k boxes)."""
-    x, y, z = (np.maximum(np.multiply(np.subtract(hi[..., k], lo[..., k], dtype=np.float64),
-                                      scale), 0.0) for k in range(3))
+    """Half the surface area of boxes (..., 3) after scaling; empty boxes (lo > hi) give 0."""
+    d = np.subtract(hi, lo, dtype=np.float64)
+    d *= scale
+    np.maximum(d, 0.0, out=d)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
     return x * y + y * z + z * x
 
 

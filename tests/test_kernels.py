@@ -1164,20 +1164,3 @@ def test_node_sums_and_fold_sums(dev: Dev, unit_areas: bool, lopsided: bool) -> 
     folded = dev.read(partial, partial_host)[0]
     assert relative(float(folded[0]), float(area[left >= 0].sum())) < 1e-6
     assert relative(float(folded[1]), float((area * count)[left < 0].sum())) < 1e-6
-
-
-def test_half_area_is_the_same_for_strided_boxes():
-    """``half_area`` of boxes that are views of 32-byte records (the device's) equals its
-    value on contiguous copies and the textbook formula, bit for bit."""
-    rng = np.random.default_rng(8)
-    records = np.zeros(5000, dtype=[("min", "<f4", (3,)), ("max", "<f4", (3,)), ("x", "<i8")])
-    records["min"] = rng.normal(size=(5000, 3))
-    records["max"] = records["min"] + rng.random((5000, 3), dtype=np.float32)
-    records["max"][::7] = records["min"][::7] - 1  # empty boxes give 0
-    lo, hi = records["min"], records["max"]
-    strided = half_area(lo, hi, 0.25)
-    contiguous = half_area(np.ascontiguousarray(lo), np.ascontiguousarray(hi), 0.25)
-    d = np.maximum((hi.astype(np.float64) - lo.astype(np.float64)) * 0.25, 0.0)
-    formula = d[:, 0] * d[:, 1] + d[:, 1] * d[:, 2] + d[:, 2] * d[:, 0]
-    assert strided.tobytes() == contiguous.tobytes() == formula.tobytes()
-    assert np.all(strided[::7] == 0.0) and np.all(strided[1::7] > 0.0)

@@ -263,21 +263,6 @@ def test_arrays_first_then_statistics_gives_the_same_bytes():
         assert bytes(blob) == wire.encode(arrays, stats)
 
 
-def test_records_given_whole_give_the_same_bytes():
-    """A writer given the node records (the device writes them) copies them whole; the
-    blob is the one assembled from the arrays, in both versions; records that are not
-    NODE_DTYPE of the tree's length are refused."""
-    arrays = small_tree(seed=5, triangles=50, max_leaf_size=2)
-    records = wire.node_records(arrays)
-    for version in (1, 2):
-        assert bytes(wire.encode_buffer(arrays, {"a": 1}, records=records, version=version)) \
-            == wire.encode(arrays, {"a": 1}, version=version)
-    with pytest.raises(FormatError, match="records are"):
-        wire.BlobWriter(arrays, None, records=records[:-1])
-    with pytest.raises(FormatError, match="records are"):
-        wire.BlobWriter(arrays, None, records=records.view(np.uint8))
-
-
 def fed(blob: bytes, pieces: int, seed: int = 0, limit: int | None = None) -> wire.LinkDecoder:
     """A LinkDecoder fed ``blob`` (up to ``limit`` bytes) in ``pieces`` random pieces, as a
     receive buffer fills."""
