@@ -223,7 +223,9 @@ def mesh_body(mesh: object) -> MeshBody:
         if suffix == "npy":
             return _triangle_body(np.load(path, allow_pickle=False))
         params = {"format": suffix} if suffix else {}
-        return MeshBody(ArrayBody.of_file(path), FILE_MEDIA_TYPE, params)
+        large = path.stat().st_size > ArrayBody.CHUNK  # small files: one bytes is cheaper
+        return MeshBody(ArrayBody.of_file(path) if large else path.read_bytes(),
+                        FILE_MEDIA_TYPE, params)
     if isinstance(mesh, bytes | bytearray | memoryview):
         raise MeshInputError(
             "raw bytes are ambiguous: pass a path, a (T, 3, 3) array or (vertices, faces)"

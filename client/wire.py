@@ -820,11 +820,15 @@ class LinkDecoder:
     interior count agrees with the header; otherwise it derives them itself.
 
     ``head``: the blob's first ``HEADER_SIZE`` bytes; :meth:`start` returns None for
-    anything but a bvh2 blob of a known version (the decoder will say what is wrong).
+    anything but a bvh2 blob of a known version (the decoder will say what is wrong) and
+    for trees of fewer than ``MIN_NODES`` nodes.
     """
 
     #: Records per derivation step: few enough steps that their overhead stays small.
     STEP_NODES = 1 << 16
+    #: Smaller trees are left to ``decode`` (under a millisecond there; the decoder's own
+    #: setup would cost small answers ~2%).
+    MIN_NODES = 1 << 16
 
     def __init__(self, node_count: int, interior_count: int, layout: SectionLayout) -> None:
         self.node_count, self.interior_count, self.layout = node_count, interior_count, layout
@@ -845,7 +849,7 @@ class LinkDecoder:
             return None
         (_, version, _, _, _, node_count, interior_count, prim_count, _, stats_length, _,
          _) = _HEADER.unpack_from(head, 0)
-        if tag != LAYOUT_BVH2 or not 0 < node_count <= _INT32_MAX \
+        if tag != LAYOUT_BVH2 or not cls.MIN_NODES <= node_count <= _INT32_MAX \
                 or node_count != 2 * interior_count + 1:
             return None
         layout = section_layout(node_count, interior_count, prim_count,

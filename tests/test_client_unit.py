@@ -495,8 +495,10 @@ def test_importing_the_client_pulls_in_neither_the_service_nor_heavy_dependencie
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 4, 5, 7, 64, 10**6])
-def test_the_blob_sink_assembles_chunks_and_their_checksum(chunk):
+def test_the_blob_sink_assembles_chunks_and_their_checksum(chunk, monkeypatch):
     import zlib
+
+    monkeypatch.setattr(wire.LinkDecoder, "MIN_NODES", 1)  # BLOB is a small tree
 
     from clbvh.client._base import BlobSink
 
@@ -516,11 +518,13 @@ def test_the_blob_sink_assembles_chunks_and_their_checksum(chunk):
 
 @pytest.mark.parametrize("chunk", [1, 5, 63, 64, 65, 1000, 10**6])
 @pytest.mark.parametrize("stats", [STATS, {"big": list(range(20000))}])
-def test_a_streamed_answer_of_unknown_length_is_assembled_too(chunk, stats):
+def test_a_streamed_answer_of_unknown_length_is_assembled_too(chunk, stats, monkeypatch):
     """No Content-Length (the service's chunked version 2 answers): the sink sizes its
     buffer from the header, grows it when the statistics outgrow the room, and keeps the
     checksum of all but the last 4 bytes received."""
     import zlib
+
+    monkeypatch.setattr(wire.LinkDecoder, "MIN_NODES", 1)  # TREE is a small tree
 
     from clbvh.client._base import BlobSink
 

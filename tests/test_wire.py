@@ -281,6 +281,7 @@ def test_links_derived_while_arriving_are_the_decoders(version, step, monkeypatc
     """``LinkDecoder`` (what the client derives while an answer arrives) gives decode's
     left/right/first, whatever the pieces and steps; decode uses them when complete."""
     monkeypatch.setattr(wire.LinkDecoder, "STEP_NODES", step)
+    monkeypatch.setattr(wire.LinkDecoder, "MIN_NODES", 1)
     for seed, triangles in ((1, 1), (2, 60), (3, 333)):
         arrays = small_tree(seed=seed, triangles=triangles, max_leaf_size=2)
         blob = wire.encode(arrays, {"s": seed}, version=version)
@@ -295,9 +296,10 @@ def test_links_derived_while_arriving_are_the_decoders(version, step, monkeypatc
         assert_identical(wire.decode(blob, check_tree=False, links=half)[0], arrays)
 
 
-def test_links_of_a_damaged_blob_are_not_used(blob):
+def test_links_of_a_damaged_blob_are_not_used(blob, monkeypatch):
     """Records whose interior count disagrees with the header never complete, so decode
     derives (and refuses) as it would without them; with check_tree the walk runs."""
+    monkeypatch.setattr(wire.LinkDecoder, "MIN_NODES", 1)
     arrays, _ = wire.decode(blob)
     leaf = int(np.flatnonzero(arrays["left"] == -1)[0])
     damaged = patched(blob, node_offset(blob, leaf, 28), "<i", 0)  # a leaf turned interior
@@ -311,7 +313,10 @@ def test_links_of_a_damaged_blob_are_not_used(blob):
         wire.decode(damaged, check_tree=True, links=good)  # never taken with check_tree
 
 
-def test_link_decoder_starts_only_for_bvh2_blobs(blob):
+def test_link_decoder_starts_only_for_large_bvh2_blobs(blob, monkeypatch):
+    assert wire.read_header(blob).node_count < wire.LinkDecoder.MIN_NODES
+    assert wire.LinkDecoder.start(blob[:64]) is None  # small: left to decode
+    monkeypatch.setattr(wire.LinkDecoder, "MIN_NODES", 1)
     assert wire.LinkDecoder.start(blob[:64]) is not None
     assert wire.LinkDecoder.start(b"PK\x03\x04" + blob[4:64]) is None
     assert wire.LinkDecoder.start(patched(blob, 28, "<I", 1)[:64]) is None  # N != 2I + 1
@@ -663,3 +668,22 @@ def test_check_arrays_accepts_every_valid_tree_and_the_decoder_marks_checked_tre
     assert BVH.from_bytes(blob).tree_checked
     unchecked = BVH.from_bytes(blob, check_tree=False)
     assert unchecked.check() is unchecked and unchecked.tree_checked
+
+
+def test_a_large_answer_gets_its_links_on_the_way_with_the_defaults():
+    """Through the client's BlobSink, with the default MIN_NODES and STEP_NODES: a tree of
+    more than MIN_NODES nodes has its links derived while it arrives, the same arrays."""
+    from clbvh.client._base import BlobSink
+
+    arrays = median_split_tree(random_triangles(40_000, 9), 1)
+    assert arrays["left"].shape[0] >= wire.LinkDecoder.MIN_NODES
+    blob = wire.encode(arrays, {"n": 1})
+    for length in (len(blob), None):  # with a Content-Length, and streamed
+        sink = BlobSink(length)
+        for start in range(0, len(blob), 1 << 20):
+            sink.write(blob[start: start + (1 << 20)])
+        assert sink.links is not None and sink.links.complete
+        decoded, _ = wire.decode(sink.result(), check_tree=False, checksum=sink.crc,
+                                 links=sink.links)
+        assert decoded["first"] is sink.links.first
+        assert_identical(decoded, arrays)
