@@ -13,6 +13,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import json
+import logging
 import os
 import socket
 import subprocess
@@ -670,3 +671,57 @@ def test_an_unexpected_exception_is_a_json_500(monkeypatch: pytest.MonkeyPatch) 
     assert response.status_code == 500
     assert response.json()["error"] == "internal_error"
     assert "a bug in the parser" in response.json()["message"]
+
+
+def test_a_streamed_answer_cut_by_a_server_failure_is_a_client_error(monkeypatch):
+    """A large answer starts before its statistics exist; if they fail (an engine bug, here
+    injected), the answer is cut, the client raises a typed error instead of decoding a
+    partial tree or hanging, the failure is logged, and the next build is whole. A real
+    uvicorn server in this process, so the failure can be injected."""
+    import uvicorn
+    from clbvh.client import FormatError, TransportError
+    from clbvh.service import engine
+    from clbvh.service.app import STREAM_TRIANGLES, create_app
+    from clbvh.service.settings import Settings
+
+    real = engine.finish_statistics
+    calls: list[int] = []
+
+    def fails_once(result, options):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("injected: the statistics failed")
+        return real(result, options)
+
+    port = _free_port()
+    app = create_app(Settings(host="127.0.0.1", port=port, cache_bytes=0))
+    uvicorn_server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
+                                                   log_level="critical", lifespan="on"))
+    thread = threading.Thread(target=uvicorn_server.run, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + STARTUP_TIMEOUT
+        while not uvicorn_server.started or httpx.get(f"{url}/ready").status_code != 200:
+            assert time.monotonic() < deadline and thread.is_alive(), "server not ready"
+            time.sleep(0.1)
+        # Only now: the device's warm-up build at startup computes statistics too.
+        monkeypatch.setattr(engine, "finish_statistics", fails_once)
+        triangles = random_soup(STREAM_TRIANGLES + 1000, seed=17)
+        logged: list[str] = []
+        handler = logging.Handler(logging.ERROR)
+        handler.emit = lambda record: logged.append(record.getMessage())  # type: ignore
+        logging.getLogger("clbvh.service").addHandler(handler)  # it does not propagate
+        with Client(url, timeout=60, retries=0) as client:
+            try:
+                with pytest.raises((TransportError, FormatError)):
+                    client.build(triangles)
+            finally:
+                logging.getLogger("clbvh.service").removeHandler(handler)
+            assert "writing a blob or its statistics failed" in logged
+            bvh = client.build(triangles)  # the server is fine, the next answer whole
+            assert bvh.node_count == bvh.stats["node_count"] and len(calls) == 2
+            assert httpx.get(f"{url}/health").status_code == 200
+    finally:
+        uvicorn_server.should_exit = True
+        thread.join(timeout=15)
