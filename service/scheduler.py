@@ -553,16 +553,17 @@ class Scheduler:
                 self._warmup(device)
         except DeviceError as exc:
             self._mark_unhealthy(device, exc)
-        except Exception:  # a broken engine must not kill the worker: not ready, logged
+        except Exception as exc:  # a broken engine must not kill the worker: not ready, logged
             log.exception("warm-up of device %s failed", device.index)
-            self._mark_unhealthy(device, None)
+            self._mark_unhealthy(device, exc)
         finally:
             with self._lock:
                 self._warm[device.index] = True
                 self._lock.notify_all()  # a shared job waits for every warm-up
 
-    def _mark_unhealthy(self, device: Device, exc: BaseException | None) -> None:
-        log.error("device %s (%s) taken out of rotation: %s", device.index, device.name, exc)
+    def _mark_unhealthy(self, device: Device, exc: BaseException) -> None:
+        log.error("device %s (%s) taken out of rotation: %s: %s", device.index, device.name,
+                  type(exc).__name__, exc)
         with self._lock:
             device.healthy = False
             # Whatever waits here goes to the devices still healthy.
