@@ -8,7 +8,9 @@ triangles on one line or point) makes every area zero; the cost then counts node
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -37,24 +39,60 @@ def node_depths(left: np.ndarray) -> np.ndarray:
 AREA_CHUNK = 1 << 15
 
 
-def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, float]:
-    """The box-dependent statistics in float64: the SAH costs and the two area sums."""
-    from .twin import area_scale, half_area
+#: Trees of at least this many nodes have their chunks' area sums computed by two threads
+#: (numpy releases the GIL): igea_loop1's 1.6M nodes 23 -> 13 ms when the other core is free.
+PARALLEL_AREA_NODES = 1 << 18
+_area_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_area_pool_lock = threading.Lock()
+
+
+def _chunk_area_sums(result: BuildResult, scale: float, unit_areas: bool,
+                     chunks: range, out: np.ndarray) -> None:
+    """``out[k]`` = (interior area sum, leaf area × count sum) of chunk ``chunks[k]``."""
+    from .twin import half_area
 
     lo, hi = result.node_min, result.node_max  # float32, widened inside half_area
-    scale = area_scale(lo[0].astype(np.float64), hi[0].astype(np.float64))
-    root_area = float(half_area(lo[:1], hi[:1], scale)[0])
-    unit_areas = root_area == 0.0  # every area taken as 1 (see the module docstring)
-    interior_area = leaf_area_count = 0.0
-    for begin in range(0, result.left.shape[0], AREA_CHUNK):
+    for k, begin in enumerate(chunks):
         part = slice(begin, begin + AREA_CHUNK)
         interior = result.left[part] >= 0
         area = (np.ones(interior.shape[0]) if unit_areas
                 else half_area(lo[part], hi[part], scale))
         # Reductions, not ``@``: a matrix product goes to BLAS, whose spinning threads
         # compete with the device's (bunny: 47 -> 80 ms of CPU per build).
-        interior_area += float(np.sum(area, where=interior))
-        leaf_area_count += float(np.sum(area * result.count[part]))  # interior counts 0
+        out[k, 0] = np.sum(area, where=interior)
+        out[k, 1] = np.sum(area * result.count[part])  # interior counts 0
+
+
+def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, float]:
+    """The box-dependent statistics in float64: the SAH costs and the two area sums.
+
+    Per-chunk sums, added in chunk order: the same figures bit for bit whether the chunks
+    were summed by one thread or two."""
+    global _area_pool
+    from .twin import area_scale, half_area
+
+    lo, hi = result.node_min, result.node_max
+    scale = area_scale(lo[0].astype(np.float64), hi[0].astype(np.float64))
+    root_area = float(half_area(lo[:1], hi[:1], scale)[0])
+    unit_areas = root_area == 0.0  # every area taken as 1 (see the module docstring)
+    n_nodes = result.left.shape[0]
+    chunks = range(0, n_nodes, AREA_CHUNK)
+    sums = np.empty((len(chunks), 2))
+    if n_nodes < PARALLEL_AREA_NODES:
+        _chunk_area_sums(result, scale, unit_areas, chunks, sums)
+    else:
+        with _area_pool_lock:
+            if _area_pool is None:
+                _area_pool = concurrent.futures.ThreadPoolExecutor(1, "clbvh-stats")
+        half = len(chunks) // 2
+        helper = _area_pool.submit(_chunk_area_sums, result, scale, unit_areas,
+                                   chunks[half:], sums[half:])
+        _chunk_area_sums(result, scale, unit_areas, chunks[:half], sums[:half])
+        helper.result()
+    interior_area = leaf_area_count = 0.0
+    for interior_sum, leaf_sum in sums.tolist():  # in chunk order, as one thread would
+        interior_area += interior_sum
+        leaf_area_count += leaf_sum
     root_area = 1.0 if unit_areas else root_area
     interior_area /= root_area
     leaf_area_count /= root_area
@@ -69,19 +107,27 @@ def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, flo
 def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, object]:
     """The float64 statistics (README, "Statistics") of a tree."""
     is_leaf = result.left < 0
-    leaf_sizes = result.count[is_leaf].astype(np.int64)
+    leaf_count = int(np.count_nonzero(is_leaf))
     depth = result.depth if result.depth is not None else node_depths(result.left)
-    leaf_depth = depth[is_leaf]
+    # The leaves' sizes and depths from whole-tree passes, not from copies of the leaves'
+    # entries (11 ms for igea_loop1): interior nodes count 0, and every leaf holds at least
+    # one primitive, so the histogram of all counts with bin 0 cleared is the leaves'. The
+    # sums are of integers, exact, so the means are what numpy's mean would give.
+    histogram = np.bincount(result.count)
+    histogram[0] = 0
+    sizes = np.flatnonzero(histogram)
+    size_sum = int(np.dot(histogram, np.arange(histogram.shape[0], dtype=np.int64)))
+    depth_sum = int(np.multiply(depth, is_leaf).sum(dtype=np.int64))  # 6x sum(where=)
     return {
         **cost_statistics(result, options),
         "node_count": int(result.left.shape[0]),
-        "leaf_count": int(is_leaf.sum()),
+        "leaf_count": leaf_count,
         "max_depth": int(depth.max()),
-        "mean_leaf_depth": float(leaf_depth.mean()),
-        "leaf_size_min": int(leaf_sizes.min()),
-        "leaf_size_mean": float(leaf_sizes.mean()),
-        "leaf_size_max": int(leaf_sizes.max()),
-        "leaf_size_histogram": np.bincount(leaf_sizes).tolist(),
+        "mean_leaf_depth": depth_sum / leaf_count,
+        "leaf_size_min": int(sizes[0]),
+        "leaf_size_mean": size_sum / leaf_count,
+        "leaf_size_max": int(sizes[-1]),
+        "leaf_size_histogram": histogram.tolist(),
         "triangles": int(result.prim_index.shape[0]),
         "options": options.to_dict(),
     }
