@@ -92,7 +92,7 @@ INLINE_TRIANGLES = 8192
 #: Blob answers of builds of at least this many triangles are sent while they are written
 #: (``wire.BlobWriter``) and while their host statistics are computed (format version 2
 #: puts them last): the client receives the records meanwhile, instead of waiting for the
-#: statistics (~60 ms) and the whole blob (60 MB, ~50 ms) for 1M triangles.
+#: statistics (~20 ms) and the whole blob (60 MB, ~50 ms) for 1M triangles.
 STREAM_TRIANGLES = 65536
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
