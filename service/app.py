@@ -726,7 +726,9 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
     loop = asyncio.get_running_loop()
 
     def statistics() -> dict[str, Any]:
-        finish_statistics(result, options)
+        # One thread: the other core is busy sending the answer, so a second statistics
+        # thread only competes with it (A/B, igea_loop1: 512 vs 516 ms raw, 515 vs 527 PLY).
+        finish_statistics(result, options, parallel=False)
         return plain_json(result.stats)
 
     # The statistics first: they take longest, and need nothing but the result. The

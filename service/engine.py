@@ -122,10 +122,12 @@ def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,
     return results  # type: ignore[return-value]
 
 
-def finish_statistics(result: BuildResult, options: BuildOptions) -> None:
-    """Add the float64 statistics and the device-vs-host relative error to ``result.stats``."""
+def finish_statistics(result: BuildResult, options: BuildOptions,
+                      parallel: bool = True) -> None:
+    """Add the float64 statistics and the device-vs-host relative error to ``result.stats``.
+    ``parallel=False``: on the calling thread only (the same figures)."""
     device_part = result.stats
-    host = tree_statistics(result, options)
+    host = tree_statistics(result, options, parallel)
     sums = device_part.pop("device_sums", None)
     stats = {**host, **device_part}
     if sums is not None:

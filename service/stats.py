@@ -63,11 +63,12 @@ def _chunk_area_sums(result: BuildResult, scale: float, unit_areas: bool,
         out[k, 1] = np.sum(area * result.count[part])  # interior counts 0
 
 
-def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, float]:
+def cost_statistics(result: BuildResult, options: BuildOptions,
+                    parallel: bool = True) -> dict[str, float]:
     """The box-dependent statistics in float64: the SAH costs and the two area sums.
 
     Per-chunk sums, added in chunk order: the same figures bit for bit whether the chunks
-    were summed by one thread or two."""
+    were summed by one thread or (``parallel``, large trees) two."""
     global _area_pool
     from .twin import area_scale, half_area
 
@@ -78,7 +79,7 @@ def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, flo
     n_nodes = result.left.shape[0]
     chunks = range(0, n_nodes, AREA_CHUNK)
     sums = np.empty((len(chunks), 2))
-    if n_nodes < PARALLEL_AREA_NODES:
+    if not parallel or n_nodes < PARALLEL_AREA_NODES:
         _chunk_area_sums(result, scale, unit_areas, chunks, sums)
     else:
         with _area_pool_lock:
@@ -104,8 +105,10 @@ def cost_statistics(result: BuildResult, options: BuildOptions) -> dict[str, flo
     }
 
 
-def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, object]:
-    """The float64 statistics (README, "Statistics") of a tree."""
+def tree_statistics(result: BuildResult, options: BuildOptions,
+                    parallel: bool = True) -> dict[str, object]:
+    """The float64 statistics (README, "Statistics") of a tree; ``parallel=False`` keeps
+    them on the calling thread (see ``cost_statistics``)."""
     is_leaf = result.left < 0
     leaf_count = int(np.count_nonzero(is_leaf))
     depth = result.depth if result.depth is not None else node_depths(result.left)
@@ -119,7 +122,7 @@ def tree_statistics(result: BuildResult, options: BuildOptions) -> dict[str, obj
     size_sum = int(np.dot(histogram, np.arange(histogram.shape[0], dtype=np.int64)))
     depth_sum = int(np.multiply(depth, is_leaf).sum(dtype=np.int64))  # 6x sum(where=)
     return {
-        **cost_statistics(result, options),
+        **cost_statistics(result, options, parallel),
         "node_count": int(result.left.shape[0]),
         "leaf_count": leaf_count,
         "max_depth": int(depth.max()),

@@ -687,11 +687,11 @@ def test_a_streamed_answer_cut_by_a_server_failure_is_a_client_error(monkeypatch
     real = engine.finish_statistics
     calls: list[int] = []
 
-    def fails_once(result, options):
+    def fails_once(result, options, *args, **kwargs):
         calls.append(1)
         if len(calls) == 1:
             raise RuntimeError("injected: the statistics failed")
-        return real(result, options)
+        return real(result, options, *args, **kwargs)
 
     port = _free_port()
     app = create_app(Settings(host="127.0.0.1", port=port, cache_bytes=0))

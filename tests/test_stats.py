@@ -63,7 +63,9 @@ def test_statistics_equal_the_plain_reference_bit_for_bit(triangles, options,
     result = build(triangles, options, statistics=False)
     computed = stats.tree_statistics(result, options)
     expected = reference_statistics(result, options)
+    serial = stats.tree_statistics(result, options, parallel=False)
     for key, value in expected.items():
         assert computed[key] == value, key
         assert type(computed[key]) is type(value), key
+        assert serial[key] == value, key
     assert math.isfinite(computed["sah_cost"]) and computed["sah_cost"] > 0
