@@ -124,8 +124,14 @@ def test_install_step_matches_the_readme(instructions) -> None:
     readme = REPO / "README.md"
     if not readme.is_file():
         pytest.skip("README.md not written yet")
-    lines = [line.strip().lstrip("$ ").strip() for line in readme.read_text().splitlines()]
-    readme_targets = [t for line in lines if "pip install" in line
+    # Shell commands only: the lines of fenced code blocks and inline code spans (prose
+    # around them may hold apostrophes that are no shell quotes).
+    text = readme.read_text()
+    fenced = [line for block in re.findall(r"^```[^\n]*\n(.*?)^```", text, re.M | re.S)
+              for line in block.splitlines()]
+    commands = [line.strip().lstrip("$ ").strip()
+                for line in fenced + re.findall(r"`([^`\n]+)`", text)]
+    readme_targets = [t for line in commands if "pip install" in line
                       for t in _pip_install_targets(line) if "[service]" in t]
     assert readme_targets, "the README has no pip install of the service extra"
     ours = [t for key, args in instructions if key == "RUN" for t in _pip_install_targets(args)]
