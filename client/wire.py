@@ -322,7 +322,8 @@ class BlobWriter:
         self._check_tree = check_tree
         self._link: np.ndarray | None = None
         self._interior_first: np.ndarray | None = None
-        self._leaf = self._interior = left  # the masks, made by ``check``
+        self._leaf: np.ndarray | None = None  # the masks, made by ``check``
+        self._interior: np.ndarray | None = None
         self._checked = False
         self.version = version
         if version == 1 and stats is None:
@@ -346,7 +347,7 @@ class BlobWriter:
     def check(self) -> None:
         """Raise :class:`FormatError` unless the arrays are a bvh2 tree (with
         ``check_tree``, every invariant a traversal relies on). Writing checks first, before
-        any byte is final; a service calls it before the answer when it can afford to."""
+        any byte is final."""
         if self._checked:
             return
         left, right, first, count = self._left, self._right, self._first, self._count
@@ -442,6 +443,7 @@ class BlobWriter:
         each range passed to ``_final`` as it is done (prim_index is left to the caller)."""
         layout = self.layout
         node_count, interior_count, _, _ = self._counts
+        assert self._leaf is not None and self._interior is not None  # check() came first
         # Each record field as a strided view of the buffer, and each corner as one 12-byte
         # item (``row_items``): igea_loop1's 1.6M records in 14 instead of 25 ms.
         def field(offset: int, dtype: np.dtype) -> np.ndarray:
@@ -767,8 +769,9 @@ def decode(
     records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
     interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
     prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
-    derived = links.arrays() if links is not None and not check_tree else None
-    if derived is not None and links is not None and links.matches(header, layout):
+    derived = (links.arrays() if links is not None and not check_tree
+               and links.matches(header, layout) else None)
+    if derived is not None:
         left, right, first = derived  # made as the blob arrived, from these very bytes
         return {"node_min": records["min"], "node_max": records["max"], "left": left,
                 "right": right, "first": first, "count": records["count"],
@@ -789,14 +792,8 @@ def decode(
                 f"{interior_nodes.shape[0]} interior nodes"
             )
 
-    # right = link, -1 for leaves; left = right - 1, -1 for leaves (right - 1 + 1). Into
-    # pooled arrays, with no temporaries: about twice as fast as np.where.
-    right = new_array(link.shape, np.int32)
-    np.copyto(right, link)
-    np.copyto(right, np.int32(-1), where=leaf)
-    left = new_array(link.shape, np.int32)
-    np.subtract(right, np.int32(1), out=left)
-    np.add(left, leaf, out=left, casting="unsafe")
+    left, right = new_array(link.shape, np.int32), new_array(link.shape, np.int32)
+    _children_into(link, leaf, left, right)
     first = link  # the leaves' firsts are already in place
     first[interior_nodes] = interior_first
     arrays = {
@@ -867,15 +864,12 @@ class LinkDecoder:
             a = self._derived
             b = min(ready, a + self.STEP_NODES)
             records = np.frombuffer(buffer, NODE_DTYPE, b - a, nodes_offset + 32 * a)
-            interior = self._interior[a:b]
-            np.equal(records["count"], 0, out=interior)
-            right, left = self.right[a:b], self.left[a:b]
-            self.first[a:b] = records["right_or_first"]  # a leaf's first; interiors below
-            np.copyto(right, self.first[a:b])
-            np.copyto(right, np.int32(-1), where=~interior)
-            np.subtract(right, np.int32(1), out=left)  # interior: right - 1; leaf: -1
-            np.add(left, ~interior, out=left, casting="unsafe")
-            self._interiors += int(np.count_nonzero(interior))
+            leaf = records["count"] != 0
+            link = self.first[a:b]
+            link[...] = records["right_or_first"]  # a leaf's first; the interiors' below
+            _children_into(link, leaf, self.left[a:b], self.right[a:b])
+            np.logical_not(leaf, out=self._interior[a:b])
+            self._interiors += (b - a) - int(np.count_nonzero(leaf))
             self._derived = b
         if self._derived < self.node_count or self._interiors != self.interior_count:
             return
@@ -895,6 +889,17 @@ class LinkDecoder:
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(left, right, first) once complete, else None."""
         return (self.left, self.right, self.first) if self.complete else None
+
+
+def _children_into(link: np.ndarray, leaf: np.ndarray, left: np.ndarray,
+                   right: np.ndarray) -> None:
+    """The records' children: ``right`` = link, -1 for leaves; ``left`` = right - 1, -1 for
+    leaves (right - 1 + 1). In place, with no temporaries: about twice as fast as
+    ``np.where``."""
+    np.copyto(right, link)
+    np.copyto(right, np.int32(-1), where=leaf)
+    np.subtract(right, np.int32(1), out=left)
+    np.add(left, leaf, out=left, casting="unsafe")
 
 
 def check_arrays(arrays: Mapping[str, np.ndarray], triangle_count: int | None = None) -> None:
