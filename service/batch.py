@@ -141,6 +141,8 @@ def _split(whole: BuildResult, build: DeviceBuild, offsets: np.ndarray,
     count = whole.count[order]
     node_min, node_max = whole.node_min[order], whole.node_max[order]
     right = np.where(left >= 0, left + 1, -1).astype(np.int32)
+    # Depths below each tree's root, from the walk above: the statistics need not walk again.
+    tree_depth = depth[order].astype(np.int32)
 
     # What each tree's own level loop would count: levels it planned, nodes it deferred.
     level_depth = np.where(np.arange(tree.shape[0]) < build.n_level_nodes, depth, -1)
@@ -155,7 +157,8 @@ def _split(whole: BuildResult, build: DeviceBuild, offsets: np.ndarray,
         results.append(BuildResult(
             node_min=node_min[nodes], node_max=node_max[nodes], left=left[nodes],
             right=right[nodes], first=first[nodes], count=count[nodes],
-            prim_index=(whole.prim_index[begin:begin + n] - begin).astype(np.int32)))
+            prim_index=(whole.prim_index[begin:begin + n] - begin).astype(np.int32),
+            depth=tree_depth[nodes]))
     return _Trees(results, order, bounds, levels + 1, small)
 
 

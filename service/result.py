@@ -41,8 +41,8 @@ class BuildResult:
     #: Statistics, keys as listed in README "Statistics".
     stats: dict[str, object] = field(default_factory=dict)
     #: (N,) int32 depth of every node (root 0) when the builder knows it (one tree built on
-    #: a device); else None, and the statistics walk the tree (``stats.node_depths``). Not
-    #: part of the wire format.
+    #: a device, or a tree split from a batch's forest); else None, and the statistics walk
+    #: the tree (``stats.node_depths``). Not part of the wire format.
     depth: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:

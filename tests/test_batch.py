@@ -90,6 +90,18 @@ def test_a_batch_gives_each_mesh_its_own_build(options: BuildOptions, device: De
     assert [batched_trees(r) for r in batch] == [1 if a else together for a in alone]
 
 
+def test_batched_trees_carry_their_depths(device: Device) -> None:
+    """Each tree split from a forest brings its nodes' depths below its own root (from the
+    split's walk), so its statistics do not walk it again; they equal the tree walk's."""
+    from clbvh.service.stats import node_depths
+
+    batch = engine.build_batch(SAME_SCALE[1:5], BuildOptions(), device)
+    assert all(batched_trees(result) > 1 for result in batch)
+    for result in batch:
+        assert result.depth is not None and result.depth.dtype == np.int32
+        np.testing.assert_array_equal(result.depth, node_depths(result.left))
+
+
 def test_meshes_of_other_scales_go_to_other_batches(device: Device) -> None:
     small, large = soup(500, seed=8, extent=0.01), soup(500, seed=9, extent=30.0)
     sphere = sphere_triangles(3).astype(np.float32)  # extent 2
