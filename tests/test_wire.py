@@ -489,12 +489,18 @@ def test_bad_statistics_and_padding_behind_a_valid_checksum_are_refused(version)
         wire.decode(dirty_padding)
 
 
-@pytest.mark.parametrize(("change", "message"), [
+#: Per-node damage to a tree's arrays and the error naming it (the writer's own checks).
+NODE_DAMAGE = [
     (lambda a: a.update(right=np.where(a["left"] >= 0, a["left"] + 2, -1).astype(np.int32)),
      "siblings not adjacent"),
     (lambda a: a["count"].__setitem__(np.flatnonzero(a["left"] == -1)[0], 0), "count is < 1"),
     (lambda a: a["count"].__setitem__(0, 3), "interior but its count"),
     (lambda a: a["right"].__setitem__(np.flatnonzero(a["left"] == -1)[0], 4), "right != -1"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    *NODE_DAMAGE,
     (lambda a: a.pop("first"), "missing array 'first'"),
     (lambda a: a.update(node_max=a["node_max"][:-1]), "shape"),
     (lambda a: a.update(prim_index=a["prim_index"].astype(np.float32)), "dtype"),
@@ -509,11 +515,7 @@ def test_encode_refuses_arrays_that_are_not_a_bvh2_tree(change, message):
 
 @pytest.mark.parametrize("check_tree", [False, True])
 @pytest.mark.parametrize(("change", "message"), [
-    (lambda a: a.update(right=np.where(a["left"] >= 0, a["left"] + 2, -1).astype(np.int32)),
-     "siblings not adjacent"),
-    (lambda a: a["count"].__setitem__(np.flatnonzero(a["left"] == -1)[0], 0), "count is < 1"),
-    (lambda a: a["count"].__setitem__(0, 3), "interior but its count"),
-    (lambda a: a["right"].__setitem__(np.flatnonzero(a["left"] == -1)[0], 4), "right != -1"),
+    *NODE_DAMAGE,
     (lambda a: a.update({name: a[name][:-1] for name in wire.ARRAY_NAMES[:6]}),
      "not a binary tree"),
 ])
