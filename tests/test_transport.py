@@ -84,7 +84,10 @@ def test_a_large_answer_is_read_in_large_pieces(server: str, reads: list[int]) -
         reads.clear()
         assert client.get(f"{server}/small").content == b"small"  # the same connection
     assert max(big) == MAX_READ_BYTES
-    assert len(big) < len(BODY) // (64 << 10) // 4  # far fewer rounds than 64 KiB reads
+    # Far fewer rounds than 64 KiB reads (80): how full each read comes back depends on how
+    # far the server thread is ahead (a loaded CI machine gave 23 rounds), so the bound
+    # leaves room for that and fails only if the reads do not grow.
+    assert len(big) < len(BODY) // (64 << 10) // 2
     assert reads and max(reads) <= MAX_READ_BYTES
 
 
