@@ -30,12 +30,10 @@ body length and ``max_triangles`` before anything is parsed, so a 100-byte body 
 
 from __future__ import annotations
 
-import concurrent.futures
 import io
 import math
 import os
 import re
-import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +52,7 @@ from .errors import (
     UnreadableMesh,
     UnsupportedFormat,
 )
+from .threads import run_pieces
 
 #: Largest accepted ``|coordinate|``. Why 2^100 and not float32's ~2^128: the engine
 #: normalises surface areas by the root box's extent, and works with sums of coordinates
@@ -740,41 +739,24 @@ def _from_indexed(vertices: np.ndarray, faces: np.ndarray, drop_invalid: bool,
 #: Gathers of at least this many faces are split over two threads (numpy's take releases
 #: the GIL): igea_loop1's 1M faces 15 -> 8 ms when the other core is free.
 PARALLEL_GATHER_FACES = 1 << 18
-#: Pieces of a parallel gather, taken in turn by whichever thread is free: two fixed halves
-#: ran 6 and 19 ms side by side in the server (one thread slowed by what else runs), 8
-#: pieces end together (7.6-8.8 ms).
+#: Pieces of a parallel gather (``threads.run_pieces``: taken as each thread gets free).
 GATHER_PIECES = 8
-_gather_pool: concurrent.futures.ThreadPoolExecutor | None = None
-_gather_pool_lock = threading.Lock()
 
 
 def _parallel_take(items: np.ndarray, faces: np.ndarray, out: np.ndarray) -> None:
     """``np.take(items, faces, out=out)`` for in-range ``faces``; when it is large, in
-    ``GATHER_PIECES`` pieces taken by this thread and a helper as each gets free."""
-    global _gather_pool
+    ``GATHER_PIECES`` pieces on this thread and the helper (``threads.run_pieces``)."""
     count = faces.shape[0]
     if count < PARALLEL_GATHER_FACES:
         np.take(items, faces, out=out, mode="clip")  # in range (checked): no buffering
         return
-    with _gather_pool_lock:
-        if _gather_pool is None:
-            _gather_pool = concurrent.futures.ThreadPoolExecutor(1, "clbvh-gather")
     bounds = [count * k // GATHER_PIECES for k in range(GATHER_PIECES + 1)]
-    pieces = iter(range(GATHER_PIECES))
-    pieces_lock = threading.Lock()
 
-    def take_pieces() -> None:
-        while True:
-            with pieces_lock:
-                k = next(pieces, None)
-            if k is None:
-                return
-            a, b = bounds[k], bounds[k + 1]
-            np.take(items, faces[a:b], out=out[a:b], mode="clip")
+    def take_piece(k: int) -> None:
+        a, b = bounds[k], bounds[k + 1]
+        np.take(items, faces[a:b], out=out[a:b], mode="clip")
 
-    helper = _gather_pool.submit(take_pieces)
-    take_pieces()
-    helper.result()
+    run_pieces(GATHER_PIECES, take_piece)
 
 
 def _from_array(array: np.ndarray, drop_invalid: bool, max_triangles: int | None,

@@ -8,9 +8,7 @@ triangles on one line or point) makes every area zero; the cost then counts node
 
 from __future__ import annotations
 
-import concurrent.futures
 import math
-import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -40,10 +38,9 @@ AREA_CHUNK = 1 << 15
 
 
 #: Trees of at least this many nodes have their chunks' area sums computed by two threads
-#: (numpy releases the GIL): igea_loop1's 1.6M nodes 23 -> 13 ms when the other core is free.
+#: (``threads.run_pieces``; numpy releases the GIL): igea_loop1's 1.6M nodes 23 -> 13 ms
+#: when the other core is free.
 PARALLEL_AREA_NODES = 1 << 18
-_area_pool: concurrent.futures.ThreadPoolExecutor | None = None
-_area_pool_lock = threading.Lock()
 
 
 def _chunk_area_sums(result: BuildResult, scale: float, unit_areas: bool,
@@ -69,7 +66,7 @@ def cost_statistics(result: BuildResult, options: BuildOptions,
 
     Per-chunk sums, added in chunk order: the same figures bit for bit whether the chunks
     were summed by one thread or (``parallel``, large trees) two."""
-    global _area_pool
+    from .threads import run_pieces
     from .twin import area_scale, half_area
 
     lo, hi = result.node_min, result.node_max
@@ -81,15 +78,9 @@ def cost_statistics(result: BuildResult, options: BuildOptions,
     sums = np.empty((len(chunks), 2))
     if not parallel or n_nodes < PARALLEL_AREA_NODES:
         _chunk_area_sums(result, scale, unit_areas, chunks, sums)
-    else:
-        with _area_pool_lock:
-            if _area_pool is None:
-                _area_pool = concurrent.futures.ThreadPoolExecutor(1, "clbvh-stats")
-        half = len(chunks) // 2
-        helper = _area_pool.submit(_chunk_area_sums, result, scale, unit_areas,
-                                   chunks[half:], sums[half:])
-        _chunk_area_sums(result, scale, unit_areas, chunks[:half], sums[:half])
-        helper.result()
+    else:  # chunk by chunk, each thread writing its chunks' own rows
+        run_pieces(len(chunks), lambda k: _chunk_area_sums(
+            result, scale, unit_areas, chunks[k:k + 1], sums[k:k + 1]))
     interior_area = leaf_area_count = 0.0
     for interior_sum, leaf_sum in sums.tolist():  # in chunk order, as one thread would
         interior_area += interior_sum

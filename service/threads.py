@@ -1,0 +1,45 @@
+"""Host work split over the calling thread and one helper thread, piece by piece.
+
+numpy releases the GIL inside large array operations, so two threads run them on two cores.
+Pieces are taken in turn by whichever thread is free rather than split in fixed halves: in
+the server one of two fixed halves of a gather ran 19 ms beside the other's 6 (the thread
+slowed by what else runs), while pieces end together. The helper is shared; a caller that
+finishes every piece before the helper started on its share does not wait for it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import threading
+from collections.abc import Callable
+
+_helper: concurrent.futures.ThreadPoolExecutor | None = None
+_helper_lock = threading.Lock()
+
+
+def _helper_pool() -> concurrent.futures.ThreadPoolExecutor:
+    global _helper
+    with _helper_lock:
+        if _helper is None:
+            _helper = concurrent.futures.ThreadPoolExecutor(1, "clbvh-helper")
+        return _helper
+
+
+def run_pieces(count: int, work: Callable[[int], None]) -> None:
+    """``work(k)`` for every ``k`` in ``range(count)``, each once, on this thread and the
+    helper; returns when all are done. ``work`` must only touch piece ``k``'s output."""
+    pieces = iter(range(count))
+    pieces_lock = threading.Lock()
+
+    def take_pieces() -> None:
+        while True:
+            with pieces_lock:
+                k = next(pieces, None)
+            if k is None:
+                return
+            work(k)
+
+    helper = _helper_pool().submit(take_pieces)
+    take_pieces()
+    if not helper.cancel():  # started (or done): it may still be in its last piece
+        helper.result()
