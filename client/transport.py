@@ -147,6 +147,17 @@ def _pool_options(verify: typing.Any, cert: typing.Any, trust_env: bool,
     }
 
 
+def _use_large_reads(transport: typing.Any, pool_type: type, backend: typing.Any,
+                     verify: typing.Any, cert: typing.Any, trust_env: bool,
+                     limits: httpx.Limits, kwargs: dict[str, typing.Any]) -> None:
+    """Give ``transport`` a ``pool_type`` pool on ``backend``, with the options httpx gave
+    its own, when httpx built it that very pool without a proxy; else it stays plain
+    httpx (and no second SSL context is made)."""
+    if kwargs.get("proxy") is None and type(getattr(transport, "_pool", None)) is pool_type:
+        transport._pool = pool_type(**_pool_options(verify, cert, trust_env, limits, kwargs),
+                                    network_backend=backend)
+
+
 class LargeReadTransport(httpx.HTTPTransport):
     """``httpx.HTTPTransport`` (HTTP/1.1, no proxy) reading large answers in large pieces."""
 
@@ -155,11 +166,8 @@ class LargeReadTransport(httpx.HTTPTransport):
                  **kwargs: typing.Any) -> None:
         super().__init__(verify=verify, cert=cert, trust_env=trust_env, limits=limits,
                          **kwargs)
-        built = getattr(self, "_pool", None)
-        if kwargs.get("proxy") is None and type(built) is httpcore.ConnectionPool:
-            self._pool = httpcore.ConnectionPool(
-                **_pool_options(verify, cert, trust_env, limits, kwargs),
-                network_backend=LargeReadBackend())
+        _use_large_reads(self, httpcore.ConnectionPool, LargeReadBackend(), verify, cert,
+                         trust_env, limits, kwargs)
 
 
 class AsyncLargeReadTransport(httpx.AsyncHTTPTransport):
@@ -171,8 +179,5 @@ class AsyncLargeReadTransport(httpx.AsyncHTTPTransport):
                  **kwargs: typing.Any) -> None:
         super().__init__(verify=verify, cert=cert, trust_env=trust_env, limits=limits,
                          **kwargs)
-        built = getattr(self, "_pool", None)
-        if kwargs.get("proxy") is None and type(built) is httpcore.AsyncConnectionPool:
-            self._pool = httpcore.AsyncConnectionPool(
-                **_pool_options(verify, cert, trust_env, limits, kwargs),
-                network_backend=AsyncLargeReadBackend())
+        _use_large_reads(self, httpcore.AsyncConnectionPool, AsyncLargeReadBackend(), verify,
+                         cert, trust_env, limits, kwargs)
