@@ -45,9 +45,9 @@ if CODE_ROOT is not None:
     sys.path.insert(0, str(CODE_ROOT))
 
 from clbvh.service import engine  # noqa: E402
-from clbvh.service.device import default_device  # noqa: E402
-from clbvh.service.options import BuildOptions  # noqa: E402
-from clbvh.service.result import ARRAY_NAMES  # noqa: E402
+from clbvh.service.engine.device import default_device  # noqa: E402
+from clbvh.service.engine.options import BuildOptions  # noqa: E402
+from clbvh.service.engine.result import ARRAY_NAMES  # noqa: E402
 
 DEFAULT_MESHES = "suzanne.ply,spot.ply,teapot.ply,fandisk.ply"
 DEFAULT_SIZES = "1,2,4,8,16,32"

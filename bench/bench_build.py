@@ -68,7 +68,7 @@ if CODE_REV:
 
 # clbvh is imported only now, from the snapshot when --code is given.
 from clbvh.service.engine import build  # noqa: E402
-from clbvh.service.options import BuildOptions  # noqa: E402
+from clbvh.service.engine.options import BuildOptions  # noqa: E402
 
 BIN_COUNTS = (4, 8, 16, 32, 64)
 #: Stands in for the exact sweep while ``method="sweep"`` is unavailable.
@@ -231,7 +231,7 @@ def bench_mesh(path: Path, repeats: int, twin_max: int) -> dict[str, Any]:
 def twin_check(triangles: Any, sweep: Outcome) -> dict[str, Any]:
     """Exact sweep on the device vs its float64 twin (the twin runs even without the
     device sweep: its cost is shown as information)."""
-    from clbvh.service.twin import build_twin
+    from clbvh.service.engine.twin import build_twin
 
     start = time.perf_counter()
     result = build_twin(triangles, BuildOptions(method="sweep"))
@@ -666,7 +666,7 @@ def write_plot(out: Path, meshes: list[dict[str, Any]]) -> Path:
 
 def code_description() -> dict[str, object]:
     """Where the benchmarked clbvh came from (a ``--code`` snapshot or the working tree)."""
-    import clbvh.service.builder as builder_module
+    import clbvh.service.engine.builder as builder_module
 
     return {"rev": CODE_REV, "sha": CODE_SHA, "builder_file": builder_module.__file__}
 
@@ -706,7 +706,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             paths = [p for p in paths if (ply_triangle_count(p) or 0) <= QUICK_MAX_TRIANGLES]
 
     import pyopencl as cl
-    from clbvh.service.device import default_device
+    from clbvh.service.engine.device import default_device
     from embree_ctypes import library, new_device, version
 
     device = default_device()

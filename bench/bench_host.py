@@ -16,10 +16,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from clbvh.service.builder import build_on_device
-from clbvh.service.device import default_device
-from clbvh.service.hostbuild import HOST_MAX_TRIANGLES, build_on_host
-from clbvh.service.options import BuildOptions
+from clbvh.service.engine.builder import build_on_device
+from clbvh.service.engine.device import default_device
+from clbvh.service.engine.hostbuild import HOST_MAX_TRIANGLES, build_on_host
+from clbvh.service.engine.options import BuildOptions
 
 SIZES = (1, 2, 4, 8, 12, 16, 24, 32, 48, 64, 128, 256)
 

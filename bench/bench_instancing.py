@@ -115,10 +115,9 @@ def child(args: argparse.Namespace) -> None:
         sys.path.insert(0, args.code_root)
     import numpy as np
     from clbvh.client import wire
-    from clbvh.service import instancing
-    from clbvh.service.engine import build
-    from clbvh.service.meshio import load_triangles
-    from clbvh.service.options import BuildOptions
+    from clbvh.service.engine import build, instancing
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.input.meshio import load_triangles
 
     options = BuildOptions()
     rng = np.random.default_rng(0)

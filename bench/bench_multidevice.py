@@ -12,7 +12,7 @@ Three configurations, each in its own long-lived worker subprocess (PoCL reads
 In each:
 
 * **Throughput**: 16 concurrent builds of ``bunny.ply`` (69,451 triangles, default options)
-  submitted at once to an in-process :class:`~clbvh.service.scheduler.Scheduler` over the
+  submitted at once to an in-process :class:`~clbvh.service.http.scheduler.Scheduler` over the
   real devices (queue large enough for all 16); builds per second = 16 / the wall time from
   the first submit to the last result, with the process's CPU time over that burst (cores
   busy, CPU per build). One untimed round first (after each device's warm-up build), then
@@ -126,11 +126,12 @@ class Worker:
     each method is one measurement."""
 
     def __init__(self, spec: str) -> None:
-        from clbvh.service import engine, multidevice
-        from clbvh.service.device import select_devices
-        from clbvh.service.meshio import load_triangles
-        from clbvh.service.options import BuildOptions
-        from clbvh.service.scheduler import Scheduler
+        from clbvh.service import engine
+        from clbvh.service.engine import multidevice
+        from clbvh.service.engine.device import select_devices
+        from clbvh.service.engine.options import BuildOptions
+        from clbvh.service.http.scheduler import Scheduler
+        from clbvh.service.input.meshio import load_triangles
 
         self.engine, self.multidevice = engine, multidevice
         self.devices = select_devices(spec)
@@ -190,8 +191,8 @@ class Worker:
         """Where one bunny build on the first device spends its time: the device build
         (``build_on_device``: wall, its phases, the calling thread's CPU, the other threads'
         CPU, i.e. PoCL's workers) and the float64 statistics on the host; medians."""
-        from clbvh.service.builder import build_on_device
-        from clbvh.service.stats import tree_statistics
+        from clbvh.service.engine.builder import build_on_device
+        from clbvh.service.engine.stats import tree_statistics
 
         device, tri = self.devices[0], self.bunny.array
         rows: list[dict[str, float]] = []

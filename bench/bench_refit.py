@@ -120,10 +120,10 @@ def service_round_trip(triangles: np.ndarray, moved: np.ndarray, repeats: int
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    from clbvh.service.device import default_device
     from clbvh.service.engine import build
-    from clbvh.service.options import BuildOptions
-    from clbvh.service.refit import Topology, refit_numpy, refit_on_device, refit_statistics
+    from clbvh.service.engine.device import default_device
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.engine.refit import Topology, refit_numpy, refit_on_device, refit_statistics
     from invariants import check_tree
 
     path = resolve_meshes(args.mesh)[0]

@@ -423,23 +423,23 @@ def measure_inprocess(run: MeshRun, ply: bytes, raw: bytes, triangles: Any,
     """The in-process steps, one sample each per call of the returned function."""
     from clbvh.client.bvh import BVH
     from clbvh.service import engine
-    from clbvh.service.meshio import load_triangles
+    from clbvh.service.input.meshio import load_triangles
 
     encode: Callable[[Any, int], bytes] | None
     topology: Callable[[Any, int], Any] | None
     try:
-        from clbvh.service.app import _encode as encode
+        from clbvh.service.http.app import _encode as encode
     except ImportError:
         encode = None
     try:
-        from clbvh.service.refit import Topology
+        from clbvh.service.engine.refit import Topology
 
         topology = Topology.of
     except ImportError:
         topology = None
     shared_min: int | None
     try:
-        from clbvh.service.multidevice import SHARED_MIN_TRIANGLES as shared_min
+        from clbvh.service.engine.multidevice import SHARED_MIN_TRIANGLES as shared_min
     except ImportError:
         shared_min = None
 
@@ -487,7 +487,7 @@ def measure_latency(server: Server, paths: list[Path], repeats: int, repeats_lar
     service with the PLY body, service with raw triangles; the order rotated each round)."""
     from clbvh.client import Client
     from clbvh.client.wire import triangles_to_bytes
-    from clbvh.service.meshio import load_triangles
+    from clbvh.service.input.meshio import load_triangles
 
     transport = _make_transport()
     pid = server.process.pid
@@ -561,7 +561,7 @@ def _check_same_build(run: MeshRun, triangles: Any, options: Any) -> None:
 def measure_cached_latency(server: Server, runs: list[MeshRun], repeats: int) -> None:
     """Cache enabled: the same requests repeated (every answer after the first is a hit)."""
     from clbvh.client import Client
-    from clbvh.service.meshio import load_triangles
+    from clbvh.service.input.meshio import load_triangles
 
     transport = _make_transport()
     with Client(server.url, timeout=600.0, transport=transport, retries=0) as client:
@@ -1086,9 +1086,9 @@ def main(argv: list[str] | None = None) -> int:
     if code_root is not None and not str(Path(clbvh.service.__file__)).startswith(str(code_root)):
         raise RuntimeError(f"clbvh imported from {clbvh.service.__file__}, not the snapshot")
     from clbvh.client.wire import triangles_to_bytes  # noqa: F401
-    from clbvh.service.device import select_devices
-    from clbvh.service.meshio import load_triangles
-    from clbvh.service.options import BuildOptions
+    from clbvh.service.engine.device import select_devices
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.input.meshio import load_triangles
 
     options = BuildOptions()
     device = select_devices(args.devices)[0]

@@ -66,10 +66,10 @@ CONFIGS: tuple[tuple[str, int], ...] = (("binned", 256), ("binned", 0), ("sweep"
 
 
 def have_sweep() -> bool:
-    """Whether the sweep builder (``clbvh.service.sweep``) exists yet."""
+    """Whether the sweep builder (``clbvh.service.engine.sweep``) exists yet."""
     import importlib.util
 
-    return importlib.util.find_spec("clbvh.service.sweep") is not None
+    return importlib.util.find_spec("clbvh.service.engine.sweep") is not None
 
 
 # --------------------------------------------------------------------------- scenes
@@ -571,7 +571,7 @@ def twin_traversal(result: Any, triangles: np.ndarray, origins: np.ndarray,
     """The float64 twin of the device traversal (``clbvh.client.intersect.closest_hit``) over
     the engine's tree."""
     from clbvh.client.intersect import closest_hit
-    from clbvh.service.result import ARRAY_NAMES
+    from clbvh.service.engine.result import ARRAY_NAMES
 
     return closest_hit(*(getattr(result, name) for name in ARRAY_NAMES), triangles,
                        origins, directions)
@@ -644,8 +644,8 @@ def run_scene(scene: Scene, n_rays: int | None, device: Any, embree: bool,
               least: int = 150) -> SceneReport:
     from clbvh.client.intersect import brute_force_closest_hit
     from clbvh.service.engine import build
-    from clbvh.service.options import BuildOptions
-    from clbvh.service.raycast import closest_hit_device
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.engine.raycast import closest_hit_device
 
     start = time.perf_counter()
     tri = scene.triangles
@@ -714,7 +714,7 @@ def range_probe(device: Any, embree: bool, subdivisions: int = 3, n_rays: int = 
     Embree (also with unit-length directions, which Embree needs at small scales)."""
     from clbvh.client.intersect import brute_force_closest_hit
     from clbvh.service.engine import build
-    from clbvh.service.raycast import closest_hit_device
+    from clbvh.service.engine.raycast import closest_hit_device
 
     base = icosphere(subdivisions)
     rows = []
@@ -820,7 +820,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "ACCURACY.md")
     args = parser.parse_args(argv)
 
-    from clbvh.service.device import default_device
+    from clbvh.service.engine.device import default_device
 
     device = default_device()
     scenes = stress_scenes(args.size)

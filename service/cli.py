@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .stats import plain_json
+from .engine.stats import plain_json
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -50,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _classify(exc: BaseException) -> tuple[int, str]:
-    from .errors import ClbvhError, DeviceError, MeshError, OptionError
+    from .engine.errors import ClbvhError, DeviceError, MeshError, OptionError
 
     if isinstance(exc, UserError):
         return EXIT_BAD_INPUT, str(exc)
@@ -170,16 +170,16 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 def _build_local(args: argparse.Namespace, path: Path, options: dict[str, Any],
                  progress: _Progress) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    from .engine import build
-    from .meshio import load_triangles
-    from .options import resolve_options
+    from .engine.api import build
+    from .engine.options import resolve_options
+    from .input.meshio import load_triangles
 
     build_options = resolve_options(**options)  # bad options fail before the mesh is read
     progress.update(f"reading {path.name}")
     triangles = load_triangles(path, args.format, drop_invalid=build_options.drop_invalid)
     devices = None
     if args.devices is not None:
-        from .device import select_devices
+        from .engine.device import select_devices
 
         devices = select_devices(args.devices)
     progress.update(f"building {triangles.count:,} triangles")
@@ -249,7 +249,7 @@ class _Progress:
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
-    from .device import select_devices
+    from .engine.device import select_devices
 
     devices = [d.describe() for d in select_devices(args.devices)]
     rows = [{k: d[k] for k in ("index", "name", "compute_units", "sub_device")}
@@ -271,9 +271,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from .app import create_app
-    from .device import select_devices
-    from .settings import Settings
+    from .engine.device import select_devices
+    from .http.app import create_app
+    from .http.settings import Settings
 
     overrides = {k: getattr(args, k) for k in ("host", "port", "devices", "log_level")
                  if getattr(args, k) is not None}

@@ -19,7 +19,8 @@ the build rules of ``service/twin.py`` that a tree alone can show:
   of its two children's;
 * depth ``<= max_depth``;
 * statistics: every number finite, and the float64 recomputation
-  (``clbvh.service.stats.tree_statistics``) equal to ``stats`` wherever ``stats`` has the key.
+  (``clbvh.service.engine.stats.tree_statistics``) equal to ``stats`` wherever ``stats``
+  has the key.
 
 Everything is vectorised (per tree level at worst), so a 1M-triangle tree checks in
 about a second.
@@ -32,9 +33,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from clbvh.service.options import MAX_DEPTH, BuildOptions
-from clbvh.service.result import ARRAY_NAMES, BuildResult
-from clbvh.service.stats import node_depths, tree_statistics
+from clbvh.service.engine.options import MAX_DEPTH, BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
+from clbvh.service.engine.stats import node_depths, tree_statistics
 
 #: Statistics that ``tree_statistics`` recomputes from the arrays alone.
 RECOMPUTED_KEYS = (

@@ -11,13 +11,13 @@ from typing import Any
 import numpy as np
 import pytest
 from clbvh.service import engine
-from clbvh.service.batch import area_scale_of, root_box
-from clbvh.service.builder import forest_trees
-from clbvh.service.device import Device, default_device
-from clbvh.service.errors import DeviceError
-from clbvh.service.meshio import load_triangles
-from clbvh.service.options import BuildOptions
-from clbvh.service.result import ARRAY_NAMES, BuildResult
+from clbvh.service.engine.batch import area_scale_of, root_box
+from clbvh.service.engine.builder import forest_trees
+from clbvh.service.engine.device import Device, default_device
+from clbvh.service.engine.errors import DeviceError
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
+from clbvh.service.input.meshio import load_triangles
 from conftest import random_soup, sphere_triangles
 
 
@@ -93,7 +93,7 @@ def test_a_batch_gives_each_mesh_its_own_build(options: BuildOptions, device: De
 def test_batched_trees_carry_their_depths(device: Device) -> None:
     """Each tree split from a forest brings its nodes' depths below its own root (from the
     split's walk), so its statistics do not walk it again; they equal the tree walk's."""
-    from clbvh.service.stats import node_depths
+    from clbvh.service.engine.stats import node_depths
 
     batch = engine.build_batch(SAME_SCALE[1:5], BuildOptions(), device)
     assert all(batched_trees(result) > 1 for result in batch)
@@ -166,7 +166,7 @@ class _Gate:
 def _pile_up(gate: _Gate, jobs: list[np.ndarray], options: list[BuildOptions],
              devices: list[Device], cancel_index: int | None = None) -> list[Any]:
     """Hold the device, queue ``jobs``, release: what each job's submit returned/raised."""
-    from clbvh.service.scheduler import Scheduler
+    from clbvh.service.http.scheduler import Scheduler
 
     async def scenario() -> list[Any]:
         scheduler = Scheduler(devices, queue_size=16, build=gate.build,
@@ -204,7 +204,7 @@ def test_the_scheduler_batches_the_jobs_that_wait(device: Device) -> None:
 
 
 def test_a_cancelled_job_leaves_the_batch(device: Device) -> None:
-    from clbvh.service.scheduler import Cancelled
+    from clbvh.service.http.scheduler import Cancelled
 
     gate = _Gate(random_soup(300, seed=40))
     jobs = [soup(600, seed=41 + k) for k in range(4)]
@@ -226,7 +226,7 @@ def test_a_batch_that_fails_otherwise_reruns_its_jobs_alone(device: Device) -> N
 
 
 def test_a_device_error_in_a_batch_moves_its_jobs_to_another_device() -> None:
-    from clbvh.service.device import select_devices
+    from clbvh.service.engine.device import select_devices
 
     two = select_devices("2")
     try:

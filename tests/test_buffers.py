@@ -6,10 +6,10 @@ import numpy as np
 import pyopencl as cl
 import pytest
 from clbvh.service import engine
-from clbvh.service.buffers import MIN_POOLED_BYTES, BufferPool, pool_for, size_class
-from clbvh.service.builder import DeviceBuild
-from clbvh.service.device import Device, default_device
-from clbvh.service.options import BuildOptions
+from clbvh.service.engine.buffers import MIN_POOLED_BYTES, BufferPool, pool_for, size_class
+from clbvh.service.engine.builder import DeviceBuild
+from clbvh.service.engine.device import Device, default_device
+from clbvh.service.engine.options import BuildOptions
 from conftest import random_soup
 from invariants import assert_same_arrays
 

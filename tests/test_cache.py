@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from clbvh.client import Client, wire
 from clbvh.client.wire import decode
-from clbvh.service.cache import (
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.http.cache import (
     CacheEntry,
     ResponseCache,
     body_key,
@@ -26,7 +27,6 @@ from clbvh.service.cache import (
     hasher,
     triangles_key,
 )
-from clbvh.service.options import BuildOptions
 from conftest import random_soup, sphere_triangles
 from invariants import assert_same_arrays, check_tree
 from test_service import Server, _local, _metrics, _ply_bytes, running_server
@@ -103,7 +103,7 @@ def test_a_streamed_answer_is_cached_once_it_is_complete(server: Server) -> None
     the cache keeps the whole blob, so the repeat is a hit with the same bytes."""
     import time
 
-    from clbvh.service.app import STREAM_TRIANGLES
+    from clbvh.service.http.app import STREAM_TRIANGLES
 
     triangles = random_soup(STREAM_TRIANGLES + 500, seed=43)
     first = _post(server.url, triangles.tobytes())

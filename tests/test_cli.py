@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from clbvh.service.result import ARRAY_NAMES
+from clbvh.service.engine.result import ARRAY_NAMES
 from conftest import random_soup, sphere_triangles
 
 
@@ -49,8 +49,8 @@ def test_build_writes_the_seven_arrays_and_json_stats(mesh_file: Path, tmp_path:
 
     # The same build in-process gives the same tree.
     from clbvh.service.engine import build
-    from clbvh.service.meshio import load_triangles
-    from clbvh.service.options import BuildOptions
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.input.meshio import load_triangles
 
     reference = build(load_triangles(mesh_file),
                       BuildOptions(bins=8, max_leaf_size=4, c_trav=0.75))

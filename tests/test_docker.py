@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from clbvh.service.app import create_app
-from clbvh.service.settings import Settings
+from clbvh.service.http.app import create_app
+from clbvh.service.http.settings import Settings
 
 REPO = Path(__file__).resolve().parent.parent
 DOCKER = REPO / "docker"

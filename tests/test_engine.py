@@ -19,14 +19,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from clbvh.service import errors
-from clbvh.service.builder import CHUNK
-from clbvh.service.engine import build
-from clbvh.service.meshio import load_triangles
-from clbvh.service.options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
-from clbvh.service.result import ARRAY_NAMES, BuildResult
-from clbvh.service.stats import node_depths
-from clbvh.service.twin import build_twin
+from clbvh.service.engine import build, errors
+from clbvh.service.engine.builder import CHUNK
+from clbvh.service.engine.options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
+from clbvh.service.engine.stats import node_depths
+from clbvh.service.engine.twin import build_twin
+from clbvh.service.input.meshio import load_triangles
 from conftest import (
     corpus_files,
     flat_grid,
@@ -44,9 +43,9 @@ def _module_exists(name: str) -> bool:
         return False
 
 
-HAVE_SWEEP = _module_exists("clbvh.service.sweep")
+HAVE_SWEEP = _module_exists("clbvh.service.engine.sweep")
 needs_sweep = pytest.mark.skipif(
-    not HAVE_SWEEP, reason="clbvh.service.sweep (the sweep builder) is not written yet")
+    not HAVE_SWEEP, reason="clbvh.service.engine.sweep (the sweep builder) is not written yet")
 
 #: Cost of a device build relative to the twin's on the same options (float32 vs float64
 #: decisions may differ at bin boundaries and near-ties).
@@ -371,9 +370,9 @@ TINY_MESHES: dict[str, Callable[[], np.ndarray]] = {
 def test_tiny_meshes_host_port_equals_device(name: str, base: BuildOptions) -> None:
     """Meshes the engine builds on the host (hostbuild) give the device's bytes: compare
     engine.build with builder.build_on_device on the same options."""
-    from clbvh.service.builder import build_on_device
-    from clbvh.service.device import default_device
     from clbvh.service.engine import finish_statistics, on_host
+    from clbvh.service.engine.builder import build_on_device
+    from clbvh.service.engine.device import default_device
 
     tri = TINY_MESHES[name]()
     assert on_host(tri.shape[0], base), "this mesh is no longer built on the host"
@@ -410,9 +409,9 @@ def test_multi_chunk_build_is_deterministic() -> None:
 FRESH_PROCESS_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
-    from clbvh.service.device import default_device
+    from clbvh.service.engine.device import default_device
     from clbvh.service.engine import build
-    from clbvh.service.options import BuildOptions
+    from clbvh.service.engine.options import BuildOptions
     tri = np.load(sys.argv[1])
     for i, threshold in enumerate((0, 256)):
         result = build(tri, BuildOptions(bins=int(sys.argv[3]), subtree_threshold=threshold))
@@ -674,7 +673,7 @@ def test_device_depths_match_the_tree_walk(options):
     """The builder's depths (level ranges + relocate_subtrees) against their numpy twin,
     ``stats.node_depths``; the statistics use them instead of walking the tree."""
     from clbvh.service.engine import build
-    from clbvh.service.stats import node_depths
+    from clbvh.service.engine.stats import node_depths
 
     rng = np.random.default_rng(21)
     for triangles in (rng.random((20_000, 3, 3), dtype=np.float32),

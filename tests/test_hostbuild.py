@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from clbvh.service.builder import build_on_device
-from clbvh.service.device import default_device
 from clbvh.service.engine import build
-from clbvh.service.hostbuild import HOST_MAX_TRIANGLES, build_on_host
-from clbvh.service.options import BuildOptions
+from clbvh.service.engine.builder import build_on_device
+from clbvh.service.engine.device import default_device
+from clbvh.service.engine.hostbuild import HOST_MAX_TRIANGLES, build_on_host
+from clbvh.service.engine.options import BuildOptions
 from conftest import flat_grid, random_soup, sphere_triangles
 from invariants import assert_same_arrays, check_tree
 

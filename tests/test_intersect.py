@@ -37,7 +37,7 @@ def meshes_dir() -> Path:
 
 
 def median_bvh(triangles: np.ndarray, max_leaf: int = 4) -> dict[str, np.ndarray]:
-    """A median-split BVH in the layout of ``clbvh.service.result`` (for tests only).
+    """A median-split BVH in the layout of ``clbvh.service.engine.result`` (for tests only).
 
     Level by level: every node with more than ``max_leaf`` triangles is split at the
     median centroid along its widest centroid axis; children are numbered breadth-first and
@@ -690,7 +690,7 @@ def test_zero_area_third_of_a_sphere() -> None:
 def test_frame_scale_is_the_area_scale() -> None:
     """The frame's power of two is the builder's area scale (``twin.area_scale``) over
     meshio's whole range, and clamps at 2^±126 beyond it."""
-    from clbvh.service.twin import area_scale
+    from clbvh.service.engine.twin import area_scale
 
     for extent in [2.0**-149, 1e-40, 1e-25, 2.0**-83, 0.75, 1.0, 3.0, 1e18, 2.0**99, 2.0**101]:
         lo, hi = np.array([0.0, -extent / 4, 5.0]), np.array([extent, extent / 3, 5.0])

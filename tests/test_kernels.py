@@ -25,12 +25,12 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 import pytest
-from clbvh.service.builder import CHUNK, kernels_for, launch
-from clbvh.service.device import Device, default_device
-from clbvh.service.options import SAH_DEPTH_LIMIT, BuildOptions
-from clbvh.service.result import BuildResult
-from clbvh.service.stats import node_depths, tree_statistics
-from clbvh.service.twin import (
+from clbvh.service.engine.builder import CHUNK, kernels_for, launch
+from clbvh.service.engine.device import Device, default_device
+from clbvh.service.engine.options import SAH_DEPTH_LIMIT, BuildOptions
+from clbvh.service.engine.result import BuildResult
+from clbvh.service.engine.stats import node_depths, tree_statistics
+from clbvh.service.engine.twin import (
     area_scale,
     best_binned_split,
     bin_indices,

@@ -125,9 +125,9 @@ def test_host_arrays_have_the_asked_shape_and_type(shape, dtype) -> None:
 def test_the_tree_store_keeps_copies_so_the_build_buffers_go_back() -> None:
     """A stored tree must not hold the build's pooled arrays for its lifetime (every later
     build of that size would otherwise map fresh memory inside its device time)."""
-    from clbvh.service.options import BuildOptions
-    from clbvh.service.refit import Topology
-    from clbvh.service.store import TreeStore
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.engine.refit import Topology
+    from clbvh.service.http.store import TreeStore
 
     pool = HostPool(1 << 30)
     n = MIN_POOLED_BYTES  # int32 arrays of 4 MiB each

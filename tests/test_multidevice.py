@@ -35,11 +35,12 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from clbvh.service import engine, multidevice
-from clbvh.service.device import PARENT_INDEX, Device, select_devices
-from clbvh.service.errors import DeviceError, OptionError
-from clbvh.service.options import BuildOptions
-from clbvh.service.result import ARRAY_NAMES, BuildResult
+from clbvh.service import engine
+from clbvh.service.engine import multidevice
+from clbvh.service.engine.device import PARENT_INDEX, Device, select_devices
+from clbvh.service.engine.errors import DeviceError, OptionError
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
 from conftest import load_corpus_triangles, random_soup, sphere_triangles
 from invariants import assert_same_arrays, check_tree
 from prometheus_client.parser import text_string_to_metric_families
@@ -228,9 +229,10 @@ def test_other_options_and_a_mesh_just_below_the_threshold(
 _POCL_SCRIPT = r"""
 import json, sys
 import numpy as np
-from clbvh.service import engine, multidevice
-from clbvh.service.device import select_devices
-from clbvh.service.options import BuildOptions
+from clbvh.service import engine
+from clbvh.service.engine import multidevice
+from clbvh.service.engine.device import select_devices
+from clbvh.service.engine.options import BuildOptions
 
 mesh, out, shared_min, divisor = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 multidevice.SHARED_MIN_TRIANGLES, multidevice.TASK_DIVISOR = shared_min, divisor
@@ -515,8 +517,8 @@ def _run(coroutine: Any, timeout: float = 90.0) -> Any:
 
 def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
         forced: None, two: list[Device], reference: dict[str, BuildResult]) -> None:
-    from clbvh.service.metrics import Metrics
-    from clbvh.service.scheduler import Scheduler
+    from clbvh.service.http.metrics import Metrics
+    from clbvh.service.http.scheduler import Scheduler
 
     small = random_soup(3000, seed=11)
     small_ref = engine.build(small, BuildOptions(), device=two[0])
@@ -563,8 +565,8 @@ def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
 def test_scheduler_takes_a_device_failed_in_a_shared_build_out_of_rotation(
         forced: None, monkeypatch: pytest.MonkeyPatch, two: list[Device],
         reference: dict[str, BuildResult]) -> None:
-    from clbvh.service.metrics import Metrics
-    from clbvh.service.scheduler import Scheduler
+    from clbvh.service.http.metrics import Metrics
+    from clbvh.service.http.scheduler import Scheduler
 
     _Failing(monkeypatch, [two[1]], "forest")
     recorder, metrics = Recorder(), Metrics()
@@ -595,7 +597,7 @@ def test_a_scheduler_of_one_cpu_device_builds_large_meshes_unshared(
         shrunk: None, one: list[Device]) -> None:
     """A large mesh goes to the pool path with a pool of one (as with more devices), and
     the policy builds it unshared on a CPU device: the one-device bytes."""
-    from clbvh.service.scheduler import Scheduler
+    from clbvh.service.http.scheduler import Scheduler
 
     recorder = Recorder()
     scheduler = Scheduler(one, build=recorder)
@@ -614,7 +616,7 @@ def test_schedulers_of_one_device_and_two_sub_devices_give_the_same_bytes(
         whole: dict[str, BuildResult]) -> None:
     """The policy inside the service: the sub-devices' scheduler holds both for a large mesh
     and their parent builds it, with the one-device scheduler's bytes."""
-    from clbvh.service.scheduler import Scheduler
+    from clbvh.service.http.scheduler import Scheduler
 
     results, calls = [], []
     for devices in (one, two):
@@ -650,8 +652,8 @@ def test_service_survives_a_device_failure_in_a_shared_build(
     """The app in-process with real sub-devices: a large build whose device 1 fails still
     answers 200 with the same bytes; /v1/devices, /metrics, /health and /ready say so."""
     from clbvh.client.wire import decode
-    from clbvh.service.app import create_app
-    from clbvh.service.settings import Settings
+    from clbvh.service.http.app import create_app
+    from clbvh.service.http.settings import Settings
 
     devices = select_devices("2")
     app = create_app(Settings(log_level="warning"), devices=devices)

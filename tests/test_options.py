@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from clbvh.service.errors import OptionError
-from clbvh.service.options import (
+from clbvh.service.engine.errors import OptionError
+from clbvh.service.engine.options import (
     QUALITY_PRESETS,
     QUALITY_WORST_OVERHEAD,
     BuildOptions,

@@ -146,7 +146,7 @@ IMPORT_CHECK = textwrap.dedent("""
     shipped = sorted(p.name for p in resources.files("clbvh.kernels").iterdir()
                      if p.name.endswith((".cl", ".h")))
     print(" ".join(shipped))
-    from clbvh.service.device import kernel_source
+    from clbvh.service.engine.device import kernel_source
     assert "__kernel" in kernel_source("bounds.cl")
 """)
 

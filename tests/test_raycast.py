@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from clbvh.client.intersect import brute_force_closest_hit
-from clbvh.service.errors import DeviceError
-from clbvh.service.options import MAX_DEPTH
+from clbvh.service.engine.errors import DeviceError
+from clbvh.service.engine.options import MAX_DEPTH
 
 cl = pytest.importorskip("pyopencl")
-from clbvh.service.device import default_device  # noqa: E402
-from clbvh.service.raycast import closest_hit_device  # noqa: E402
+from clbvh.service.engine.device import default_device  # noqa: E402
+from clbvh.service.engine.raycast import closest_hit_device  # noqa: E402
 
 
 def _load(name: str, path: Path) -> object:
@@ -56,10 +56,7 @@ def device() -> object:
         pytest.skip(f"no OpenCL CPU device: {exc}")
 
 
-def engine_build() -> object | None:
-    """``clbvh.service.engine.build`` once the engine is in the repo, else None."""
-    if not (REPO / "service" / "engine.py").exists():
-        return None
+def engine_build() -> object:
     from clbvh.service.engine import build
 
     return build
@@ -248,7 +245,7 @@ def test_device_refuses_trees_deeper_than_its_stack(device: object) -> None:
 
 
 def test_device_accepts_build_results_and_validates(device: object) -> None:
-    from clbvh.service.result import BuildResult
+    from clbvh.service.engine.result import BuildResult
 
     tris = H.soup(300)
     bvh = H.median_bvh(tris)
@@ -346,8 +343,6 @@ def test_device_at_1e_minus_25_and_far_origins(device: object) -> None:
 def test_engine_trees_device_twin_brute_force(device: object, name: str) -> None:
     """The same three-way agreement on trees built by ``clbvh.service.engine.build``."""
     build = engine_build()
-    if build is None:
-        pytest.skip("service/engine.py is not in the repository yet")
     tris = H.MESHES[name]()
     result = build(tris, device=device)
     arrays = result.arrays()

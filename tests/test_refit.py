@@ -18,10 +18,10 @@ import httpx
 import numpy as np
 import pytest
 from clbvh.client import AsyncClient, Client, MeshRejected, TreeNotFound
-from clbvh.service.device import default_device
 from clbvh.service.engine import build
-from clbvh.service.options import BuildOptions
-from clbvh.service.refit import (
+from clbvh.service.engine.device import default_device
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.refit import (
     Topology,
     from_order_keys,
     order_keys,
@@ -30,8 +30,8 @@ from clbvh.service.refit import (
     refit_on_device,
     refit_statistics,
 )
-from clbvh.service.stats import node_depths, tree_statistics
-from clbvh.service.store import TreeStore
+from clbvh.service.engine.stats import node_depths, tree_statistics
+from clbvh.service.http.store import TreeStore
 from conftest import flat_grid, load_corpus_triangles, random_soup, sphere_triangles
 from invariants import RECOMPUTED_KEYS, assert_same_arrays, check_tree
 from test_service import Server, _metrics, running_server

@@ -31,8 +31,8 @@ import numpy as np
 import pytest
 import trimesh
 from clbvh.client import Client, MeshRejected, OptionRejected, RetryPolicy, Unauthorized
-from clbvh.service.errors import DeviceError
-from clbvh.service.result import ARRAY_NAMES
+from clbvh.service.engine.errors import DeviceError
+from clbvh.service.engine.result import ARRAY_NAMES
 from conftest import random_soup, sphere_triangles
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -139,8 +139,8 @@ def _ply_bytes(triangles: np.ndarray) -> bytes:
 
 def _local(triangles: np.ndarray, **options: object):
     from clbvh.service.engine import build
-    from clbvh.service.meshio import load_triangles
-    from clbvh.service.options import BuildOptions
+    from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.input.meshio import load_triangles
 
     return build(load_triangles(triangles), BuildOptions(**options))
 
@@ -569,8 +569,8 @@ def _fake_devices(n: int) -> list[SimpleNamespace]:
 
 
 def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -> None:
-    from clbvh.service.metrics import Metrics
-    from clbvh.service.scheduler import Busy, Scheduler
+    from clbvh.service.http.metrics import Metrics
+    from clbvh.service.http.scheduler import Busy, Scheduler
 
     release = threading.Event()
     calls: list[tuple[str, int]] = []
@@ -652,8 +652,8 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
 
 def test_an_unexpected_exception_is_a_json_500(monkeypatch: pytest.MonkeyPatch) -> None:
     """The safety net: a bug (not bad input) still answers JSON, never a bare traceback."""
-    from clbvh.service import app as app_module
-    from clbvh.service.settings import Settings
+    from clbvh.service.http import app as app_module
+    from clbvh.service.http.settings import Settings
 
     def broken(*args: object, **kwargs: object) -> None:
         raise RuntimeError("a bug in the parser")
@@ -680,9 +680,9 @@ def test_a_streamed_answer_cut_by_a_server_failure_is_a_client_error(monkeypatch
     uvicorn server in this process, so the failure can be injected."""
     import uvicorn
     from clbvh.client import FormatError, TransportError
-    from clbvh.service import engine
-    from clbvh.service.app import STREAM_TRIANGLES, create_app
-    from clbvh.service.settings import Settings
+    from clbvh.service.engine import api as engine
+    from clbvh.service.http.app import STREAM_TRIANGLES, create_app
+    from clbvh.service.http.settings import Settings
 
     real = engine.finish_statistics
     calls: list[int] = []

@@ -6,10 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from clbvh.service import stats
-from clbvh.service.engine import build
-from clbvh.service.options import BuildOptions
-from clbvh.service.twin import area_scale, half_area
+from clbvh.service.engine import build, stats
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.twin import area_scale, half_area
 from conftest import random_soup, sphere_triangles
 
 

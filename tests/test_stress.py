@@ -38,11 +38,10 @@ from typing import Any
 import numpy as np
 import pytest
 from clbvh.client.intersect import brute_force_closest_hit
-from clbvh.service import errors
-from clbvh.service.engine import build
-from clbvh.service.meshio import MAX_ABS_COORDINATE, load_triangles
-from clbvh.service.options import BuildOptions
-from clbvh.service.result import ARRAY_NAMES, BuildResult
+from clbvh.service.engine import build, errors
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
+from clbvh.service.input.meshio import MAX_ABS_COORDINATE, load_triangles
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -81,7 +80,7 @@ def scene_config_params(names: list[str]) -> list[Any]:
             marks = []
             if config[0] == "sweep" and not HAVE_SWEEP:
                 marks.append(pytest.mark.skip(
-                    reason="clbvh.service.sweep (the sweep builder) is missing"))
+                    reason="clbvh.service.engine.sweep (the sweep builder) is missing"))
             params.append(pytest.param(name, config, marks=marks,
                                        id=f"{name}-{config_id(config)}"))
     return params
@@ -150,7 +149,7 @@ def test_float64_traversal_of_the_tree_equals_brute_force(name: str, config: tup
 
 @pytest.mark.parametrize(("name", "config"), scene_config_params(sorted(SCENES)))
 def test_device_rays_match_brute_force(name: str, config: tuple[str, int]) -> None:
-    from clbvh.service.raycast import closest_hit_device
+    from clbvh.service.engine.raycast import closest_hit_device
 
     tri = SCENES[name].triangles
     o, d, ref = rays(name)
@@ -178,7 +177,7 @@ def test_brute_force_hits_lie_on_their_triangles(name: str) -> None:
 def test_the_comparison_flags_real_errors() -> None:
     """The excuses of ``compare_hits`` do not swallow real errors: a culling box, a dropped
     hit, a distance off by 1e-4 and a hit on the wrong triangle are all reported."""
-    from clbvh.service.raycast import closest_hit_device
+    from clbvh.service.engine.raycast import closest_hit_device
 
     name = "unit_sphere"
     tri = SCENES[name].triangles
@@ -341,7 +340,7 @@ def digest(result: BuildResult) -> str:
 
 
 @pytest.mark.parametrize("config", [pytest.param(c, id=config_id(c), marks=[] if (
-    c[0] != "sweep" or HAVE_SWEEP) else [pytest.mark.skip(reason="no clbvh.service.sweep")])
+    c[0] != "sweep" or HAVE_SWEEP) else [pytest.mark.skip(reason="no clbvh.service.engine.sweep")])
     for c in CONFIGS])
 def test_rebuilds_are_byte_identical(config: tuple[str, int]) -> None:
     for name in DETERMINISM_SCENES:
@@ -353,8 +352,8 @@ _CHILD = """
 import hashlib, importlib.util, json, sys
 import numpy as np
 from clbvh.service.engine import build
-from clbvh.service.options import BuildOptions
-from clbvh.service.result import ARRAY_NAMES
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES
 spec = importlib.util.spec_from_file_location("stress", sys.argv[1])
 stress = importlib.util.module_from_spec(spec); sys.modules["stress"] = stress
 spec.loader.exec_module(stress)
@@ -388,10 +387,10 @@ def test_fresh_processes_build_byte_identical_trees() -> None:
 
 _RACE = """
 import hashlib, importlib.util, json, sys, threading
-from clbvh.service.device import default_device
+from clbvh.service.engine.device import default_device
 from clbvh.service.engine import build
-from clbvh.service.options import BuildOptions
-from clbvh.service.result import ARRAY_NAMES
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.result import ARRAY_NAMES
 spec = importlib.util.spec_from_file_location("stress", sys.argv[1])
 stress = importlib.util.module_from_spec(spec); sys.modules["stress"] = stress
 spec.loader.exec_module(stress)
@@ -432,8 +431,8 @@ print(json.dumps({"mismatches": mismatches, "errors": errors[:3]}))
 """
 
 
-@pytest.mark.parametrize("method", ["binned", pytest.param("sweep", marks=[] if HAVE_SWEEP
-                                    else [pytest.mark.skip(reason="no clbvh.service.sweep")])])
+@pytest.mark.parametrize("method", ["binned", pytest.param("sweep", marks=[] if HAVE_SWEEP else [
+    pytest.mark.skip(reason="no clbvh.service.engine.sweep")])])
 def test_threads_building_at_once_on_one_device(method: str) -> None:
     """Four threads (two per mesh) build at once on the default device, 20 rounds, in a
     child process (a race can crash it); every tree must equal the serial build. With

@@ -25,11 +25,11 @@ from functools import cached_property
 
 import numpy as np
 import pytest
-from clbvh.service.builder import CHUNK
-from clbvh.service.device import default_device
-from clbvh.service.options import BuildOptions
-from clbvh.service.sweep import sorted_lists
-from clbvh.service.twin import area_scale, best_sweep_split, median_split
+from clbvh.service.engine.builder import CHUNK
+from clbvh.service.engine.device import default_device
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.engine.sweep import sorted_lists
+from clbvh.service.engine.twin import area_scale, best_sweep_split, median_split
 from test_kernels import (
     MODE_BIN,
     MODE_LEAF,

@@ -1,11 +1,11 @@
-"""clbvh.service.threads: host work split over the caller and one helper thread."""
+"""clbvh.service.engine.threads: host work split over the caller and one helper thread."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from clbvh.service import threads
+from clbvh.service.engine import threads
 
 
 def test_every_piece_runs_once_on_at_most_two_threads() -> None:

@@ -19,8 +19,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
+from clbvh.client.intersect import brute_force_closest_hit, frame_scale
 
-from ..client.intersect import brute_force_closest_hit, frame_scale
 from .device import Device, cl, default_device
 from .errors import DeviceError
 from .options import MAX_DEPTH
@@ -45,7 +45,7 @@ def closest_hit_device(result_or_arrays: object, triangles: np.ndarray, origins:
                        t_max: float | np.ndarray = np.inf) -> dict[str, np.ndarray]:
     """Closest hit of each ray (origins, directions: (R, 3)) against the BVH's triangles.
 
-    ``result_or_arrays`` is a :class:`~clbvh.service.result.BuildResult` or anything with the
+    ``result_or_arrays`` is a :class:`~clbvh.service.engine.result.BuildResult` or anything with the
     seven node arrays as attributes or keys; ``triangles`` (T, 3, 3) are the triangles the
     tree was built over (``prim_index`` refers to them). Hits count for ``0 < t < t_max``.
     """

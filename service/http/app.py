@@ -5,7 +5,7 @@ The app touches only the two ends of the data flow: request bytes → triangles 
 are parsed on the event loop: ``inline_parse``), and ``BuildResult`` → bytes with
 ``clbvh.client.wire`` (``encode_buffer``; large answers are sent while a worker thread
 writes them, ``_streamed_answer``). Builds run on the
-:class:`~clbvh.service.scheduler.Scheduler`'s device threads, never on the event loop.
+:class:`~clbvh.service.http.scheduler.Scheduler`'s device threads, never on the event loop.
 Every answer's ``Server-Timing`` names its phases (:class:`Timing`).
 
 Status codes (one per error class, so a new error kind needs no new ``except``):
@@ -48,16 +48,16 @@ from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from ..engine.device import Device
+from ..engine.errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
+from ..engine.options import BuildOptions, resolve_options
+from ..engine.stats import plain_json
+from ..input.meshio import load_triangles, normalize_format
 from . import cache as response_cache
 from .cache import CacheEntry, ResponseCache, ReuseCollector
-from .device import Device
-from .errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
-from .meshio import load_triangles, normalize_format
 from .metrics import Metrics
-from .options import BuildOptions, resolve_options
 from .scheduler import Busy, Cancelled, Scheduler
 from .settings import Settings
-from .stats import plain_json
 from .store import StoredTree, TreeStore, new_tree_id
 
 log = logging.getLogger("clbvh.service")
@@ -185,7 +185,7 @@ class ServiceState:
         ``/ready`` turns 200 once every device has compiled its programs)."""
         try:
             if not self.devices:
-                from .device import select_devices
+                from ..engine.device import select_devices
 
                 self.devices = select_devices(self.settings.devices)
             self.scheduler = Scheduler(self.devices, self.settings.queue_size,
@@ -208,7 +208,7 @@ def warm_up(device: Device) -> None:
     The default options must succeed (else the device is not ready); the sweep method is
     warmed up too, but its failure only logs: binned builds can still be served.
     """
-    from .engine import build  # lazily: the engine pulls in OpenCL and the kernels
+    from ..engine.api import build  # lazily: the engine pulls in OpenCL and the kernels
 
     rng = np.random.default_rng(0)
     soup = (rng.random((300, 1, 3)) + 0.05 * rng.standard_normal((300, 3, 3)))
@@ -452,7 +452,7 @@ def create_app(settings: Settings | None = None, *,
         the build, the same T. The topology is kept; the boxes are refit bottom-up on a
         device. The statistics carry the refit tree's ``sah_cost``, the build's
         (``build_sah_cost``) and their ratio (``sah_cost_ratio``)."""
-        from .refit import RAW_TRIANGLE_BYTES, TopologyMismatch
+        from ..engine.refit import RAW_TRIANGLE_BYTES, TopologyMismatch
 
         unknown = sorted(set(request.query_params) - {"stats_only"})
         if unknown:
@@ -460,7 +460,7 @@ def create_app(settings: Settings | None = None, *,
                               option=unknown[0])
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if content_type not in ("", TRIANGLES_MEDIA_TYPE, "application/octet-stream"):
-            from .errors import UnsupportedFormat
+            from ..engine.errors import UnsupportedFormat
 
             raise UnsupportedFormat(f"a refit body is raw triangles ({TRIANGLES_MEDIA_TYPE}),"
                                     f" not {content_type!r}", content_type=content_type)
@@ -534,7 +534,7 @@ def _request_format(request: Request, given: str | None) -> str | None:
         return None
     if content_type in CONTENT_TYPES:
         return CONTENT_TYPES[content_type]
-    from .errors import UnsupportedFormat
+    from ..engine.errors import UnsupportedFormat
 
     raise UnsupportedFormat(
         f"unsupported Content-Type {content_type!r}: send a mesh file as "
@@ -691,7 +691,7 @@ def _keep(state: ServiceState, result: Any, triangle_count: int, options: BuildO
           encode: bool, timing: Timing) -> CacheEntry:
     """A finished build as a cache entry (the blob encoded if it may be served), its tree
     kept in the tree store."""
-    from .refit import Topology
+    from ..engine.refit import Topology
 
     stats = plain_json(result.stats)
     blob = _encode(result, triangle_count) if encode else b""
@@ -720,8 +720,8 @@ async def _streamed_answer(state: ServiceState, result: Any, triangle_count: int
     """
     from clbvh.client.wire import BlobWriter
 
-    from .engine import finish_statistics
-    from .refit import Topology
+    from ..engine.api import finish_statistics
+    from ..engine.refit import Topology
 
     loop = asyncio.get_running_loop()
 
@@ -794,7 +794,7 @@ def _restore_tree(state: ServiceState, entry: CacheEntry) -> str | None:
     """Put a cached answer's tree back into the store (it expired or was evicted)."""
     from clbvh.client.wire import decode
 
-    from .refit import Topology
+    from ..engine.refit import Topology
 
     arrays, stats = decode(entry.blob, verify_checksum=False)
     options = BuildOptions(**stats["options"])  # type: ignore[arg-type]
@@ -836,7 +836,7 @@ async def _answer(request: Request, state: ServiceState, entry: CacheEntry, as_j
 async def _refit(request: Request, state: ServiceState, tree: StoredTree,
                  triangles: np.ndarray, stats_only: bool, timing: Timing) -> Response:
     """Refit ``tree`` on the least busy healthy device, answer the blob or statistics."""
-    from .refit import refit_on_device
+    from ..engine.refit import refit_on_device
 
     scheduler = state.scheduler
     if scheduler is None:
@@ -869,7 +869,7 @@ async def _refit(request: Request, state: ServiceState, tree: StoredTree,
 
 def _refit_answer(tree: StoredTree, output: Any, encode: bool
                   ) -> tuple[dict, bytes | memoryview]:
-    from .refit import refit_statistics
+    from ..engine.refit import refit_statistics
 
     result = tree.topology.result(output.node_min, output.node_max)
     result.stats = refit_statistics(result, tree.options, tree.build_stats, output)
@@ -901,8 +901,13 @@ async def _instanced(request: Request, state: ServiceState, body: bytes | memory
     """
     from clbvh.client.wire import INSTANCED_MEDIA_TYPE
 
-    from .instancing import SCENE_FORMATS, build_instanced_async, keep_instanced, scene_instances
-    from .meshio import load_scene, sniff_format
+    from ..engine.instancing import (
+        SCENE_FORMATS,
+        build_instanced_async,
+        keep_instanced,
+        scene_instances,
+    )
+    from ..input.meshio import load_scene, sniff_format
 
     accept = request.headers.get("accept", "")
     accepted = _accepts_instanced(accept, as_json)

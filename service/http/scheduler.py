@@ -64,10 +64,10 @@ from typing import Any
 
 import numpy as np
 
-from .device import Device
-from .errors import ClbvhError, DeviceError
-from .options import BuildOptions
-from .result import BuildResult
+from ..engine.device import Device
+from ..engine.errors import ClbvhError, DeviceError
+from ..engine.options import BuildOptions
+from ..engine.result import BuildResult
 
 log = logging.getLogger("clbvh.scheduler")
 
@@ -341,7 +341,7 @@ class Scheduler:
         counted on ``device`` (lock held). None unless ``job`` itself may batch."""
         if not self._batching or job.shared:
             return []
-        from .engine import BATCH_TOTAL_TRIANGLES, batchable
+        from ..engine.api import BATCH_TOTAL_TRIANGLES, batchable
 
         total = triangle_count(job.triangles)
         if not job.statistics or not batchable(total, job.options):  # batches finish them
@@ -391,7 +391,7 @@ class Scheduler:
 
     def _batch_fn(self) -> BatchFn:
         if self._batch_build is None:
-            from .engine import build_batch  # see _build_fn
+            from ..engine.api import build_batch  # see _build_fn
 
             self._batch_build = build_batch
         return self._batch_build
@@ -403,7 +403,7 @@ class Scheduler:
             return False
         threshold = self.shared_min_triangles
         if threshold is None:
-            from .multidevice import SHARED_MIN_TRIANGLES as threshold
+            from ..engine.multidevice import SHARED_MIN_TRIANGLES as threshold
         return triangle_count(job.triangles) >= threshold
 
     def _hold_all_devices(self, job: _Job, device: Device) -> bool:
@@ -532,7 +532,7 @@ class Scheduler:
         if self._build is None:
             # Imported here, not at module import: the app and CLI import the scheduler
             # long before a build, and the engine pulls in OpenCL and the kernels.
-            from .engine import build
+            from ..engine.api import build
 
             self._build = build
         if self._accepts_cancel is None:

@@ -54,6 +54,14 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ..input.meshio import (
+    MAX_ABS_COORDINATE,
+    Triangles,
+    load_scene,
+    load_triangles,
+    normalize_format,
+    scene_triangles,
+)
 from .errors import (
     CoordinateOutOfRange,
     EmptyMesh,
@@ -62,14 +70,6 @@ from .errors import (
     NonFiniteCoordinates,
     OptionError,
     UnreadableMesh,
-)
-from .meshio import (
-    MAX_ABS_COORDINATE,
-    Triangles,
-    load_scene,
-    load_triangles,
-    normalize_format,
-    scene_triangles,
 )
 from .options import BuildOptions
 from .result import BuildResult
@@ -527,7 +527,7 @@ def build_instanced(source: Any, options: BuildOptions | None = None, device: An
     """Build the two-level BVH of a scene (``SceneInstances``, a ``trimesh.Scene``, or
     glb/gltf bytes or path) with ``engine.build`` (or ``build``) on ``device``/``devices``."""
     if build is None:
-        from .engine import build as engine_build
+        from .api import build as engine_build
 
         build = engine_build
     options = options or BuildOptions()

@@ -1,7 +1,7 @@
 """Built trees kept addressable by id, for refits (``POST /v1/bvh/{id}/refit``).
 
 A :class:`TreeStore` maps a random id (the ``X-Clbvh-Tree-Id`` of a build's answer) to what a
-refit needs: the tree's :class:`~clbvh.service.refit.Topology`, the build options and the
+refit needs: the tree's :class:`~clbvh.service.engine.refit.Topology`, the build options and the
 build's statistics. It lives in the service process's memory, bounded two ways:
 
 * **memory**: at most ``max_bytes`` of topology arrays (``CLBVH_TREE_STORE_BYTES``; about
@@ -25,8 +25,8 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from .options import BuildOptions
-from .refit import Topology
+from ..engine.options import BuildOptions
+from ..engine.refit import Topology
 
 
 def new_tree_id() -> str:

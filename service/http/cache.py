@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .options import BuildOptions
+from ..engine.options import BuildOptions
 
 if TYPE_CHECKING:  # pragma: no cover
     from .store import TreeStore

@@ -32,7 +32,7 @@ from .options import BuildOptions
 from .result import BuildResult
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .store import StoredTree
+    from ..http.store import StoredTree
 
 #: Leaves, or interior nodes of a level, per work-item.
 CHUNK = 64

@@ -1,1 +1,0 @@
-"""clbvh client library: httpx + numpy only; never imports clbvh.service."""

@@ -1,1 +1,0 @@
-"""OpenCL C sources of the clbvh kernels, shipped as package data."""

@@ -1,1 +1,0 @@
-"""clbvh engine, command line and HTTP service."""

@@ -1,0 +1,1 @@
+"""The HTTP service: FastAPI app, device scheduler, response cache, tree store, settings."""
