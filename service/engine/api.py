@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .coordinates import check_device_coordinates
 from .device import Device, default_device
 from .errors import EmptyMesh, MeshError
 from .options import BuildOptions
@@ -20,13 +21,17 @@ from .stats import tree_statistics
 
 
 def as_triangle_array(triangles: object) -> np.ndarray:
-    """(T,3,3) C-contiguous float32 view or copy of ``triangles`` (or its ``.array``)."""
+    """(T,3,3) C-contiguous float32 view or copy of ``triangles`` (or its ``.array``),
+    checked as the devices need it: every coordinate finite and within the range (the last
+    check before any upload; ~2 ms of two reductions for 1M triangles)."""
     array = getattr(triangles, "array", triangles)
-    array = np.ascontiguousarray(array, dtype=np.float32)
+    with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf: refused below
+        array = np.ascontiguousarray(array, dtype=np.float32)
     if array.ndim != 3 or array.shape[1:] != (3, 3):
         raise MeshError(f"triangles must have shape (T, 3, 3), got {array.shape}")
     if array.shape[0] == 0:
         raise EmptyMesh("the mesh has no triangles")
+    check_device_coordinates(array)
     return array
 
 

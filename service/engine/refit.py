@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .coordinates import check_device_coordinates
 from .device import Device
 from .errors import DeviceError, MeshError
 from .options import BuildOptions
@@ -199,6 +200,7 @@ def _check_triangles(topology: Topology, triangles: np.ndarray) -> np.ndarray:
     if tri.shape[0] != topology.triangle_count:
         raise ValueError(f"the tree has {topology.triangle_count} triangles, "
                          f"got {tri.shape[0]}")
+    check_device_coordinates(tri)
     return tri
 
 

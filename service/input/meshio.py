@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 from clbvh.client.wire import new_array, row_items
 
+from ..engine.coordinates import MAX_ABS_COORDINATE
 from ..engine.errors import (
     CoordinateOutOfRange,
     EmptyMesh,
@@ -53,14 +54,6 @@ from ..engine.errors import (
     UnsupportedFormat,
 )
 from ..engine.threads import run_pieces
-
-#: Largest accepted ``|coordinate|``. Why 2^100 and not float32's ~2^128: the engine
-#: normalises surface areas by the root box's extent, and works with sums of coordinates
-#: (centroids are sums of three vertices, box extents are differences of two). With every
-#: coordinate at most 2^100, an extent is at most 2^101 and a three-vertex sum at most
-#: 2^102, so float32 keeps ~2^26 of headroom for the sums the kernels form before
-#: normalising; nothing overflows to infinity mid-build. Real meshes are nowhere near it.
-MAX_ABS_COORDINATE = 2.0**100
 
 #: How many offending triangle indices an error lists in its ``details``.
 MAX_REPORTED = 10
@@ -790,14 +783,17 @@ def _coordinate_masks(rows: np.ndarray) -> tuple[np.ndarray | None, np.ndarray |
     """Per row: any non-finite coordinate; any finite coordinate beyond the limit.
 
     ``None`` stands for "no row is bad", so the common case allocates nothing more. The
-    range is checked on the input's own dtype (e.g. float64 from trimesh) *before* any
-    cast, so 1e300 is reported as out of range, not as the infinity float32 would make it.
+    range is checked on the input's values *before* any cast to float32, so 1e300 is
+    reported as out of range, not as the infinity float32 would make it; and every
+    comparison is made in float64, whatever the dtype and byte order: in the input's own
+    dtype the limit itself may not exist (float16's 2^100 is infinity, so an infinity would
+    compare within it).
     """
     if rows.size == 0:
         return None, None
     # The common case in two reductions and no temporaries: NaN propagates through
     # min/max, and an infinity or an out-of-range value lands outside the limits.
-    low, high = rows.min(), rows.max()
+    low, high = float(rows.min()), float(rows.max())
     if low >= -MAX_ABS_COORDINATE and high <= MAX_ABS_COORDINATE:
         return None, None
     if rows.dtype.kind in "iu":
@@ -807,9 +803,11 @@ def _coordinate_masks(rows: np.ndarray) -> tuple[np.ndarray | None, np.ndarray |
     nonfinite = None
     if not finite.all():
         nonfinite = ~finite.all(axis=1)
-    with np.errstate(invalid="ignore"):
-        beyond = np.abs(rows) > MAX_ABS_COORDINATE  # NaN compares False
-    out_of_range = beyond.any(axis=1) if beyond.any() else None
+    out_of_range = None
+    if float(np.finfo(rows.dtype).max) > MAX_ABS_COORDINATE:  # else only infinities beyond
+        with np.errstate(invalid="ignore"):  # NaN compares False
+            beyond = np.abs(rows) > rows.dtype.type(MAX_ABS_COORDINATE)  # exact: 2^100
+        out_of_range = beyond.any(axis=1) if beyond.any() else None
     return nonfinite, out_of_range
 
 
