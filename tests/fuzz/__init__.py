@@ -1,0 +1,1 @@
+"""Fuzz targets of the parsers a client can reach (``python -m tests.fuzz --help``)."""
