@@ -273,6 +273,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from .engine.device import select_devices
     from .http.app import create_app
+    from .http.connections import guarded_protocol
     from .http.settings import Settings
 
     overrides = {k: getattr(args, k) for k in ("host", "port", "devices", "log_level")
@@ -287,8 +288,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # is a one-line error and a non-zero exit, not a server that never becomes ready.
     devices = select_devices(settings.devices)
     app = create_app(settings, devices=devices)
+    # The connection guards (header timeout, header size, connection limit) live in the
+    # protocol: the app only sees a request once its headers are complete.
+    protocol = guarded_protocol(settings, app.state.service.metrics)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, lifespan="on")
+                access_log=False, lifespan="on", http=protocol,
+                timeout_keep_alive=settings.keep_alive_seconds)
     return EXIT_OK
 
 

@@ -7,7 +7,11 @@ clients that sent one byte a second forever; dropped uploads logged as 500s.
 
 from __future__ import annotations
 
+import contextlib
 import io
+import json
+import socket
+import time
 
 import httpx
 import numpy as np
@@ -82,3 +86,110 @@ def test_float16_mesh_with_an_infinity_is_a_400_and_the_server_keeps_serving(
                       content=_npy(triangles[:31_337]), timeout=60)
     assert good.status_code == 200 and good.json()["triangles"] == 31_337
     assert server.process.poll() is None
+
+
+# ------------------------------------------------------------------------------ slow clients
+
+
+@pytest.fixture(scope="module")
+def strict() -> Server:
+    """Small timeouts, connection limit and body budget, so that each is hit in seconds."""
+    with running_server(retry_after_seconds="1", header_timeout_seconds="2",
+                        body_idle_timeout_seconds="2", body_min_bytes_per_second="200",
+                        max_connections="4", body_budget_bytes=str(100 << 20)) as srv:
+        yield srv
+
+
+def _address(server: Server) -> tuple[str, int]:
+    host, port = server.url.removeprefix("http://").split(":")
+    return host, int(port)
+
+
+def _answer(sock: socket.socket, seconds: float) -> bytes:
+    """What the server sends until it closes the connection, within ``seconds``."""
+    sock.settimeout(0.2)
+    deadline = time.monotonic() + seconds
+    data = b""
+    while time.monotonic() < deadline:
+        try:
+            chunk = sock.recv(65536)
+        except TimeoutError:
+            continue
+        except ConnectionResetError:
+            break
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def _trickle(sock: socket.socket, data: bytes, seconds: float) -> bytes:
+    """Send ``data`` one byte a second until the server answers or ``seconds`` pass; the
+    answer (empty if none)."""
+    deadline = time.monotonic() + seconds
+    for byte in data:
+        if time.monotonic() > deadline:
+            return b""
+        try:
+            sock.sendall(bytes([byte]))
+        except (BrokenPipeError, ConnectionResetError):
+            break
+        answer = _answer(sock, 1.0)
+        if answer:
+            return answer
+    return _answer(sock, max(deadline - time.monotonic(), 0.0))
+
+
+def _status_and_body(answer: bytes) -> tuple[int, dict, str]:
+    head, _, body = answer.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    return int(lines[0].split()[1]), json.loads(body or b"{}"), "\n".join(lines[1:]).lower()
+
+
+def test_headers_sent_one_byte_a_second_get_408(strict: Server) -> None:
+    request = (b"POST /v1/bvh?format=raw HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+               b"Content-Type: application/x-clbvh-triangles\r\nContent-Length: 36\r\n\r\n")
+    started = time.monotonic()
+    with socket.create_connection(_address(strict), timeout=5) as sock:
+        answer = _trickle(sock, request, seconds=8)
+    elapsed = time.monotonic() - started
+    assert answer, "the server held a connection whose headers came one byte a second"
+    status, body, _ = _status_and_body(answer)
+    assert status == 408 and body["error"] == "header_timeout", answer
+    assert elapsed < 6
+
+
+def test_a_connection_that_sends_nothing_gets_408(strict: Server) -> None:
+    with socket.create_connection(_address(strict), timeout=5) as sock:
+        answer = _answer(sock, 6.0)
+    assert answer.startswith(b"HTTP/1.1 408"), answer
+
+
+def test_connections_beyond_the_limit_get_503_at_once(strict: Server) -> None:
+    held = [socket.create_connection(_address(strict), timeout=5) for _ in range(4)]
+    try:
+        time.sleep(0.2)
+        started = time.monotonic()
+        with socket.create_connection(_address(strict), timeout=5) as extra:
+            answer = _answer(extra, 1.5)
+        assert time.monotonic() - started < 1.5
+        status, body, headers = _status_and_body(answer)
+        assert status == 503 and body["error"] == "too_many_connections", answer
+        assert "retry-after: 1" in headers
+    finally:
+        for sock in held:
+            sock.close()
+    deadline = time.monotonic() + 10
+    while httpx.get(f"{strict.url}/health", timeout=5).status_code != 200:
+        assert time.monotonic() < deadline  # the held connections are gone: served again
+        time.sleep(0.1)
+
+
+def test_headers_beyond_the_limit_get_431(strict: Server) -> None:
+    with socket.create_connection(_address(strict), timeout=5) as sock:
+        sock.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            for _ in range(100):
+                sock.sendall(b"X-Filler: " + b"a" * 1000 + b"\r\n")
+        answer = _answer(sock, 5.0)
+    assert answer.startswith(b"HTTP/1.1 431"), answer[:200]

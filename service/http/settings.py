@@ -55,6 +55,30 @@ class Settings(BaseSettings):
     #: A stored tree not built, served or refit for this long expires (refit: 404).
     tree_ttl_seconds: float = Field(3600.0, gt=0)
 
+    # Hostile clients (service/http/uploads.py, service/http/connections.py; the table of
+    # limits and what a client sees at each is in docker/README.md).
+    #: Bytes of request bodies in flight (declared or received, not yet parsed) the server
+    #: admits at once; an upload beyond it is refused with 503 and ``Retry-After`` before
+    #: its body is read. Memory for a body is mapped as its bytes arrive, never the whole
+    #: declared length up front.
+    body_budget_bytes: int = Field(1 << 30, ge=1)
+    #: A connection whose request line and headers are not complete this many seconds
+    #: after the connection (or the request's first byte) gets 408 and is closed.
+    header_timeout_seconds: float = Field(10.0, gt=0)
+    #: Largest request line + headers, in bytes (431 and closed beyond it).
+    max_header_bytes: int = Field(64 << 10, ge=1024)
+    #: A request body that sends nothing for this long gets 408 (connection closed).
+    body_idle_timeout_seconds: float = Field(30.0, gt=0)
+    #: A request body must average at least this many bytes a second once
+    #: ``body_idle_timeout_seconds`` have passed (408 otherwise): a client sending one byte
+    #: a second cannot hold a connection for as long as it likes. 0: no minimum.
+    body_min_bytes_per_second: float = Field(16 << 10, ge=0)
+    #: Open connections per server process; one more is answered 503 (``Retry-After``)
+    #: and closed as soon as it is accepted.
+    max_connections: int = Field(256, ge=1)
+    #: An idle keep-alive connection is closed after this many seconds (uvicorn's).
+    keep_alive_seconds: float = Field(5.0, gt=0)
+
     @field_validator("log_level")
     @classmethod
     def _known_level(cls, value: str) -> str:
