@@ -115,8 +115,9 @@ def child(args: argparse.Namespace) -> None:
         sys.path.insert(0, args.code_root)
     import numpy as np
     from clbvh.client import wire
-    from clbvh.service.engine import build, instancing
+    from clbvh.service.engine import build
     from clbvh.service.engine.options import BuildOptions
+    from clbvh.service.input import scenes as instancing
     from clbvh.service.input.meshio import load_triangles
 
     options = BuildOptions()

@@ -21,7 +21,9 @@ from clbvh.client import BVH, Client, FormatError, wire
 from clbvh.client.instanced import InstancedBVH as ClientInstancedBVH
 from clbvh.client.intersect import brute_force_closest_hit
 from clbvh.service.engine.errors import NonFiniteCoordinates, OptionError
-from clbvh.service.engine.instancing import (
+from clbvh.service.engine.options import BuildOptions
+from clbvh.service.input.meshio import load_triangles
+from clbvh.service.input.scenes import (
     InstancedBVH,
     SceneInstances,
     box_triangles,
@@ -30,8 +32,6 @@ from clbvh.service.engine.instancing import (
     scene_instances,
     world_boxes,
 )
-from clbvh.service.engine.options import BuildOptions
-from clbvh.service.input.meshio import load_triangles
 from invariants import assert_same_arrays, check_tree
 from test_service import running_server
 

@@ -38,8 +38,6 @@ from .builder import (
     CHUNK,
     DeviceBuild,
     Forest,
-    _area_scale,
-    _half_area32,
     forest_trees,
     launch,
     level_method,
@@ -47,6 +45,7 @@ from .builder import (
 )
 from .device import Device
 from .errors import DeviceError
+from .geometry import area_scale, half_area32
 from .options import BuildOptions
 from .result import BuildResult
 
@@ -61,7 +60,7 @@ def root_box(triangles: np.ndarray) -> np.ndarray:
 
 def area_scale_of(box: np.ndarray) -> float:
     """The power-of-two area scale the own build of a mesh of root ``box`` uses."""
-    return float(_F32(_area_scale(box[0], box[1])))
+    return float(_F32(area_scale(box[0], box[1])))
 
 
 def build_batch_on_device(meshes: list[np.ndarray], options: BuildOptions, device: Device,
@@ -79,7 +78,7 @@ def build_batch_on_device(meshes: list[np.ndarray], options: BuildOptions, devic
     counts = np.array([mesh.shape[0] for mesh in meshes], dtype=np.int64)
     offsets = np.cumsum(counts) - counts
     roots = np.stack([offsets, counts], axis=1).astype(_I32)
-    root_areas = [float(_half_area32(box[0], box[1], scale)) for box in boxes]
+    root_areas = [float(half_area32(box[0][:3], box[1][:3], _F32(scale))) for box in boxes]
     triangles = np.concatenate(meshes)
     forest = Forest(order=np.arange(triangles.shape[0], dtype=_I32), roots=roots,
                     scale=float(scale), root_area=root_areas[0])

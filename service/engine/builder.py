@@ -33,6 +33,7 @@ from clbvh.client.wire import new_array, row_items
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
 from .errors import DeviceError
+from .geometry import area_scale, half_area32
 from .options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
 from .result import BuildResult
 
@@ -130,12 +131,6 @@ def launch(kernel: cl.Kernel, queue: cl.CommandQueue, n: int, *args: object) -> 
 
 def rounded_count(n: int) -> int:
     return (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
-
-
-def _area_scale(lo: np.ndarray, hi: np.ndarray) -> float:
-    from .twin import area_scale
-
-    return area_scale(lo.astype(np.float64), hi.astype(np.float64))
 
 
 def build_on_device(triangles: np.ndarray, options: BuildOptions, device: Device,
@@ -252,8 +247,8 @@ class DeviceBuild:
             root_lo, root_hi = np.empty(4, dtype=_F32), np.empty(4, dtype=_F32)
             cl.enqueue_copy(queue, root_lo, self.node_lo, is_blocking=False)
             cl.enqueue_copy(queue, root_hi, self.node_hi, is_blocking=True)
-            self.scale = _F32(_area_scale(root_lo[:3], root_hi[:3]))
-            self.root_area = float(_half_area32(root_lo, root_hi, self.scale))
+            self.scale = _F32(area_scale(root_lo[:3], root_hi[:3]))
+            self.root_area = float(half_area32(root_lo[:3], root_hi[:3], self.scale))
         else:
             roots = self.upload(np.ascontiguousarray(forest.roots, dtype=_I32))
             launch(kern.forest_roots, queue, n_roots, roots, _I32(n_roots), self.prim_lo,
@@ -582,7 +577,3 @@ class BinnedLevels(LevelMethod):
         launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes), _I32(with_small),
                b.node_left, b.node_mode, b.node_odd, b.node_first, b.node_count, b.idx_tmp, b.idx)
 
-
-def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:
-    d = np.maximum((hi[:3] - lo[:3]) * scale, _F32(0))
-    return d[0] * d[1] + d[1] * d[2] + d[2] * d[0]

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from .geometry import area_scale, bin_scales32, bins_for, half_area32
 from .options import SAH_DEPTH_LIMIT, BuildOptions
 from .result import BuildResult
 
@@ -22,22 +23,6 @@ HOST_MAX_TRIANGLES = 8
 
 F32 = np.float32
 _INF = F32(np.inf)
-
-
-def _half_area(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.ndarray:
-    """common.h half_area, float32, same operation order; works on (..., 3)."""
-    d = np.maximum((hi - lo) * scale, F32(0))
-    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
-
-
-def _bins_for(n: int, options: BuildOptions) -> int:
-    return min(options.bins, 4 + n // 16) if options.adaptive_bins else options.bins
-
-
-def _bin_scales(extent: np.ndarray, nb: int) -> np.ndarray:
-    with np.errstate(divide="ignore", over="ignore"):
-        k = F32(nb) / extent
-    return np.where((extent > 0) & (k < _INF), k, F32(0)).astype(F32)
 
 
 def _best_plane(lo: np.ndarray, hi: np.ndarray, cen: np.ndarray, c_lo: np.ndarray,
@@ -55,9 +40,9 @@ def _best_plane(lo: np.ndarray, hi: np.ndarray, cen: np.ndarray, c_lo: np.ndarra
         np.minimum.at(bin_lo, b, lo)
         np.maximum.at(bin_hi, b, hi)
         # Forward scan (left sides) and backward scan (right sides).
-        left_area = _half_area(np.minimum.accumulate(bin_lo)[:-1],
+        left_area = half_area32(np.minimum.accumulate(bin_lo)[:-1],
                                np.maximum.accumulate(bin_hi)[:-1], area_scale)
-        right_area = _half_area(np.minimum.accumulate(bin_lo[::-1])[::-1][1:],
+        right_area = half_area32(np.minimum.accumulate(bin_lo[::-1])[::-1][1:],
                                 np.maximum.accumulate(bin_hi[::-1])[::-1][1:], area_scale)
         n_left = np.cumsum(counts)[:-1]
         n_right = counts.sum() - n_left
@@ -74,8 +59,6 @@ def _best_plane(lo: np.ndarray, hi: np.ndarray, cen: np.ndarray, c_lo: np.ndarra
 
 def build_on_host(triangles: np.ndarray, options: BuildOptions) -> BuildResult:
     """The device's output for a mesh of at most ``subtree_threshold`` triangles."""
-    from .twin import area_scale as power_of_two_scale
-
     start = time.perf_counter()
     tri = np.ascontiguousarray(triangles, dtype=F32)
     n_tri = tri.shape[0]
@@ -83,7 +66,7 @@ def build_on_host(triangles: np.ndarray, options: BuildOptions) -> BuildResult:
     idx = np.arange(n_tri, dtype=np.int32)
     cen = F32(0.5) * pos_lo + F32(0.5) * pos_hi
     root_lo, root_hi = pos_lo.min(axis=0), pos_hi.max(axis=0)
-    scale = F32(power_of_two_scale(root_lo.astype(np.float64), root_hi.astype(np.float64)))
+    scale = F32(area_scale(root_lo.astype(np.float64), root_hi.astype(np.float64)))
     c_trav, c_isect = F32(options.c_trav), F32(options.c_isect)
 
     # Node records in the kernel's local numbering (root 0, children allocated in pairs).
@@ -96,15 +79,15 @@ def build_on_host(triangles: np.ndarray, options: BuildOptions) -> BuildResult:
         if n == 1:
             continue
         extent = c_hi - c_lo
-        node_area = _half_area(lo[here], hi[here], scale)
+        node_area = half_area32(lo[here], hi[here], scale)
         mode, goes_left = "leaf", None
         if depth >= SAH_DEPTH_LIMIT or not np.any(extent > 0):
             mode = "leaf" if n <= options.max_leaf_size else "median"
         else:
-            nb = _bins_for(n, options)
+            nb = bins_for(n, options.bins, options.adaptive_bins)
             s = slice(begin, begin + n)
             axis, plane, bins, best = _best_plane(pos_lo[s], pos_hi[s], cen[s], c_lo,
-                                                  _bin_scales(extent, nb), nb, scale)
+                                                  bin_scales32(extent, nb), nb, scale)
             if axis < 0:
                 mode = "leaf" if n <= options.max_leaf_size else "median"
             elif n <= options.max_leaf_size and (
@@ -153,7 +136,7 @@ def build_on_host(triangles: np.ndarray, options: BuildOptions) -> BuildResult:
 
 def _cost_sums(result: BuildResult, scale: np.float32) -> dict[str, float]:
     """stats.cl node_sums + fold_sums: Kahan-compensated float32 sums, in node order."""
-    area = _half_area(result.node_min, result.node_max, scale)
+    area = half_area32(result.node_min, result.node_max, scale)
     root_area = float(area[0])
     if root_area == 0.0:
         area = np.ones_like(area)

@@ -19,14 +19,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-from clbvh.client.intersect import brute_force_closest_hit, frame_scale
 
 from .device import Device, cl, default_device
 from .errors import DeviceError
+from .geometry import frame_scale
 from .options import MAX_DEPTH
 from .result import ARRAY_NAMES
 
-__all__ = ["PROGRAM_OPTIONS", "brute_force_closest_hit", "closest_hit_device"]
+__all__ = ["PROGRAM_OPTIONS", "closest_hit_device"]
 
 #: Build options of raycast.cl: correctly rounded division keeps the slab test's gamma(3)
 #: error bound valid; STACK_SIZE covers the engine's depth cap.

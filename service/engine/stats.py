@@ -1,6 +1,6 @@
 """Statistics of a finished tree, recomputed in float64 from the node arrays.
 
-Areas are half surface areas of boxes scaled by ``twin.area_scale`` (a power of two), and
+Areas are half surface areas of boxes scaled by ``geometry.area_scale`` (a power of two), and
 every sum is divided by the root's, so the figures are scale free. A root of zero area (all
 triangles on one line or point) makes every area zero; the cost then counts nodes instead
 (each area taken as 1), which keeps it finite and still ranks trees.
@@ -12,6 +12,8 @@ import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from .geometry import area_scale, half_area
 
 if TYPE_CHECKING:  # pragma: no cover
     from .options import BuildOptions
@@ -46,7 +48,6 @@ PARALLEL_AREA_NODES = 1 << 18
 def _chunk_area_sums(result: BuildResult, scale: float, unit_areas: bool,
                      chunks: range, out: np.ndarray) -> None:
     """``out[k]`` = (interior area sum, leaf area × count sum) of chunk ``chunks[k]``."""
-    from .twin import half_area
 
     lo, hi = result.node_min, result.node_max  # float32, widened inside half_area
     for k, begin in enumerate(chunks):
@@ -67,7 +68,6 @@ def cost_statistics(result: BuildResult, options: BuildOptions,
     Per-chunk sums, added in chunk order: the same figures bit for bit whether the chunks
     were summed by one thread or (``parallel``, large trees) two."""
     from .threads import run_pieces
-    from .twin import area_scale, half_area
 
     lo, hi = result.node_min, result.node_max
     scale = area_scale(lo[0].astype(np.float64), hi[0].astype(np.float64))

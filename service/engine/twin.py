@@ -24,12 +24,12 @@ rule:
 
 from __future__ import annotations
 
-import math
 import time
 from collections import deque
 
 import numpy as np
 
+from .geometry import area_scale, bin_scale, bins_for, half_area
 from .options import SAH_DEPTH_LIMIT, BuildOptions
 from .result import BuildResult
 from .stats import tree_statistics
@@ -39,43 +39,6 @@ def primitive_bounds(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact per-triangle boxes (min/max needs no rounding), in float64."""
     tri = np.asarray(triangles, dtype=np.float64)
     return tri.min(axis=1), tri.max(axis=1)
-
-
-#: Largest area scale: the device holds the scale in float32 (max about 2^128). A root
-#: extent below 2^-126 (subnormal scenes) is scaled up by 2^126 only; its areas stay far
-#: above float32's smallest normal, so costs stay finite and ordered.
-MAX_AREA_SCALE_EXPONENT = 126
-
-
-def area_scale(root_lo: np.ndarray, root_hi: np.ndarray) -> float:
-    """A power of two near 1/max(root extent): scaling by it is exact, and keeps areas in range."""
-    extent = float(np.max(root_hi - root_lo))
-    if not extent > 0.0 or not math.isfinite(extent):
-        return 1.0
-    _, exponent = math.frexp(extent)  # extent = m·2^e, 0.5 <= m < 1
-    return math.ldexp(1.0, min(-exponent, MAX_AREA_SCALE_EXPONENT))
-
-
-def half_area(lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
-    """Half the surface area of boxes (..., 3) after scaling; empty boxes (lo > hi) give 0."""
-    d = np.subtract(hi, lo, dtype=np.float64)
-    d *= scale
-    np.maximum(d, 0.0, out=d)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    return x * y + y * z + z * x
-
-
-def bins_for(n: int, bins: int, adaptive: bool) -> int:
-    """Bins of a node of n primitives (kernels/common.h ``bins_for``)."""
-    return min(bins, 4 + n // 16) if adaptive else bins
-
-
-def bin_scale(extent: float, bins: int) -> float:
-    """bins / extent, or 0 for an axis that cannot be binned: no extent, or one so small
-    that the device's float32 ``bins / extent`` overflows (kernels/common.h ``bin_scale``)."""
-    with np.errstate(divide="ignore", over="ignore"):
-        k32 = np.float32(bins) / np.float32(extent)
-    return bins / extent if extent > 0.0 and np.isfinite(k32) else 0.0
 
 
 def bin_indices(centroids: np.ndarray, c_lo: float, k: float, bins: int) -> np.ndarray:

@@ -901,13 +901,13 @@ async def _instanced(request: Request, state: ServiceState, body: bytes | memory
     """
     from clbvh.client.wire import INSTANCED_MEDIA_TYPE
 
-    from ..engine.instancing import (
+    from ..input.meshio import load_scene, sniff_format
+    from ..input.scenes import (
         SCENE_FORMATS,
         build_instanced_async,
         keep_instanced,
         scene_instances,
     )
-    from ..input.meshio import load_scene, sniff_format
 
     accept = request.headers.get("accept", "")
     accepted = _accepts_instanced(accept, as_json)

@@ -54,15 +54,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..input.meshio import (
-    MAX_ABS_COORDINATE,
-    Triangles,
-    load_scene,
-    load_triangles,
-    normalize_format,
-    scene_triangles,
-)
-from .errors import (
+from ..engine.errors import (
     CoordinateOutOfRange,
     EmptyMesh,
     MeshError,
@@ -71,9 +63,18 @@ from .errors import (
     OptionError,
     UnreadableMesh,
 )
-from .options import BuildOptions
-from .result import BuildResult
-from .stats import plain_json
+from ..engine.geometry import area_scale, half_area
+from ..engine.options import BuildOptions
+from ..engine.result import BuildResult
+from ..engine.stats import plain_json
+from .meshio import (
+    MAX_ABS_COORDINATE,
+    Triangles,
+    load_scene,
+    load_triangles,
+    normalize_format,
+    scene_triangles,
+)
 
 Instancing = Literal["auto", "keep", "flatten"]
 Dedupe = Literal["name", "content"]
@@ -339,7 +340,6 @@ def instance_areas(instances: SceneInstances, blas: Sequence[BuildResult], lo: n
     ``scale`` (both times ``scale**2``). Their ratio is the probability that a uniformly
     random ray through the world box also enters the BLAS root (Cauchy's formula for
     nested convex bodies), the SAH's own assumption."""
-    from .twin import half_area
 
     roots_lo = np.stack([b.node_min[0] for b in blas]).astype(np.float64)[instances.mesh_of]
     roots_hi = np.stack([b.node_max[0] for b in blas]).astype(np.float64)[instances.mesh_of]
@@ -451,7 +451,6 @@ def two_level_cost(tlas: BuildResult, instances: SceneInstances,
     cost once the root is entered). Comparable with a flattened tree's ``sah_cost``; exact
     under the SAH's assumptions for rotations and uniform scales, an estimate under
     non-uniform scales (which change the BLAS's area ratios)."""
-    from .twin import area_scale, half_area
 
     tlo = tlas.node_min.astype(np.float64)
     thi = tlas.node_max.astype(np.float64)
@@ -527,7 +526,7 @@ def build_instanced(source: Any, options: BuildOptions | None = None, device: An
     """Build the two-level BVH of a scene (``SceneInstances``, a ``trimesh.Scene``, or
     glb/gltf bytes or path) with ``engine.build`` (or ``build``) on ``device``/``devices``."""
     if build is None:
-        from .api import build as engine_build
+        from ..engine.api import build as engine_build
 
         build = engine_build
     options = options or BuildOptions()
