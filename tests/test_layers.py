@@ -132,7 +132,7 @@ def test_a_wrong_import_is_caught(tmp_path: Path) -> None:
     fake = REPO / "service" / "engine" / "_layer_probe.py"
     fake.write_text("def f():\n    from ..http import app\n", encoding="utf-8")
     try:
-        with pytest.raises(AssertionError, match="engine imports clbvh.service.http"):
+        with pytest.raises(AssertionError, match=r"engine imports clbvh\.service\.http"):
             test_imports_run_downward(fake)
     finally:
         fake.unlink()
