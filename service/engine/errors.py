@@ -54,7 +54,7 @@ class NonFiniteCoordinates(MeshError):
 
 
 class CoordinateOutOfRange(MeshError):
-    """Finite coordinates beyond the supported range (see ``validate.MAX_ABS_COORDINATE``)."""
+    """Finite coordinates beyond the supported range (``input.meshio.MAX_ABS_COORDINATE``)."""
 
     kind = "coordinate_out_of_range"
 

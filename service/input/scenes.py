@@ -162,20 +162,56 @@ def scene_instances(source: Any, format: str | None = None, *, dedupe: str = DEF
     instance count (the TLAS's primitives); a scene that would be huge flattened but is
     small instanced is accepted. Raises a ``MeshError`` for every problem with the scene.
     """
-    import trimesh
-
     check_mode(dedupe=dedupe)
     format = normalize_format(format) if format is not None else None
     scene = load_scene(source, format)
+    entries = _geometry_nodes(scene, format, drop_invalid, max_triangles)
+    invertible = _invertible_transforms(entries, format)
+    distinct = _DistinctMeshes(dedupe)
+    mesh_of: list[int] = []
+    transforms: list[np.ndarray] = []
+    for entry, keep in zip(entries, invertible, strict=True):
+        if keep:
+            mesh_of.append(distinct.by_name(entry, format, drop_invalid, max_triangles))
+            transforms.append(entry.transform)
+        else:  # baked: world-space triangles exactly as flattening computes them
+            mesh_of.append(distinct.baked(entry, format, drop_invalid, max_triangles))
+            transforms.append(np.eye(4))
+    stored = sum(m.count for m in distinct.meshes)
+    if max_triangles is not None and stored > max_triangles:
+        raise MeshTooLarge(f"the scene's distinct meshes have {stored} triangles, more than "
+                           f"the limit of {max_triangles}", triangles=int(stored),
+                           max_triangles=int(max_triangles))
+    return SceneInstances(distinct.meshes, distinct.names, distinct.is_baked,
+                          np.array(mesh_of, dtype=np.int32), np.stack(transforms),
+                          [e.node for e in entries], dedupe)
+
+
+@dataclass
+class _GeometryNode:
+    """One node of the scene graph that places a mesh."""
+
+    node: str
+    name: str
+    transform: np.ndarray  # (4, 4) float64, object -> world
+    geometry: Any  # trimesh.Trimesh
+
+
+def _geometry_nodes(scene: Any, format: str | None, drop_invalid: bool,
+                    max_triangles: int | None) -> list[_GeometryNode]:
+    """Every node that places a mesh with faces, in flattening order; an empty scene gets
+    meshio's own error, too many instances ``MeshTooLarge``."""
+    import trimesh
+
     what = f"the {format} data" if format else "the scene"
-    entries: list[tuple[str, str, np.ndarray, Any]] = []
+    entries: list[_GeometryNode] = []
     try:
         for node in scene.graph.nodes_geometry:
             transform, name = scene.graph[node]
             geometry = scene.geometry.get(name)
             if isinstance(geometry, trimesh.Trimesh) and len(geometry.faces):
-                entries.append((str(node), str(name), np.array(transform, dtype=np.float64),
-                                geometry))
+                entries.append(_GeometryNode(str(node), str(name),
+                                             np.array(transform, dtype=np.float64), geometry))
     except MeshError:
         raise
     except Exception as exc:
@@ -187,60 +223,67 @@ def scene_instances(source: Any, format: str | None = None, *, dedupe: str = DEF
         raise MeshTooLarge(f"the scene has {len(entries)} instances, more than the limit of "
                            f"{max_triangles}", instances=len(entries),
                            max_triangles=int(max_triangles))
+    return entries
 
-    meshes: list[Triangles] = []
-    names: list[list[str]] = []
-    baked: list[bool] = []
-    by_name: dict[str, int] = {}
-    by_content: dict[bytes, int] = {}
-    mesh_of: list[int] = []
-    transforms: list[np.ndarray] = []
 
-    def add(triangles: Triangles, name: str, is_baked: bool) -> int:
-        if dedupe == "content" and not is_baked:
-            digest = hashlib.blake2b(triangles.array.tobytes(), digest_size=20).digest()
-            digest += np.array(triangles.array.shape, dtype=np.int64).tobytes()
-            if digest in by_content:
-                index = by_content[digest]
-                names[index].append(name)
-                return index
-            by_content[digest] = len(meshes)
-        meshes.append(triangles)
-        names.append([name])
-        baked.append(is_baked)
-        return len(meshes) - 1
-
-    stack = np.stack([entry[2] for entry in entries])
+def _invertible_transforms(entries: list[_GeometryNode], format: str | None) -> np.ndarray:
+    """Per node: whether its transform can map rays into object space (else it is baked).
+    A non-finite transform is refused even with drop_invalid: no triangle of it is usable."""
+    stack = np.stack([entry.transform for entry in entries])
     finite = np.isfinite(stack).all(axis=(1, 2))
-    if not finite.all():  # refused even with drop_invalid: no triangle of it is usable
-        node = entries[int(np.flatnonzero(~finite)[0])][0]
+    if not finite.all():
+        node = entries[int(np.flatnonzero(~finite)[0])].node
         raise NonFiniteCoordinates(f"the transform of node {node!r} is not finite",
                                    format=format, node=node, instances=int((~finite).sum()))
     with np.errstate(divide="ignore", invalid="ignore"):
         condition = np.linalg.cond(stack[:, :3, :3])
-    invertible = np.isfinite(condition) & (condition <= MAX_CONDITION)
-    for (node, name, transform, geometry), keep in zip(entries, invertible, strict=True):
-        linear = transform[:3, :3]
-        if keep:
-            if name not in by_name:
-                by_name[name] = add(_validated(geometry.vertices, geometry.faces, name, format,
-                                               drop_invalid, max_triangles), name, False)
-            mesh_of.append(by_name[name])
-            transforms.append(transform)
-        else:  # baked: world-space triangles exactly as flattening computes them
-            vertices = np.asarray(geometry.vertices, dtype=np.float64)
-            world = vertices @ linear.T + transform[:3, 3]
-            mesh_of.append(add(_validated(world, geometry.faces, f"{name}@{node}", format,
-                                          drop_invalid, max_triangles),
-                               f"{name}@{node}", True))
-            transforms.append(np.eye(4))
-    stored = sum(m.count for m in meshes)
-    if max_triangles is not None and stored > max_triangles:
-        raise MeshTooLarge(f"the scene's distinct meshes have {stored} triangles, more than "
-                           f"the limit of {max_triangles}", triangles=int(stored),
-                           max_triangles=int(max_triangles))
-    return SceneInstances(meshes, names, baked, np.array(mesh_of, dtype=np.int32),
-                          np.stack(transforms), [e[0] for e in entries], dedupe)
+    return np.isfinite(condition) & (condition <= MAX_CONDITION)
+
+
+class _DistinctMeshes:
+    """The distinct meshes found so far: by geometry name, and with ``dedupe="content"``
+    also by a hash of their float32 triangles (two names for the same data share a BLAS)."""
+
+    def __init__(self, dedupe: str) -> None:
+        self.dedupe = dedupe
+        self.meshes: list[Triangles] = []
+        self.names: list[list[str]] = []
+        self.is_baked: list[bool] = []
+        self._by_name: dict[str, int] = {}
+        self._by_content: dict[bytes, int] = {}
+
+    def by_name(self, entry: _GeometryNode, format: str | None, drop_invalid: bool,
+                max_triangles: int | None) -> int:
+        """The mesh of an instanced node (validated once per geometry name)."""
+        if entry.name not in self._by_name:
+            triangles = _validated(entry.geometry.vertices, entry.geometry.faces, entry.name,
+                                   format, drop_invalid, max_triangles)
+            self._by_name[entry.name] = self._add(triangles, entry.name, False)
+        return self._by_name[entry.name]
+
+    def baked(self, entry: _GeometryNode, format: str | None, drop_invalid: bool,
+              max_triangles: int | None) -> int:
+        """A mesh of its own for a node baked into world space."""
+        vertices = np.asarray(entry.geometry.vertices, dtype=np.float64)
+        world = vertices @ entry.transform[:3, :3].T + entry.transform[:3, 3]
+        name = f"{entry.name}@{entry.node}"
+        triangles = _validated(world, entry.geometry.faces, name, format, drop_invalid,
+                               max_triangles)
+        return self._add(triangles, name, True)
+
+    def _add(self, triangles: Triangles, name: str, is_baked: bool) -> int:
+        if self.dedupe == "content" and not is_baked:
+            digest = hashlib.blake2b(triangles.array.tobytes(), digest_size=20).digest()
+            digest += np.array(triangles.array.shape, dtype=np.int64).tobytes()
+            if digest in self._by_content:
+                index = self._by_content[digest]
+                self.names[index].append(name)
+                return index
+            self._by_content[digest] = len(self.meshes)
+        self.meshes.append(triangles)
+        self.names.append([name])
+        self.is_baked.append(is_baked)
+        return len(self.meshes) - 1
 
 
 def _validated(vertices: Any, faces: Any, name: str, fmt: str | None, drop_invalid: bool,
