@@ -12,15 +12,14 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
-import time
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import pytest
+from test_service import running_server
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
@@ -42,12 +41,6 @@ pytestmark = pytest.mark.slow
 def python_examples(text: str) -> list[str]:
     """The README's ```python blocks, in order."""
     return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run(command: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -78,33 +71,9 @@ def fresh_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def fresh_server(fresh_install: Path, tmp_path_factory: pytest.TempPathFactory):
-    port = free_port()
-    log = tmp_path_factory.mktemp("server") / "server.log"
-    with log.open("w") as out:
-        server = subprocess.Popen(
-            [str(fresh_install / "bin" / "clbvh"), "serve", "--host", "127.0.0.1",
-             "--port", str(port)], stdout=out, stderr=subprocess.STDOUT,
-            cwd=fresh_install.parent)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert server.poll() is None, log.read_text()[-3000:]
-            try:
-                if httpx.get(f"{url}/ready", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the installed service did not get ready"
-            time.sleep(0.3)
-        yield url
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            server.kill()
+def fresh_server(fresh_install: Path) -> Iterator[str]:
+    with running_server([str(fresh_install / "bin" / "clbvh")]) as server:
+        yield server.url
 
 
 def test_readme_has_python_examples() -> None:

@@ -60,8 +60,9 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def running_server(**env: str) -> Iterator[Server]:
-    """``clbvh serve`` as a subprocess with ``CLBVH_<NAME>`` = value, ready on return."""
+def running_server(command: list[str] | None = None, **env: str) -> Iterator[Server]:
+    """``clbvh serve`` as a subprocess with ``CLBVH_<NAME>`` = value, ready on return;
+    ``command`` replaces ``python -m clbvh.service.cli`` (another install's ``clbvh``)."""
     port = _free_port()
     environment = {k: v for k, v in os.environ.items() if not k.startswith("CLBVH_")}
     environment.update({f"CLBVH_{k.upper()}": str(v) for k, v in env.items()})
@@ -69,8 +70,8 @@ def running_server(**env: str) -> Iterator[Server]:
     with tempfile.TemporaryDirectory(prefix="clbvh-serve-") as folder, \
             open(Path(folder) / "serve.log", "wb") as log_file:
         process = subprocess.Popen(
-            [sys.executable, "-m", "clbvh.service.cli", "serve", "--host", "127.0.0.1",
-             "--port", str(port)],
+            [*(command or [sys.executable, "-m", "clbvh.service.cli"]), "serve",
+             "--host", "127.0.0.1", "--port", str(port)],
             env=environment, stdout=log_file, stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL)
         server = Server(f"http://127.0.0.1:{port}", process, Path(log_file.name))
