@@ -428,7 +428,7 @@ def measure_inprocess(run: MeshRun, ply: bytes, raw: bytes, triangles: Any,
     encode: Callable[[Any, int], bytes] | None
     topology: Callable[[Any, int], Any] | None
     try:
-        from clbvh.service.http.app import _encode as encode
+        from clbvh.service.http.answers import encode_result as encode
     except ImportError:
         encode = None
     try:

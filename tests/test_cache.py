@@ -103,7 +103,7 @@ def test_a_streamed_answer_is_cached_once_it_is_complete(server: Server) -> None
     the cache keeps the whole blob, so the repeat is a hit with the same bytes."""
     import time
 
-    from clbvh.service.http.app import STREAM_TRIANGLES
+    from clbvh.service.http.streaming import STREAM_TRIANGLES
 
     triangles = random_soup(STREAM_TRIANGLES + 500, seed=43)
     first = _post(server.url, triangles.tobytes())

@@ -84,8 +84,8 @@ def test_healthcheck_probes_an_existing_route_with_python(instructions) -> None:
     match = re.search(r"http://(127\.0\.0\.1|localhost):(\d+)(/[\w/-]*)", " ".join(command))
     assert match, command
     assert int(match.group(2)) == Settings().port
-    routes = {getattr(route, "path", None) for route in create_app(Settings()).routes}
-    assert match.group(3) in routes, (match.group(3), sorted(r for r in routes if r))
+    routes = create_app(Settings()).openapi()["paths"]  # routers nest: not all in app.routes
+    assert match.group(3) in routes, (match.group(3), sorted(routes))
     assert match.group(3) == "/health"  # the cheap, always-open probe, not /ready
     assert "--timeout=" in options and "--interval=" in options
 

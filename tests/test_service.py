@@ -652,16 +652,17 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
 
 def test_an_unexpected_exception_is_a_json_500(monkeypatch: pytest.MonkeyPatch) -> None:
     """The safety net: a bug (not bad input) still answers JSON, never a bare traceback."""
-    from clbvh.service.http import app as app_module
+    from clbvh.service.http import body as body_module
+    from clbvh.service.http.app import create_app
     from clbvh.service.http.settings import Settings
 
     def broken(*args: object, **kwargs: object) -> None:
         raise RuntimeError("a bug in the parser")
 
-    monkeypatch.setattr(app_module, "load_triangles", broken)
+    monkeypatch.setattr(body_module, "load_triangles", broken)
 
     async def post() -> httpx.Response:
-        transport = httpx.ASGITransport(app=app_module.create_app(Settings()),
+        transport = httpx.ASGITransport(app=create_app(Settings()),
                                         raise_app_exceptions=False)
         async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
             return await http.post("/v1/bvh", content=random_soup(3).tobytes(),
@@ -681,8 +682,9 @@ def test_a_streamed_answer_cut_by_a_server_failure_is_a_client_error(monkeypatch
     import uvicorn
     from clbvh.client import FormatError, TransportError
     from clbvh.service.engine import api as engine
-    from clbvh.service.http.app import STREAM_TRIANGLES, create_app
+    from clbvh.service.http.app import create_app
     from clbvh.service.http.settings import Settings
+    from clbvh.service.http.streaming import STREAM_TRIANGLES
 
     real = engine.finish_statistics
     calls: list[int] = []

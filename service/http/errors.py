@@ -1,0 +1,130 @@
+"""The HTTP layer's own errors and the one status mapping of every error an answer reports.
+
+=================================  ======  =================================================
+error                              status  why
+=================================  ======  =================================================
+``MeshTooLarge``, ``BodyTooLarge`` 413     the request is refused for its size alone
+``MeshError`` (any other kind)     400     the *body* is bad: unreadable, unsupported format,
+                                           empty, NaN, out of range, bad indices
+``OptionError``, bad query value   422     the body may be fine, a *parameter* is not; the
+                                           body names the ``option``
+``Unauthorized``                   401     with ``WWW-Authenticate: Bearer``
+``TreeNotFound``, no such route    404     unknown, expired or evicted tree; unknown path
+``MethodNotAllowed``               405     with ``Allow`` (RFC 9110)
+``NotAcceptable``                  406     ``Accept`` excludes the only type the answer has
+``Busy``                           503     queue full; ``Retry-After`` says when to retry
+``DeviceError``                    503     no healthy device left; ``Retry-After`` too
+``Cancelled``                      499     the client went away (nobody reads the answer)
+``InternalError``                  500     anything unexpected; bad input must never get here
+=================================  ======  =================================================
+
+Every error body is ``error.to_dict()``: ``{"error": <kind>, "message": <text>, ...details}``.
+"""
+
+from __future__ import annotations
+
+from ..engine.errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
+from .scheduler import Busy, Cancelled
+
+
+class HTTPError(Exception):
+    """Base of the errors the HTTP layer raises on its own (not the engine's)."""
+
+    #: Stable machine-readable kind, used in JSON error bodies and metrics labels.
+    kind = "http_error"
+
+    def __init__(self, message: str, **details: object) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details = details
+
+    def to_dict(self) -> dict[str, object]:
+        return {"error": self.kind, "message": self.message, **self.details}
+
+
+class BodyTooLarge(HTTPError):
+    """The request body exceeds ``max_body_bytes`` (413)."""
+
+    kind = "body_too_large"
+
+
+class Unauthorized(HTTPError):
+    """Missing or wrong ``Authorization: Bearer`` key (401)."""
+
+    kind = "unauthorized"
+
+
+class NotFound(HTTPError):
+    """No such route (404)."""
+
+    kind = "not_found"
+
+
+class TreeNotFound(NotFound):
+    """No stored tree has the id of a refit: unknown, expired or evicted (404)."""
+
+    kind = "tree_not_found"
+
+
+class MethodNotAllowed(HTTPError):
+    """The route exists, the method does not (405); ``allow`` lists the methods it has."""
+
+    kind = "method_not_allowed"
+
+    def __init__(self, message: str, allow: str = "", **details: object) -> None:
+        super().__init__(message, **details)
+        self.allow = allow
+
+
+class NotAcceptable(HTTPError):
+    """The request's ``Accept`` excludes the media type its answer has (406)."""
+
+    kind = "http_error"
+
+
+class HTTPProblem(HTTPError):
+    """Any other protocol-level refusal from the router, with its own status."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class InternalError(HTTPError):
+    """A bug: something raised that is neither a ``ClbvhError`` nor an ``HTTPError`` (500)."""
+
+    kind = "internal_error"
+
+
+#: Answerable errors. A ``ClbvhError`` or ``HTTPError`` is an ``AnswerableError``.
+AnswerableError = ClbvhError | HTTPError
+
+#: Status by error class; an error takes the entry of the nearest class in its MRO.
+STATUSES: dict[type[Exception], int] = {
+    MeshTooLarge: 413,
+    BodyTooLarge: 413,
+    MeshError: 400,
+    OptionError: 422,
+    Unauthorized: 401,
+    NotFound: 404,
+    MethodNotAllowed: 405,
+    NotAcceptable: 406,
+    Busy: 503,
+    DeviceError: 503,
+    Cancelled: 499,  # nginx's "client closed request": nobody is there to read it
+    InternalError: 500,
+    ClbvhError: 400,  # an engine error without an entry of its own is the caller's doing
+}
+
+#: Statuses whose answers carry ``Retry-After``.
+RETRY_STATUSES = frozenset({503})
+
+
+def status_of(error: BaseException) -> int:
+    """The HTTP status of an error (the table in the module docstring)."""
+    if isinstance(error, HTTPProblem):
+        return error.status
+    for cls in type(error).__mro__:
+        if cls in STATUSES:
+            return STATUSES[cls]
+    return 500

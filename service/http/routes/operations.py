@@ -1,0 +1,55 @@
+"""The operational endpoints: the devices (``/v1/devices``, behind the API key), liveness
+(``/health``), readiness (``/ready``) and Prometheus metrics (``/metrics``), always open."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse, Response
+
+from ..state import ServiceState, State
+from . import v1_router
+
+#: Under ``/v1`` (and the API key).
+devices_router = v1_router()
+#: At the root, open to orchestrators and scrapers.
+probes_router = APIRouter()
+
+
+@devices_router.get("/devices", summary="The OpenCL devices builds run on")
+async def list_devices(state: State) -> list[dict[str, Any]]:
+    return [device.describe() for device in state.devices]
+
+
+@probes_router.get("/health",
+                   summary="Liveness: the process answers (always open, no device work)")
+async def health() -> dict[str, Any]:
+    return {"status": "ok"}
+
+
+@probes_router.get("/ready", summary="Readiness: devices open and programs compiled")
+async def ready(state: State) -> JSONResponse:
+    scheduler = state.scheduler
+    if scheduler is not None and scheduler.ready:
+        healthy = len(scheduler.healthy_devices())
+        return JSONResponse({"ready": True, "devices": healthy})
+    return JSONResponse({"ready": False, "reason": not_ready_reason(state)},
+                        status_code=503,
+                        headers={"Retry-After": str(state.settings.retry_after_seconds)})
+
+
+def not_ready_reason(state: ServiceState) -> str:
+    """Why ``/ready`` is 503."""
+    if state.startup_error is not None:
+        return state.startup_error.message
+    if state.scheduler is None:
+        return "starting"
+    if any(d.healthy for d in state.devices):
+        return "devices are warming up (compiling programs)"
+    return "no healthy device"
+
+
+@probes_router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def metrics(state: State) -> Response:
+    return Response(state.metrics.render(), media_type=state.metrics.content_type)
