@@ -1,4 +1,4 @@
-"""The wire format (client/wire.py, docs/FORMAT.md): exact round trips and every rejection."""
+"""The wire format (client/wire/, docs/FORMAT.md): exact round trips and every rejection."""
 
 from __future__ import annotations
 
