@@ -19,7 +19,10 @@ uses. The free lists keep at most ``HOST_POOL_BYTES``; beyond that a buffer let 
 unmapped. Buffers under ``MIN_POOLED_BYTES`` are plain allocations.
 
 Size classes are four to a power of two (a buffer is at most 19% larger than asked), the
-same classes as the device buffers (``service/buffers.py``).
+same classes as the device buffers (``service/engine/buffers.py``).
+
+(:func:`row_items`, for fast whole-row copies between host arrays, lives here too.) This
+module imports nothing else of the client: the engine uses it without the wire format.
 """
 
 from __future__ import annotations
@@ -143,3 +146,14 @@ def host_array(shape: tuple[int, ...], dtype: object) -> np.ndarray:
     if nbytes < MIN_POOLED_BYTES:
         return np.empty(shape, dtype)
     return HOST_POOL.take(nbytes).view(dtype).reshape(shape)
+
+
+def row_items(rows: np.ndarray) -> np.ndarray:
+    """(N, 3) rows of 4-byte values (float32 corners, int32 faces) as N opaque 12-byte
+    items: a view, strided like the rows, for copies of whole rows. numpy copies an item in
+    one move but a row of 3 values one by one, so whole-row copies between differently
+    strided arrays (records, float4s, file records) run about 2.5x faster this way. Rows
+    whose 3 values are not adjacent are made so first."""
+    if rows.strides[1] != rows.itemsize:
+        rows = np.ascontiguousarray(rows)
+    return rows.view(np.dtype((np.void, 3 * rows.itemsize)))[:, 0]

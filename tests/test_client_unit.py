@@ -476,7 +476,7 @@ def test_bvh_intersect_finds_the_closest_triangle():
 def test_importing_the_client_pulls_in_neither_the_service_nor_heavy_dependencies():
     code = textwrap.dedent("""
         import json, sys
-        import clbvh.client
+        from clbvh.client import BVH, AsyncClient, Client, InstancedBVH  # what a user takes
         print(json.dumps(sorted(sys.modules)))
     """)
     output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -146,3 +146,29 @@ def test_the_tree_store_keeps_copies_so_the_build_buffers_go_back() -> None:
     assert kept is not None
     for name, value in expected.items():
         np.testing.assert_array_equal(getattr(kept.topology, name), value)
+
+
+@pytest.mark.parametrize("module", ["clbvh.client.memory", "clbvh.client.protocol"])
+def test_the_shared_client_modules_load_nothing_else_of_the_client(module: str) -> None:
+    """The engine imports the host allocator (and may import the protocol's names) without
+    the wire format or httpx: in a fresh interpreter, importing either loads no other client
+    module."""
+    import subprocess
+    import sys
+
+    probe = (f"import sys, {module}; "
+             "print(' '.join(sorted(m for m in sys.modules "
+             "if m.startswith('clbvh.') or m == 'httpx')))")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=60, check=True)
+    assert done.stdout.split() == sorted({"clbvh.client", module})
+
+
+def test_row_items_views_whole_rows_as_items() -> None:
+    rows = np.arange(12, dtype=np.float32).reshape(4, 3)
+    items = memory.row_items(rows)
+    assert items.shape == (4,) and items.base is not None  # a view, not a copy
+    target = np.zeros((4, 4), np.float32)  # differently strided: a float4 per row
+    memory.row_items(target[:, :3])[:] = items  # written through the strided view
+    np.testing.assert_array_equal(memory.row_items(np.ascontiguousarray(target[:, :3])), items)
+    assert wire.row_items is memory.row_items  # the wire's name stays, for now

@@ -26,6 +26,7 @@ are written into in ``clbvh.client.memory``.
 
 from ..memory import host_array as new_array
 from ..memory import host_buffer as new_buffer
+from ..memory import row_items
 from ..protocol import (
     ARRAY_NAMES,
     BVH_MEDIA_TYPE,
@@ -69,7 +70,7 @@ from .links import LinkDecoder
 from .raw import triangles_from_bytes, triangles_to_bytes
 from .reader import decode
 from .statistics import encode_stats
-from .writer import BlobWriter, encode, encode_buffer, row_items
+from .writer import BlobWriter, encode, encode_buffer
 
 __all__ = [
     "ALIGNMENT", "ARRAY_NAMES", "BVH_MEDIA_TYPE", "BYTE_ORDER_MARK", "CHECKSUM_SIZE",

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..checksum import crc32
 from ..errors import FormatError
-from ..memory import host_buffer
+from ..memory import host_buffer, row_items
 from .checks import check_structure, fail_at, wire_array
 from .layout import (
     BYTE_ORDER_MARK,
@@ -297,14 +297,3 @@ class BlobWriter:
         if progress is not None:
             progress(layout.total_length)
         return self.view.toreadonly()
-
-
-def row_items(rows: np.ndarray) -> np.ndarray:
-    """(N, 3) rows of 4-byte values (float32 corners, int32 faces) as N opaque 12-byte
-    items: a view, strided like the rows, for copies of whole rows. numpy copies an item in
-    one move but a row of 3 values one by one, so whole-row copies between differently
-    strided arrays (records, float4s, file records) run about 2.5x faster this way. Rows
-    whose 3 values are not adjacent are made so first."""
-    if rows.strides[1] != rows.itemsize:
-        rows = np.ascontiguousarray(rows)
-    return rows.view(np.dtype((np.void, 3 * rows.itemsize)))[:, 0]
