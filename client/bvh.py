@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import wire
+from .meshes import mesh_triangles
 
 
 class BVH:
@@ -138,7 +139,6 @@ class BVH:
         ``t_max`` are ignored. Returns ``t`` (inf for a miss), ``prim`` (-1 for a miss),
         ``node_visits`` and ``tri_tests`` per ray.
         """
-        from ._base import mesh_triangles  # lazy: _base imports this module
         from .intersect import closest_hit  # lazy: the traversal is needed only here
 
         self.check()  # the traversal relies on the structure

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import wire
 from .bvh import BVH
+from .meshes import mesh_triangles
 
 
 class InstancedBVH:
@@ -92,8 +93,6 @@ class InstancedBVH:
         return np.concatenate([linear, shift[:, :, None]], axis=2)
 
     def _mesh_list(self, meshes: object) -> list[np.ndarray]:
-        from ._base import mesh_triangles  # lazy: _base imports the client modules
-
         names = self.stats.get("blas")
         if isinstance(meshes, Mapping):
             chosen = []
@@ -134,10 +133,10 @@ class InstancedBVH:
         (not nearest first); instances are then taken in order of their nearest entry and
         skipped for rays whose closest hit is already nearer.
         """
-        from .intersect import _prepare_rays, closest_hit  # lazy, as in BVH.intersect
+        from .intersect import closest_hit, prepare_rays  # lazy, as in BVH.intersect
 
         triangles = self._mesh_list(meshes)
-        rays = _prepare_rays(np.asarray(origins), np.asarray(directions))
+        rays = prepare_rays(np.asarray(origins), np.asarray(directions))
         o, d = rays["o"], rays["d"]
         n_rays = o.shape[0]
         best_t = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n_rays,)).copy()
@@ -185,7 +184,7 @@ class InstancedBVH:
                     visits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ray, instance, entry distance) of every instance world box a ray enters before
         ``t_far``, by a breadth-first walk of the TLAS over (ray, node) pairs."""
-        from .intersect import _slab_test
+        from .intersect import slab_test
 
         o, inv_d, zero = rays["o"], rays["inv_d"], rays["zero"]
         tlas, records = self.tlas, self.instances
@@ -198,7 +197,7 @@ class InstancedBVH:
         out_ray, out_inst, out_t = [], [], []
         while ray.size:
             visits[ray] += 1
-            hit, _ = _slab_test(o[ray], inv_d[ray], zero[ray], lo_all[node], hi_all[node],
+            hit, _ = slab_test(o[ray], inv_d[ray], zero[ray], lo_all[node], hi_all[node],
                                 t_far[ray])
             ray, node = ray[hit], node[hit]
             leaf = tlas.left[node] < 0
@@ -212,7 +211,7 @@ class InstancedBVH:
             inst = tlas.prim_index[slots].astype(np.int64)
             if pr.size:
                 np.add.at(visits, pr, 1)  # each instance's world box is a box test too
-                ok, t_enter = _slab_test(o[pr], inv_d[pr], zero[pr], box_lo[inst],
+                ok, t_enter = slab_test(o[pr], inv_d[pr], zero[pr], box_lo[inst],
                                          box_hi[inst], t_far[pr])
                 out_ray.append(pr[ok])
                 out_inst.append(inst[ok])

@@ -65,7 +65,8 @@ import math
 import numpy as np
 
 __all__ = ["GAMMA3_F32", "GAMMA3_F64", "brute_force_closest_hit", "closest_hit",
-           "frame_scale", "zero_area"]
+           "frame_scale", "prepare_rays", "relative_vertices", "slab_test", "watertight",
+           "zero_area"]
 
 #: pbrt-v4's gamma(3) = 3u / (1 - 3u), u the unit roundoff of the arithmetic.
 GAMMA3_F64 = 3.0 * 2.0**-53 / (1.0 - 3.0 * 2.0**-53)
@@ -186,7 +187,7 @@ def zero_area(triangles: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- ray setup
 
 
-def _prepare_rays(origins: np.ndarray, directions: np.ndarray,
+def prepare_rays(origins: np.ndarray, directions: np.ndarray,
                   dtype: type = np.float64, scale: float = 1.0) -> dict[str, np.ndarray]:
     """Per-ray constants of both tests: flushed direction, slab reciprocals, shear.
 
@@ -231,7 +232,7 @@ def _prepare_rays(origins: np.ndarray, directions: np.ndarray,
 # --------------------------------------------------------------------------- the two tests
 
 
-def _slab_test(o: np.ndarray, inv_d: np.ndarray, zero: np.ndarray, lo: np.ndarray,
+def slab_test(o: np.ndarray, inv_d: np.ndarray, zero: np.ndarray, lo: np.ndarray,
                hi: np.ndarray, t_far: np.ndarray, gamma3: float = GAMMA3_F64
                ) -> tuple[np.ndarray, np.ndarray]:
     """Conservative ray-box test of K rays against K boxes: (hit, entry distance).
@@ -253,7 +254,7 @@ def _slab_test(o: np.ndarray, inv_d: np.ndarray, zero: np.ndarray, lo: np.ndarra
     return t_near <= t_far_box, t_near
 
 
-def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray,
+def watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray,
                 triangles: np.ndarray) -> np.ndarray:
     """Woop-Benthin-Wald watertight test; ``t`` of the plane hit, ``inf`` for a miss.
 
@@ -305,7 +306,7 @@ def _watertight(rel: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray,
     return t
 
 
-def _relative_vertices(triangles: np.ndarray, o: np.ndarray, perm: np.ndarray) -> np.ndarray:
+def relative_vertices(triangles: np.ndarray, o: np.ndarray, perm: np.ndarray) -> np.ndarray:
     """``triangles - o`` with the coordinate axis permuted into each ray's frame.
 
     ``triangles`` (..., 3, 3) float64, ``o`` and ``perm`` broadcast as (..., 1, 3).
@@ -327,7 +328,7 @@ def brute_force_closest_hit(triangles: np.ndarray, origins: np.ndarray,
     chunked over triangles so that a chunk holds about ``chunk_elements`` ray-triangle pairs.
     """
     tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
-    rays = _prepare_rays(origins, directions)
+    rays = prepare_rays(origins, directions)
     n_rays = rays["o"].shape[0]
     best_t = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n_rays,)).copy()
     best_prim = np.full(n_rays, -1, dtype=np.int32)
@@ -341,7 +342,7 @@ def brute_force_closest_hit(triangles: np.ndarray, origins: np.ndarray,
     step = max(1, chunk_elements // live.size)
     for start in range(0, tris.shape[0], step):
         chunk = tris[None, start:start + step]
-        t = _watertight(_relative_vertices(chunk, o, perm), sx, sy, sz, chunk)
+        t = watertight(relative_vertices(chunk, o, perm), sx, sy, sz, chunk)
         t = np.where(t > 0, t, np.inf)
         # argmin returns the first minimum: the lowest index wins ties within the chunk,
         # and the strict < below keeps the earlier chunk on ties across chunks.
@@ -377,115 +378,164 @@ def closest_hit(node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
     dtype = np.dtype(dtype).type
     if dtype not in (np.float32, np.float64):
         raise ValueError("dtype must be float32 or float64")
-    gamma3 = GAMMA3_F32 if dtype is np.float32 else GAMMA3_F64
-    lo_all = np.asarray(node_min, dtype=dtype).reshape(-1, 3)
-    hi_all = np.asarray(node_max, dtype=dtype).reshape(-1, 3)
-    left = np.asarray(left, dtype=np.int64)
-    right = np.asarray(right, dtype=np.int64)
-    first = np.asarray(first, dtype=np.int64)
-    count = np.asarray(count, dtype=np.int64)
-    prim_index = np.asarray(prim_index, dtype=np.int64)
-    tris = np.asarray(triangles, dtype=dtype).reshape(-1, 3, 3)  # as given: zero_area
-    # The kernel's frame (float32 only): positions times a power of two from the root box,
-    # in float32 like the kernel; distances in the frame are scale * t.
-    scale = frame_scale(lo_all[0], hi_all[0]) if dtype is np.float32 and left.size else 1.0
-    frame_tris = tris
-    if scale != 1.0:
-        s32 = np.float32(scale)
-        lo_all, hi_all, frame_tris = lo_all * s32, hi_all * s32, tris * s32
-
-    rays = _prepare_rays(origins, directions, dtype, scale)
-    o, inv_d, zero, perm = rays["o"], rays["inv_d"], rays["zero"], rays["perm"]
-    sx, sy, sz = rays["sx"], rays["sy"], rays["sz"]
-    n_rays = o.shape[0]
-    best_t = np.broadcast_to(np.asarray(t_max, dtype=dtype), (n_rays,)).copy()
-    if scale != 1.0:
-        with np.errstate(over="ignore"):
-            best_t *= dtype(scale)
-    best_prim = np.full(n_rays, -1, dtype=np.int32)
-    visits = np.zeros(n_rays, dtype=np.int64)
-    tests = np.zeros(n_rays, dtype=np.int64)
-    node = np.full(n_rays, -1, dtype=np.int64)
-
-    def boxes(ray: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _slab_test(o[ray], inv_d[ray], zero[ray], lo_all[nodes], hi_all[nodes],
-                          best_t[ray], gamma3)
-
-    # Step 1: the root box. A ray that misses it is finished with one visit.
-    live = np.flatnonzero(rays["valid"]) if left.size else np.empty(0, dtype=np.int64)
-    visits[live] = 1
-    hit, _ = boxes(live, np.zeros(live.size, dtype=np.int64))
-    live = live[hit]
-    node[live] = 0
-
-    # The per-ray stacks: far children and their entry distances. A tree of depth D never
-    # holds more than D entries; the arrays grow if a deeper tree comes along.
-    stack_node = np.zeros((n_rays, 64), dtype=np.int64)
-    stack_t = np.zeros((n_rays, 64), dtype=dtype)
-    sp = np.zeros(n_rays, dtype=np.int64)
-
+    tree = _QueryTree(node_min, node_max, left, right, first, count, prim_index, triangles,
+                      dtype)
+    walk = _Traversal(tree, prepare_rays(origins, directions, dtype, tree.scale), t_max)
+    live = walk.enter_root()
     while live.size:
-        current = node[live]
-        leaf = left[current] < 0
+        current = walk.node[live]
+        leaf = tree.left[current] < 0
+        walk.descend(live[~leaf], current[~leaf])
+        walk.test_leaves(live[leaf], current[leaf])
+        walk.pop(live[walk.node[live] < 0])
+        live = live[walk.node[live] >= 0]
+    return walk.result()
 
-        # Step 2: interior nodes test both children and descend into the nearer hit one.
-        ray_i, node_i = live[~leaf], current[~leaf]
-        if ray_i.size:
-            c0, c1 = left[node_i], right[node_i]
-            visits[ray_i] += 2
-            hit0, t0 = boxes(ray_i, c0)
-            hit1, t1 = boxes(ray_i, c1)
-            first_is_near = t0 <= t1
-            near = np.where(first_is_near, c0, c1)
-            far = np.where(first_is_near, c1, c0)
-            far_t = np.where(first_is_near, t1, t0)
-            both = hit0 & hit1
-            push = ray_i[both]
-            if push.size and sp[push].max() >= stack_node.shape[1]:
-                grow = stack_node.shape[1]
-                stack_node = np.concatenate([stack_node, np.zeros_like(stack_node)], axis=1)
-                stack_t = np.concatenate([stack_t, np.zeros((n_rays, grow), dtype)], axis=1)
-            stack_node[push, sp[push]] = far[both]
-            stack_t[push, sp[push]] = far_t[both]
-            sp[push] += 1
-            node[ray_i] = np.where(both, near, np.where(hit0, c0, np.where(hit1, c1, -1)))
 
-        # Step 3: leaves test all their triangles; the nearest new hit in slot order wins.
-        ray_l, node_l = live[leaf], current[leaf]
-        if ray_l.size:
-            n_tri = count[node_l]
-            tests[ray_l] += n_tri
-            pair_ray = np.repeat(ray_l, n_tri)
-            seg_start = np.cumsum(n_tri) - n_tri
-            slot = np.repeat(first[node_l] - seg_start, n_tri) + np.arange(pair_ray.size)
-            prim = prim_index[slot]
-            rel = _relative_vertices(frame_tris[prim], o[pair_ray][:, None, :],
-                                     perm[pair_ray][:, None, :])
-            t = _watertight(rel, sx[pair_ray], sy[pair_ray], sz[pair_ray], tris[prim])
-            t = np.where((t > 0) & (t < best_t[pair_ray]), t, np.inf)
-            seg_min = np.minimum.reduceat(t, seg_start) if t.size else t
-            winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
-            # The first winning pair of each ray: np.unique keeps first occurrences.
-            winner_ray, first_at = np.unique(pair_ray[winner], return_index=True)
-            best_t[winner_ray] = t[winner[first_at]]
-            best_prim[winner_ray] = prim[winner[first_at]].astype(np.int32)
-            node[ray_l] = -1
+class _QueryTree:
+    """The tree's arrays as the traversal reads them: indices as int64, boxes and triangles
+    in the query's dtype and (float32 only) the kernel's frame."""
 
-        # Step 4: rays without a next node pop until an entry nearer than their best hit.
-        need = live[node[live] < 0]
+    def __init__(self, node_min: np.ndarray, node_max: np.ndarray, left: np.ndarray,
+                 right: np.ndarray, first: np.ndarray, count: np.ndarray,
+                 prim_index: np.ndarray, triangles: np.ndarray, dtype: type) -> None:
+        self.dtype = dtype
+        self.gamma3 = GAMMA3_F32 if dtype is np.float32 else GAMMA3_F64
+        self.lo = np.asarray(node_min, dtype=dtype).reshape(-1, 3)
+        self.hi = np.asarray(node_max, dtype=dtype).reshape(-1, 3)
+        self.left = np.asarray(left, dtype=np.int64)
+        self.right = np.asarray(right, dtype=np.int64)
+        self.first = np.asarray(first, dtype=np.int64)
+        self.count = np.asarray(count, dtype=np.int64)
+        self.prim_index = np.asarray(prim_index, dtype=np.int64)
+        #: As given: what :func:`zero_area` decides on.
+        self.triangles = np.asarray(triangles, dtype=dtype).reshape(-1, 3, 3)
+        # The kernel's frame (float32 only): positions times a power of two from the root
+        # box, in float32 like the kernel; distances in the frame are scale * t.
+        self.scale = (frame_scale(self.lo[0], self.hi[0])
+                      if dtype is np.float32 and self.left.size else 1.0)
+        self.frame_triangles = self.triangles
+        if self.scale != 1.0:
+            s32 = np.float32(self.scale)
+            self.lo, self.hi = self.lo * s32, self.hi * s32
+            self.frame_triangles = self.triangles * s32
+
+
+class _Traversal:
+    """Every ray's state in the lock-step walk: its next node, closest hit, counters and
+    stack of far children. Each step method moves the rays it is given by one node."""
+
+    #: Initial stack depth per ray; a tree of depth D never holds more than D entries, and
+    #: the stacks grow if a deeper tree comes along.
+    STACK = 64
+
+    def __init__(self, tree: _QueryTree, rays: dict[str, np.ndarray],
+                 t_max: float | np.ndarray) -> None:
+        self.tree, self.rays = tree, rays
+        n_rays = rays["o"].shape[0]
+        dtype = tree.dtype
+        self.best_t = np.broadcast_to(np.asarray(t_max, dtype=dtype), (n_rays,)).copy()
+        if tree.scale != 1.0:
+            with np.errstate(over="ignore"):
+                self.best_t *= dtype(tree.scale)
+        self.best_prim = np.full(n_rays, -1, dtype=np.int32)
+        self.visits = np.zeros(n_rays, dtype=np.int64)
+        self.tests = np.zeros(n_rays, dtype=np.int64)
+        self.node = np.full(n_rays, -1, dtype=np.int64)
+        self.stack_node = np.zeros((n_rays, self.STACK), dtype=np.int64)
+        self.stack_t = np.zeros((n_rays, self.STACK), dtype=dtype)
+        self.sp = np.zeros(n_rays, dtype=np.int64)
+
+    def boxes(self, ray: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Slab test of rays ``ray`` against nodes ``nodes``: (hit, entry distance)."""
+        rays, tree = self.rays, self.tree
+        return slab_test(rays["o"][ray], rays["inv_d"][ray], rays["zero"][ray],
+                         tree.lo[nodes], tree.hi[nodes], self.best_t[ray], tree.gamma3)
+
+    def enter_root(self) -> np.ndarray:
+        """Step 1: the root box. A ray that misses it is finished with one visit; returns
+        the rays that go on."""
+        live = (np.flatnonzero(self.rays["valid"]) if self.tree.left.size
+                else np.empty(0, dtype=np.int64))
+        self.visits[live] = 1
+        hit, _ = self.boxes(live, np.zeros(live.size, dtype=np.int64))
+        live = live[hit]
+        self.node[live] = 0
+        return live
+
+    def descend(self, ray: np.ndarray, at: np.ndarray) -> None:
+        """Step 2: rays at interior nodes test both children, go on to the nearer hit one
+        and push the farther one with its entry distance when both are hit."""
+        if not ray.size:
+            return
+        c0, c1 = self.tree.left[at], self.tree.right[at]
+        self.visits[ray] += 2
+        hit0, t0 = self.boxes(ray, c0)
+        hit1, t1 = self.boxes(ray, c1)
+        first_is_near = t0 <= t1
+        near = np.where(first_is_near, c0, c1)
+        far = np.where(first_is_near, c1, c0)
+        far_t = np.where(first_is_near, t1, t0)
+        both = hit0 & hit1
+        push = ray[both]
+        if push.size and self.sp[push].max() >= self.stack_node.shape[1]:
+            self._grow_stacks()
+        self.stack_node[push, self.sp[push]] = far[both]
+        self.stack_t[push, self.sp[push]] = far_t[both]
+        self.sp[push] += 1
+        self.node[ray] = np.where(both, near, np.where(hit0, c0, np.where(hit1, c1, -1)))
+
+    def _grow_stacks(self) -> None:
+        grow = self.stack_node.shape[1]
+        self.stack_node = np.concatenate([self.stack_node, np.zeros_like(self.stack_node)],
+                                         axis=1)
+        self.stack_t = np.concatenate(
+            [self.stack_t, np.zeros((self.stack_t.shape[0], grow), self.tree.dtype)], axis=1)
+
+    def test_leaves(self, ray: np.ndarray, at: np.ndarray) -> None:
+        """Step 3: rays at leaves test all the leaf's triangles; the nearest new hit in
+        slot order wins. The rays then have no next node."""
+        if not ray.size:
+            return
+        tree, rays = self.tree, self.rays
+        n_tri = tree.count[at]
+        self.tests[ray] += n_tri
+        pair_ray = np.repeat(ray, n_tri)
+        seg_start = np.cumsum(n_tri) - n_tri
+        slot = np.repeat(tree.first[at] - seg_start, n_tri) + np.arange(pair_ray.size)
+        prim = tree.prim_index[slot]
+        rel = relative_vertices(tree.frame_triangles[prim], rays["o"][pair_ray][:, None, :],
+                                rays["perm"][pair_ray][:, None, :])
+        t = watertight(rel, rays["sx"][pair_ray], rays["sy"][pair_ray], rays["sz"][pair_ray],
+                       tree.triangles[prim])
+        t = np.where((t > 0) & (t < self.best_t[pair_ray]), t, np.inf)
+        seg_min = np.minimum.reduceat(t, seg_start) if t.size else t
+        winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
+        # The first winning pair of each ray: np.unique keeps first occurrences.
+        winner_ray, first_at = np.unique(pair_ray[winner], return_index=True)
+        self.best_t[winner_ray] = t[winner[first_at]]
+        self.best_prim[winner_ray] = prim[winner[first_at]].astype(np.int32)
+        self.node[ray] = -1
+
+    def pop(self, need: np.ndarray) -> None:
+        """Step 4: rays without a next node pop until an entry nearer than their best hit
+        (or an empty stack: the ray is done)."""
         while need.size:
-            need = need[sp[need] > 0]
-            sp[need] -= 1
-            cand, cand_t = stack_node[need, sp[need]], stack_t[need, sp[need]]
-            ok = cand_t <= best_t[need]
-            node[need[ok]] = cand[ok]
+            need = need[self.sp[need] > 0]
+            self.sp[need] -= 1
+            cand = self.stack_node[need, self.sp[need]]
+            cand_t = self.stack_t[need, self.sp[need]]
+            ok = cand_t <= self.best_t[need]
+            self.node[need[ok]] = cand[ok]
             need = need[~ok]
-        live = live[node[live] >= 0]
 
-    return {
-        # Back from the frame: dividing by a power of two is exact in float64.
-        "t": np.where(best_prim >= 0, best_t.astype(np.float64) / scale, np.inf),
-        "prim": best_prim,
-        "node_visits": visits,
-        "tri_tests": tests,
-    }
+    def result(self) -> dict[str, np.ndarray]:
+        scale = self.tree.scale
+        return {
+            # Back from the frame: dividing by a power of two is exact in float64.
+            "t": np.where(self.best_prim >= 0, self.best_t.astype(np.float64) / scale,
+                          np.inf),
+            "prim": self.best_prim,
+            "node_visits": self.visits,
+            "tri_tests": self.tests,
+        }

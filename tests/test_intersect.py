@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from clbvh.client.intersect import (
-    _prepare_rays,
-    _relative_vertices,
-    _watertight,
     brute_force_closest_hit,
     closest_hit,
     frame_scale,
+    prepare_rays,
+    relative_vertices,
+    watertight,
     zero_area,
 )
 from hypothesis import given, settings
@@ -276,14 +276,14 @@ def with_zero_area_third(triangles: np.ndarray, seed: int = 5) -> tuple[np.ndarr
 def hits_within(triangles: np.ndarray, origins: np.ndarray, directions: np.ndarray,
                 t_limit: np.ndarray) -> np.ndarray:
     """Per ray, how many triangles the float64 watertight test hits with 0 < t <= t_limit."""
-    rays = _prepare_rays(origins, directions)
+    rays = prepare_rays(origins, directions)
     tris = np.asarray(triangles, dtype=np.float64)
     counts = np.zeros(len(origins), dtype=np.int64)
     step = max(1, (1 << 18) // max(1, len(origins)))
     for s in range(0, len(tris), step):
-        rel = _relative_vertices(tris[None, s:s + step], rays["o"][:, None, None],
+        rel = relative_vertices(tris[None, s:s + step], rays["o"][:, None, None],
                                  rays["perm"][:, None, None])
-        t = _watertight(rel, rays["sx"][:, None], rays["sy"][:, None], rays["sz"][:, None],
+        t = watertight(rel, rays["sx"][:, None], rays["sy"][:, None], rays["sz"][:, None],
                         tris[None, s:s + step])
         counts += ((t > 0) & (t <= t_limit[:, None])).sum(axis=1)
     return np.where(rays["valid"], counts, 0)
@@ -645,14 +645,14 @@ def test_zero_area_triangles_never_hit() -> None:
     o, d = centroid_rays(tris, 400)
     # Without the zero-area test (a stand-in triangle of area 1/2), noise passes the test.
     for dtype in (np.float64, np.float32):
-        rays = _prepare_rays(o, d, dtype)
-        rel = _relative_vertices(tris[None].astype(dtype), rays["o"][:, None, None],
+        rays = prepare_rays(o, d, dtype)
+        rel = relative_vertices(tris[None].astype(dtype), rays["o"][:, None, None],
                                  rays["perm"][:, None, None])
         sx, sy, sz = (rays[key][:, None] for key in ("sx", "sy", "sz"))
         stand_in = np.broadcast_to(single_triangle()[0], (1, len(tris), 3, 3))
-        noise = _watertight(rel, sx, sy, sz, stand_in)
+        noise = watertight(rel, sx, sy, sz, stand_in)
         assert (np.isfinite(noise) & (noise > 0)).sum() > 300, dtype
-        assert not np.isfinite(_watertight(rel, sx, sy, sz, tris[None])).any(), dtype
+        assert not np.isfinite(watertight(rel, sx, sy, sz, tris[None])).any(), dtype
     assert (brute_force_closest_hit(tris, o, d)["prim"] == -1).all()
     bvh = median_bvh(tris)
     for dtype in (np.float64, np.float32):

@@ -43,7 +43,7 @@ def byte_view(data: bytes | bytearray | memoryview) -> memoryview:
 
 
 def check_checksum(view: memoryview, checksum_offset: int,
-                    computed: int | None = None) -> None:
+                   computed: int | None = None) -> None:
     """The CRC-32 stored in the last 4 bytes must be that of every byte before them
     (``computed``: that CRC, when the caller has it already)."""
     stored = int.from_bytes(bytes(view[checksum_offset:]), "little")
@@ -139,5 +139,5 @@ def check_arrays(arrays: Mapping[str, np.ndarray], triangle_count: int | None = 
     leaf = left == -1
     fail_at(leaf != (count != 0), "has a count that does not match its children")
     fail_at(~leaf & (right != left + 1), "has right != left + 1 (siblings not adjacent)")
-    check_structure(np.where(leaf, first, right), count, np.compress(~leaf, first), prim_index,
-                prim_index.shape[0] if triangle_count is None else triangle_count)
+    check_structure(np.where(leaf, first, right), count, np.compress(~leaf, first),
+                    prim_index, prim_index.shape[0] if triangle_count is None else triangle_count)

@@ -104,7 +104,7 @@ class LinkDecoder:
 
 
 def children_into(link: np.ndarray, leaf: np.ndarray, left: np.ndarray,
-                   right: np.ndarray) -> None:
+                  right: np.ndarray) -> None:
     """The records' children: ``right`` = link, -1 for leaves; ``left`` = right - 1, -1 for
     leaves (right - 1 + 1). In place, with no temporaries: about twice as fast as
     ``np.where``."""

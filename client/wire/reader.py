@@ -8,7 +8,7 @@ from ..errors import FormatError
 from ..memory import host_array
 from .checks import byte_view, check_checksum, check_padding, check_structure
 from .header import read_header
-from .layout import NODE_DTYPE, section_layout
+from .layout import NODE_DTYPE, Header, SectionLayout, section_layout
 from .links import LinkDecoder, children_into
 from .statistics import decode_stats
 
@@ -52,6 +52,37 @@ def decode(
     """
     view = byte_view(data)
     header = read_header(view)
+    layout = _checked_layout(view, header)
+    if verify_checksum:
+        check_checksum(view, layout.checksum_offset, checksum)
+    if header.node_count == 0:
+        raise FormatError("a BVH needs at least one node (the root)")
+    _check_paddings(view, header, layout)
+    stats = decode_stats(view[layout.stats_offset: layout.stats_offset + layout.stats_length])
+
+    records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
+    interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
+    prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
+    derived = (links.arrays() if links is not None and not check_tree
+               and links.matches(header, layout) else None)
+    if derived is None:  # else made as the blob arrived, from these very bytes
+        derived = _derive_links(records, interior_first, prim_index, header, check_tree)
+    left, right, first = derived
+    arrays = {
+        "node_min": records["min"],
+        "node_max": records["max"],
+        "left": left,
+        "right": right,
+        "first": first,
+        "count": records["count"],
+        "prim_index": prim_index,
+    }
+    return arrays, stats
+
+
+def _checked_layout(view: memoryview, header: Header) -> SectionLayout:
+    """The sections' offsets, after checking that the blob has the header's length and
+    that the counts lay out exactly that many bytes."""
     if len(view) != header.total_length:
         problem = "truncated" if len(view) < header.total_length else "trailing bytes"
         raise FormatError(f"{problem}: {len(view)} bytes, the header says {header.total_length}")
@@ -63,10 +94,11 @@ def decode(
             f"prims={header.prim_count}, stats={header.stats_length} bytes need "
             f"{layout.total_length} bytes, the header says {header.total_length}"
         )
-    if verify_checksum:
-        check_checksum(view, layout.checksum_offset, checksum)
-    if header.node_count == 0:
-        raise FormatError("a BVH needs at least one node (the root)")
+    return layout
+
+
+def _check_paddings(view: memoryview, header: Header, layout: SectionLayout) -> None:
+    """Every padding range of the version's layout is zero."""
     stats_end = layout.stats_offset + layout.stats_length
     if header.version == 1:
         check_padding(view, stats_end, layout.nodes_offset)
@@ -74,26 +106,21 @@ def decode(
         check_padding(view, layout.arrays_end, layout.stats_offset)
         check_padding(view, stats_end, layout.trailer_offset)
     check_padding(view, layout.interior_first_offset + 4 * header.interior_count,
-                   layout.prim_index_offset)
-    stats = decode_stats(view[layout.stats_offset : layout.stats_offset + layout.stats_length])
+                  layout.prim_index_offset)
 
-    records = np.frombuffer(view, NODE_DTYPE, header.node_count, layout.nodes_offset)
-    interior_first = _section(view, "<i4", header.interior_count, layout.interior_first_offset)
-    prim_index = _section(view, "<i4", header.prim_count, layout.prim_index_offset)
-    derived = (links.arrays() if links is not None and not check_tree
-               and links.matches(header, layout) else None)
-    if derived is not None:
-        left, right, first = derived  # made as the blob arrived, from these very bytes
-        return {"node_min": records["min"], "node_max": records["max"], "left": left,
-                "right": right, "first": first, "count": records["count"],
-                "prim_index": prim_index}, stats
+
+def _derive_links(records: np.ndarray, interior_first: np.ndarray, prim_index: np.ndarray,
+                  header: Header, check_tree: bool
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``left``, ``right`` and ``first`` from the records and the interior firsts, after
+    the structure checks (``check_tree``) or the one count they need."""
     # A contiguous copy of the link field: ``first`` is built in place from it.
     link = host_array((header.node_count,), np.int32)
     link[...] = records["right_or_first"]
     if check_tree:
         count = np.array(records["count"], dtype=np.int32)  # read several times
         interior_nodes, leaf = check_structure(link, count, interior_first, prim_index,
-                                           header.triangle_count)
+                                               header.triangle_count)
     else:
         leaf = records["count"] != 0
         interior_nodes = np.flatnonzero(~leaf)
@@ -102,18 +129,8 @@ def decode(
                 f"inconsistent counts: {header.interior_count} interior firsts for "
                 f"{interior_nodes.shape[0]} interior nodes"
             )
-
     left, right = host_array(link.shape, np.int32), host_array(link.shape, np.int32)
     children_into(link, leaf, left, right)
     first = link  # the leaves' firsts are already in place
     first[interior_nodes] = interior_first
-    arrays = {
-        "node_min": records["min"],
-        "node_max": records["max"],
-        "left": left,
-        "right": right,
-        "first": first,
-        "count": records["count"],
-        "prim_index": prim_index,
-    }
-    return arrays, stats
+    return left, right, first

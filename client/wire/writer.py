@@ -172,7 +172,7 @@ class BlobWriter:
             self._link = np.where(leaf, first, right)
             self._interior_first = np.compress(interior, first)
             check_structure(self._link, count, self._interior_first, self._prim_index,
-                        self._counts[3])
+                            self._counts[3])
         self._leaf, self._interior = leaf, interior
         self._checked = True
 
@@ -240,9 +240,9 @@ class BlobWriter:
 
     def _pack_header(self, buffer: np.ndarray, stats_length: int, total_length: int) -> None:
         node_count, interior_count, prim_count, triangle_count = self._counts
-        HEADER_STRUCT.pack_into(buffer, 0, MAGIC, self.version, BYTE_ORDER_MARK, 0, LAYOUT_BVH2,
-                          node_count, interior_count, prim_count, triangle_count,
-                          stats_length, total_length, 0)
+        HEADER_STRUCT.pack_into(buffer, 0, MAGIC, self.version, BYTE_ORDER_MARK, 0,
+                                LAYOUT_BVH2, node_count, interior_count, prim_count,
+                                triangle_count, stats_length, total_length, 0)
 
     def _write_arrays(self, buffer: np.ndarray) -> None:
         """Node records, interior firsts and prim_index where ``self.layout`` puts them,
