@@ -12,6 +12,7 @@ import io
 import json
 import socket
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -193,3 +194,110 @@ def test_headers_beyond_the_limit_get_431(strict: Server) -> None:
                 sock.sendall(b"X-Filler: " + b"a" * 1000 + b"\r\n")
         answer = _answer(sock, 5.0)
     assert answer.startswith(b"HTTP/1.1 431"), answer[:200]
+
+
+def _upload_head(length: int) -> bytes:
+    return (f"POST /v1/bvh?format=raw HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+            f"Content-Type: application/x-clbvh-triangles\r\nContent-Length: {length}\r\n\r\n"
+            ).encode()
+
+
+def test_a_body_that_stops_arriving_gets_408(strict: Server) -> None:
+    started = time.monotonic()
+    with socket.create_connection(_address(strict), timeout=5) as sock:
+        sock.sendall(_upload_head(36_000) + bytes(360))
+        answer = _answer(sock, 8.0)
+    assert answer, "the server waited for a body that stopped arriving"
+    status, body, headers = _status_and_body(answer)
+    assert status == 408 and body["error"] == "body_timeout", answer
+    assert body["received_bytes"] == 360 and "connection: close" in headers
+    assert time.monotonic() - started < 6
+
+
+def test_a_body_sent_one_byte_a_second_gets_408(strict: Server) -> None:
+    started = time.monotonic()
+    with socket.create_connection(_address(strict), timeout=5) as sock:
+        sock.sendall(_upload_head(36_000))
+        answer = _trickle(sock, bytes(36_000), seconds=8)
+    assert answer, "the server held a body that came one byte a second"
+    status, body, _ = _status_and_body(answer)
+    assert status == 408 and body["error"] == "body_timeout", answer
+    assert "slower than 200 bytes/s" in body["message"]
+    assert time.monotonic() - started < 6
+
+
+# ------------------------------------------------------------------------------ memory
+
+
+def _rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS")
+
+
+def _gauge(url: str, name: str) -> float | None:
+    for line in httpx.get(f"{url}/metrics", timeout=10).text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    return None
+
+
+@pytest.fixture(scope="module")
+def roomy() -> Server:
+    """A budget far above what the test declares: only the body buffers bound memory."""
+    with running_server(body_budget_bytes=str(8 << 30)) as srv:
+        yield srv
+
+
+def test_bodies_declared_but_not_sent_take_no_memory(roomy: Server) -> None:
+    declared, connections = 400_000_000, 4
+    # One build first, so the server's lazy allocations are behind it.
+    warm = httpx.post(f"{roomy.url}/v1/bvh?format=raw&stats_only=true",
+                      content=random_soup(2000).tobytes(), timeout=60)
+    assert warm.status_code == 200
+    before = _rss_bytes(roomy.process.pid)
+    held = []
+    try:
+        for _ in range(connections):
+            sock = socket.create_connection(_address(roomy), timeout=5)
+            sock.sendall(_upload_head(declared) + bytes(36))
+            held.append(sock)
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline and (
+                _gauge(roomy.url, "clbvh_body_bytes_in_flight") or 0) < connections * declared:
+            time.sleep(0.1)  # every upload admitted and being read
+        time.sleep(0.5)
+        grown = _rss_bytes(roomy.process.pid) - before
+    finally:
+        for sock in held:
+            sock.close()
+    # Before the fix: 4 x 400 MB mapped up front (1.6 GB).
+    assert grown < 64 << 20, f"RSS grew by {grown / 2**20:.0f} MiB"
+
+
+def test_uploads_beyond_the_body_budget_get_503(strict: Server) -> None:
+    with socket.create_connection(_address(strict), timeout=5) as holder:
+        holder.sendall(_upload_head(60 << 20) + bytes(36))  # 60 of the 100 MiB budget
+        time.sleep(0.5)
+        status, body, headers = _refused_upload(strict, 60 << 20)
+    assert status == 503 and body["error"] == "body_budget_exhausted", body
+    assert "retry-after: 1" in headers and "connection: close" in headers
+    deadline = time.monotonic() + 10
+    while _gauge(strict.url, "clbvh_body_bytes_in_flight") != 0:
+        assert time.monotonic() < deadline, "the reservations were not given back"
+        time.sleep(0.1)
+
+
+def _refused_upload(server: Server, length: int) -> tuple[int, dict, str]:
+    with socket.create_connection(_address(server), timeout=5) as sock:
+        sock.sendall(_upload_head(length) + bytes(36))
+        return _status_and_body(_answer(sock, 3.0))
+
+
+def _metric(url: str, name: str, label: str) -> float:
+    total = 0.0
+    for line in httpx.get(f"{url}/metrics", timeout=10).text.splitlines():
+        if line.startswith(name + "{") and label in line:
+            total += float(line.rsplit(" ", 1)[1])
+    return total

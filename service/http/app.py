@@ -23,6 +23,7 @@ from .routes import build, operations, refit
 from .settings import Settings
 from .state import ServiceState
 from .streaming import STREAM_TRIANGLES
+from .uploads import BodyBudget, UploadGuard
 
 __all__ = ["STREAM_TRIANGLES", "create_app"]
 
@@ -53,6 +54,11 @@ def create_app(settings: Settings | None = None, *,
                    operations.probes_router):
         app.include_router(router)
     install_error_handlers(app, state)
+    app.add_middleware(UploadGuard, budget=BodyBudget(settings.body_budget_bytes),
+                       idle_seconds=settings.body_idle_timeout_seconds,
+                       min_bytes_per_second=settings.body_min_bytes_per_second,
+                       retry_after=settings.retry_after_seconds,
+                       on_change=state.metrics.body_bytes_in_flight.set)
     app.add_middleware(AccessLog, metrics=state.metrics)
     return app
 

@@ -7,12 +7,12 @@ import functools
 import logging
 from typing import Any
 
-from clbvh.client.wire import new_buffer
 from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
 from ..engine.errors import ClbvhError
 from ..input.meshio import Triangles, load_triangles
+from .body_buffer import GrowingBody
 from .errors import BodyTooLarge, InternalError
 
 log = logging.getLogger("clbvh.service")
@@ -34,54 +34,35 @@ def declared_length(request: Request) -> int | None:
         return None
 
 
-async def read_body(request: Request, limit: int, hasher: Any = None) -> bytes | memoryview:
+async def read_body(request: Request, limit: int, hasher: Any = None) -> memoryview:
     """The body, refused with 413 as soon as it passes ``limit`` (never held whole first).
     ``hasher`` (a hashlib object), if given, is updated with every chunk as it arrives.
 
-    With a ``Content-Length`` the chunks are written straight into one buffer of that
-    size (``wire.new_buffer``; no list of chunks joined at the end): a writable ``memoryview``
-    the caller owns, so raw triangles can be used in place (``load_triangles(...,
-    copy=False)``). Without one (chunked uploads) the chunks are joined into ``bytes``.
+    The chunks are written into one buffer that grows as they arrive (``GrowingBody``:
+    never more than a few times what has arrived, whatever ``Content-Length`` declares),
+    a writable ``memoryview`` the caller owns, so raw triangles can be used in place
+    (``load_triangles(..., copy=False)``).
     """
     length = declared_length(request)
     if length is not None and length > limit:
         raise BodyTooLarge(f"the body is {length} bytes, more than the limit of {limit}",
                            bytes=length, max_body_bytes=limit)
-    if length is not None and length >= 0:
-        return await _read_declared(request, length, limit, hasher)
-    return await _read_chunked(request, limit, hasher)
-
-
-async def _read_declared(request: Request, length: int, limit: int,
-                         hasher: Any) -> memoryview:
-    """A body of a declared length, into one buffer of that size."""
-    buffer = new_buffer(length)
-    received = 0
+    expected = length if length is not None and length >= 0 else None
+    body = GrowingBody(expected)
     async for chunk in request.stream():
         size = len(chunk)
-        if received + size > length:  # more than declared (the server stops it first)
-            raise BodyTooLarge(f"the body is longer than its Content-Length {length}",
+        if expected is not None and body.size + size > expected:
+            # More than declared (the server stops it first).
+            raise BodyTooLarge(f"the body is longer than its Content-Length {expected}",
                                max_body_bytes=limit)
-        buffer[received: received + size] = chunk
-        received += size
-        if hasher is not None and size:
-            hasher.update(chunk)
-    return buffer[:received]
-
-
-async def _read_chunked(request: Request, limit: int, hasher: Any) -> bytes:
-    """A body of no declared length, its chunks joined."""
-    chunks: list[bytes] = []
-    received = 0
-    async for chunk in request.stream():
-        received += len(chunk)
-        if received > limit:
+        if body.size + size > limit:
             raise BodyTooLarge(f"the body is larger than the limit of {limit} bytes",
                                max_body_bytes=limit)
-        chunks.append(chunk)
-        if hasher is not None:
-            hasher.update(chunk)
-    return b"".join(chunks)
+        if size:
+            body.append(chunk)
+            if hasher is not None:
+                hasher.update(chunk)
+    return body.view()
 
 
 def inline_parse(body: bytes | memoryview, fmt: str | None) -> bool:

@@ -12,7 +12,9 @@ error                              status  why
 ``TreeNotFound``, no such route    404     unknown, expired or evicted tree; unknown path
 ``MethodNotAllowed``               405     with ``Allow`` (RFC 9110)
 ``NotAcceptable``                  406     ``Accept`` excludes the only type the answer has
+``BodyTimeout``                    408     the body stopped arriving, or came too slowly
 ``Busy``                           503     queue full; ``Retry-After`` says when to retry
+``BodyBudgetExhausted``            503     the bodies in flight hold the memory budget
 ``DeviceError``                    503     no healthy device left; ``Retry-After`` too
 ``Cancelled``                      499     the client went away (nobody reads the answer)
 ``InternalError``                  500     anything unexpected; bad input must never get here
@@ -82,6 +84,20 @@ class NotAcceptable(HTTPError):
     kind = "http_error"
 
 
+class BodyTimeout(HTTPError):
+    """A request body that stopped arriving, or arrives too slowly (408;
+    ``uploads.UploadGuard``)."""
+
+    kind = "body_timeout"
+
+
+class BodyBudgetExhausted(Busy):
+    """The request bodies in flight hold the whole ``body_budget_bytes`` (503 with
+    ``Retry-After``; ``uploads.UploadGuard``)."""
+
+    kind = "body_budget_exhausted"
+
+
 class HTTPProblem(HTTPError):
     """Any other protocol-level refusal from the router, with its own status."""
 
@@ -109,6 +125,7 @@ STATUSES: dict[type[Exception], int] = {
     NotFound: 404,
     MethodNotAllowed: 405,
     NotAcceptable: 406,
+    BodyTimeout: 408,
     Busy: 503,
     DeviceError: 503,
     Cancelled: 499,  # nginx's "client closed request": nobody is there to read it

@@ -57,6 +57,10 @@ class Metrics:
                                      "compute: stats pool_policy).", registry=r)
         self.device_healthy = Gauge("clbvh_device_healthy", "1 while the device is in "
                                     "rotation.", ["device"], registry=r)
+        self.body_bytes_in_flight = Gauge("clbvh_body_bytes_in_flight", "Bytes of request "
+                                          "bodies admitted and not yet answered (declared "
+                                          "or received), of CLBVH_BODY_BUDGET_BYTES.",
+                                          registry=r)
         self.requests = Counter("clbvh_http_requests", "HTTP requests by route and status.",
                                 ["method", "route", "status"], registry=r)
 
