@@ -295,6 +295,29 @@ def _refused_upload(server: Server, length: int) -> tuple[int, dict, str]:
         return _status_and_body(_answer(sock, 3.0))
 
 
+# ------------------------------------------------------------------------------ dropped uploads
+
+
+def test_a_dropped_upload_is_a_499_without_a_traceback(server: Server) -> None:
+    def dropped() -> float:
+        return _metric(server.url, "clbvh_errors_total", 'kind="client_disconnected"')
+
+    before = dropped()
+    with socket.create_connection(_address(server), timeout=5) as sock:
+        sock.sendall(_upload_head(360_000) + bytes(3600))
+        time.sleep(0.3)
+    deadline = time.monotonic() + 10
+    while dropped() < before + 1:
+        assert time.monotonic() < deadline, f"no client_disconnected counted:\n{server.log()}"
+        time.sleep(0.1)
+    log = server.log()
+    lines = [json.loads(line) for line in log.splitlines() if line.startswith("{")]
+    assert any(line["status"] == 499 and line["error"] == "client_disconnected"
+               for line in lines), log[-2000:]
+    assert "Traceback" not in log and "Exception in ASGI application" not in log
+    assert _metric(server.url, "clbvh_http_requests_total", 'status="499"') >= 1
+
+
 def _metric(url: str, name: str, label: str) -> float:
     total = 0.0
     for line in httpx.get(f"{url}/metrics", timeout=10).text.splitlines():

@@ -17,6 +17,7 @@ error                              status  why
 ``BodyBudgetExhausted``            503     the bodies in flight hold the memory budget
 ``DeviceError``                    503     no healthy device left; ``Retry-After`` too
 ``Cancelled``                      499     the client went away (nobody reads the answer)
+``ClientDisconnected``             499     the client dropped its upload (logged, no trace)
 ``InternalError``                  500     anything unexpected; bad input must never get here
 =================================  ======  =================================================
 
@@ -98,6 +99,13 @@ class BodyBudgetExhausted(Busy):
     kind = "body_budget_exhausted"
 
 
+class ClientDisconnected(HTTPError):
+    """The client closed the connection before its upload was complete (499): its own
+    doing, so no traceback, only the access line and the metrics."""
+
+    kind = "client_disconnected"
+
+
 class HTTPProblem(HTTPError):
     """Any other protocol-level refusal from the router, with its own status."""
 
@@ -126,6 +134,7 @@ STATUSES: dict[type[Exception], int] = {
     MethodNotAllowed: 405,
     NotAcceptable: 406,
     BodyTimeout: 408,
+    ClientDisconnected: 499,
     Busy: 503,
     DeviceError: 503,
     Cancelled: 499,  # nginx's "client closed request": nobody is there to read it

@@ -10,11 +10,13 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from ..engine.errors import ClbvhError, OptionError
 from ..engine.stats import plain_json
 from .errors import (
     AnswerableError,
+    ClientDisconnected,
     HTTPError,
     HTTPProblem,
     InternalError,
@@ -82,6 +84,12 @@ def install_error_handlers(app: FastAPI, state: ServiceState) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def router_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return error_response(request, state, router_problem(exc))
+
+    @app.exception_handler(ClientDisconnect)
+    async def client_disconnect(request: Request, exc: ClientDisconnect) -> JSONResponse:
+        # Nobody reads this answer; it gives the access line and the metrics their 499.
+        return error_response(request, state, ClientDisconnected(
+            "the client closed the connection before its request body was complete"))
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
