@@ -64,9 +64,9 @@ def _fuzz(args: argparse.Namespace, corpus: Path) -> None:
     with atheris.instrument_imports(include=["clbvh"]):
         # Everything the targets reach, imported here so that it is instrumented.
         import clbvh.client.wire
-        import clbvh.service.engine.instancing
         import clbvh.service.engine.refit
-        import clbvh.service.input.meshio  # noqa: F401
+        import clbvh.service.input.meshio
+        import clbvh.service.input.scenes  # noqa: F401
 
         from .targets import HIDDEN, TARGETS, check
     if args.target not in {**TARGETS, **HIDDEN}:

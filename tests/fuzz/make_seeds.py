@@ -3,7 +3,8 @@
     python -m tests.fuzz.make_seeds      # from the repository root; rewrites tests/fuzz/seeds/
 
 Made here from tiny generated meshes (never corpus meshes), so every seed is a few hundred
-bytes to a few kilobytes and the same on every run.
+bytes to a few kilobytes and the same on every run (but for the build timings in the
+instanced container's statistics).
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def _leaf_arrays() -> dict[str, np.ndarray]:
 
 
 def instanced_seeds() -> dict[str, bytes]:
-    from clbvh.service.engine.instancing import build_instanced
+    from clbvh.service.input.scenes import build_instanced
 
     return {"scene.inst": build_instanced(_scene(True).export(file_type="glb")).to_bytes()}
 
