@@ -283,6 +283,8 @@ def test_uploads_beyond_the_body_budget_get_503(strict: Server) -> None:
         status, body, headers = _refused_upload(strict, 60 << 20)
     assert status == 503 and body["error"] == "body_budget_exhausted", body
     assert "retry-after: 1" in headers and "connection: close" in headers
+    status, body, _ = _refused_upload(strict, 200 << 20)  # never fits the 100 MiB budget
+    assert status == 413 and body["error"] == "body_too_large", body
     deadline = time.monotonic() + 10
     while _gauge(strict.url, "clbvh_body_bytes_in_flight") != 0:
         assert time.monotonic() < deadline, "the reservations were not given back"

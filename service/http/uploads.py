@@ -5,7 +5,8 @@
 * the first read of a body reserves its declared ``Content-Length`` from the
   :class:`BodyBudget` (a chunked body reserves its bytes as they arrive); an upload the
   budget cannot hold is refused with ``BodyBudgetExhausted`` (503, ``Retry-After``)
-  before its body is read, and the reservation is given back when the request ends;
+  before its body is read (one that could never fit is a 413), and the reservation is
+  given back when the request ends;
 * every read while the body is incomplete waits at most ``body_idle_timeout_seconds``, and
   once that grace has passed the body must keep up ``body_min_bytes_per_second`` on average:
   otherwise ``BodyTimeout`` (408);
@@ -23,7 +24,7 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-from .errors import BodyBudgetExhausted, BodyTimeout
+from .errors import BodyBudgetExhausted, BodyTimeout, BodyTooLarge
 
 
 class BodyBudget:
@@ -77,6 +78,11 @@ class UploadGuard:
                                 "started": None}
 
         def reserve(nbytes: int) -> None:
+            if body["reserved"] + nbytes > budget.total:  # would never be admitted
+                raise BodyTooLarge(
+                    f"the body needs {body['reserved'] + nbytes} bytes, more than the "
+                    f"{budget.total} the server admits for all bodies in flight",
+                    bytes=body["reserved"] + nbytes, body_budget_bytes=budget.total)
             if nbytes and not budget.try_reserve(nbytes):
                 raise BodyBudgetExhausted(
                     f"the request bodies in flight hold {budget.reserved} of the "
