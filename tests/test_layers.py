@@ -3,8 +3,9 @@
 Every import of every module under service/ and client/ is read from its source, function
 level imports included: cli and http above input, input above the engine, the engine below
 everything of the service; the client imports nothing of the service, and the engine takes
-from the client only its host allocator. Also: no module imports another's private name, and
-the test oracle (``engine/twin.py``) is imported by tests only.
+from the client only its two leaf modules, the host allocator and the protocol's names.
+Also: no module imports another's private name, and the test oracle (``engine/twin.py``)
+is imported by tests only.
 """
 
 from __future__ import annotations
@@ -21,16 +22,19 @@ ROOTS = {"service": "clbvh.service", "client": "clbvh.client", "kernels": "clbvh
 #: What each layer may import (besides itself). ``facade`` is clbvh.service's documented
 #: re-export modules (``meshio``, ``options``): nothing inside the service imports them.
 ALLOWED = {
-    "cli": {"http", "input", "engine", "client", "allocator"},
-    "http": {"input", "engine", "client", "allocator"},
-    "input": {"engine", "client", "allocator"},
-    "engine": {"allocator"},
+    "cli": {"http", "input", "engine", "client", "shared"},
+    "http": {"input", "engine", "client", "shared"},
+    "input": {"engine", "client", "shared"},
+    "engine": {"shared"},
     "facade": {"input", "engine"},
-    "client": {"allocator"},
-    "allocator": set(),
+    "client": {"shared"},
+    "shared": set(),
     "kernels": set(),
 }
 FACADES = {"clbvh.service", "clbvh.service.meshio", "clbvh.service.options"}
+#: The client's leaf modules that both sides use: the host allocator, and the names both
+#: sides agree on (media types, node arrays, the raw triangle size). They import nothing.
+SHARED = {"clbvh.client.memory", "clbvh.client.protocol"}
 
 
 def module_name(path: Path) -> str:
@@ -43,8 +47,8 @@ def module_name(path: Path) -> str:
 
 def layer(module: str) -> str | None:
     """The layer of a clbvh module; None for anything outside the project."""
-    if module == "clbvh.client.memory":
-        return "allocator"
+    if module in SHARED:
+        return "shared"
     if module in FACADES:
         return "facade"
     for prefix, name in (("clbvh.service.cli", "cli"), ("clbvh.service.http", "http"),
@@ -86,7 +90,7 @@ def imports(path: Path) -> list[tuple[int, str, list[str]]]:
 def test_the_scan_sees_every_layer() -> None:
     """The rules below must have something to check: each layer has modules."""
     layers = {layer(module_name(p)) for p in sources()}
-    assert {"cli", "http", "input", "engine", "client", "allocator", "kernels"} <= layers
+    assert {"cli", "http", "input", "engine", "client", "shared", "kernels"} <= layers
 
 
 @pytest.mark.parametrize("path", sources(), ids=lambda p: str(p.relative_to(REPO)))

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyopencl as cl
-from clbvh.client.wire import new_array, row_items
+from clbvh.client.memory import host_array as new_array
+from clbvh.client.memory import row_items
 
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from clbvh.client.protocol import RAW_TRIANGLE_BYTES
 
 from .device import Device
 from .errors import DeviceError, MeshError
@@ -36,8 +37,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: Leaves, or interior nodes of a level, per work-item.
 CHUNK = 64
-#: Bytes per triangle of a refit body (raw little-endian float32, 3 vertices x 3).
-RAW_TRIANGLE_BYTES = 36
 
 _I32 = np.int32
 

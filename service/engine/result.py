@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from clbvh.client.protocol import ARRAY_NAMES
 
-ARRAY_NAMES = ("node_min", "node_max", "left", "right", "first", "count", "prim_index")
+__all__ = ["ARRAY_NAMES", "BuildResult"]
 
 
 @dataclass

@@ -40,7 +40,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from clbvh.client.wire import new_array, row_items
+from clbvh.client.memory import host_array as new_array
+from clbvh.client.memory import row_items
+from clbvh.client.protocol import RAW_TRIANGLE_BYTES
 
 from ..engine.errors import (
     CoordinateOutOfRange,
@@ -71,9 +73,6 @@ TRIMESH_FORMATS = ("ply", "obj", "stl", "off", "glb", "gltf")
 FORMATS = (*TRIMESH_FORMATS, "npy", "raw")
 
 _ALIASES = {"gltf-binary": "glb", "tri": "raw", "triangles": "raw", "f32": "raw"}
-
-#: Bytes per triangle of the raw format (3 vertices × 3 float32).
-RAW_TRIANGLE_BYTES = 36
 
 # A PLY header longer than this is not a header: refuse instead of scanning the body.
 _MAX_PLY_HEADER = 1 << 16

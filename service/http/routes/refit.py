@@ -5,13 +5,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from clbvh.client.protocol import RAW_TRIANGLE_BYTES
 from clbvh.client.wire import BVH_MEDIA_TYPE, TRIANGLES_MEDIA_TYPE
 from fastapi import Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from ...engine.errors import DeviceError, OptionError, UnsupportedFormat
-from ...engine.refit import RAW_TRIANGLE_BYTES, TopologyMismatch
+from ...engine.refit import TopologyMismatch
 from ...engine.stats import plain_json
 from ..answers import encode_result
 from ..body import declared_length, inline_parse, parse_triangles, read_body
