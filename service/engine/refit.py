@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from clbvh.client.protocol import RAW_TRIANGLE_BYTES
 
+from .coordinates import check_device_coordinates
 from .device import Device
 from .errors import DeviceError, MeshError
 from .options import BuildOptions
@@ -198,6 +199,7 @@ def _check_triangles(topology: Topology, triangles: np.ndarray) -> np.ndarray:
     if tri.shape[0] != topology.triangle_count:
         raise ValueError(f"the tree has {topology.triangle_count} triangles, "
                          f"got {tri.shape[0]}")
+    check_device_coordinates(tri)
     return tri
 
 
