@@ -1,4 +1,4 @@
-/* Bin counting (step 2): for a chunk of a binned node, the count and the box of the
+/* bin_chunks: for a chunk of a binned node, the count and the box of the
  * primitives in each of the BINS bins on each of the 3 axes, in private memory, written
  * out per chunk. Nodes of one chunk are binned by evaluate_splits directly, so this kernel
  * only serves nodes spread over several chunks (several work-items), and it never uses

@@ -1,5 +1,7 @@
 /* Private bin arrays shared by bin_chunks, evaluate_splits and the subtree kernel.
  * Bins of axis a are entries [a*BINS, (a+1)*BINS). */
+#ifndef CLBVH_BINS_H
+#define CLBVH_BINS_H
 
 inline void clear_bins(float4 *bin_lo, float4 *bin_hi, int *bin_n, int nb) {
     for (int axis = 0; axis < 3; ++axis)
@@ -83,3 +85,5 @@ inline int split_decision(int n, int best_axis, float best_metric, float node_ar
         return MODE_LEAF;
     return MODE_SPLIT_BIN;
 }
+
+#endif /* CLBVH_BINS_H */

@@ -1,4 +1,5 @@
-/* Primitive bounds and centroids (step 1 of a build), and the roots' boxes.
+/* primitive_bounds: every primitive's box, in position order; root_bounds/forest_roots: the
+ * roots' boxes.
  *
  * primitive_bounds: one work-item per chunk of CHUNK positions; position j holds triangle
  * order[j] (the identity for a whole mesh, a list of subtree ranges for a forest build);

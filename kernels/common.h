@@ -10,6 +10,8 @@
  * a node's box is the exact union of its triangles' vertices, so bounds are conservative
  * without any outward rounding.
  */
+#ifndef CLBVH_COMMON_H
+#define CLBVH_COMMON_H
 #pragma OPENCL FP_CONTRACT OFF
 
 /* Node decisions, written by the plan and split kernels. */
@@ -18,6 +20,9 @@
 #define MODE_MEDIAN 2    /* split by index: first n/2 of the current order go left */
 #define MODE_SMALL 3     /* finished later by the subtree kernel */
 #define MODE_SPLIT_BIN 4 /* evaluate_splits chose a bin plane */
+
+/* Whether a decided node splits into two children. */
+inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }
 
 /* Centroid of a primitive box: the box centre, halves first so 1e38 never overflows. */
 inline float4 box_centroid(float4 lo, float4 hi) { return 0.5f * lo + 0.5f * hi; }
@@ -56,3 +61,5 @@ inline int bin_of(float c, float c_lo, float k, int nb) {
 
 inline float4 empty_lo(void) { return (float4)(INFINITY); }
 inline float4 empty_hi(void) { return (float4)(-INFINITY); }
+
+#endif /* CLBVH_COMMON_H */

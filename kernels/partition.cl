@@ -1,4 +1,5 @@
-/* Partition of each splitting node's range (step 4) and child emission (step 5).
+/* The stable partition of each splitting node's range: emit_offsets, partition_scatter,
+ * finish_children.
  *
  * Stable and deterministic through a prefix sum instead of atomics, and without a counting
  * pass: the bins already hold how many primitives of each chunk go left.
@@ -37,8 +38,6 @@ inline int goes_left(const SideTest *t, int position, float4 centroid) {
     if (t->median) return position - t->first < t->half_n;
     return bin_of(axis_of(centroid, t->axis), t->c_lo, t->k, t->nb) <= t->plane;
 }
-
-inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }
 
 __kernel void emit_offsets(__global const int *level, __global const int *node_mode,
                            __global const int *node_axis, __global const int *node_plane,

@@ -1,4 +1,4 @@
-/* Split evaluation (step 3), one work-item per node of the level: gather the node's bins
+/* evaluate_splits: one work-item per node of the level: gather the node's bins
  * (directly for a one-chunk node, else by merging bin_chunks' per-chunk histograms in chunk
  * order), then the prefix-scan plane search and leaf decision of bins.h.
  */

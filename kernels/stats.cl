@@ -1,4 +1,5 @@
-/* The cost statistics on the device (step 7): a two-stage reduction over the final nodes.
+/* The cost statistics on the device (node_sums, fold_sums): a two-stage reduction over the
+ * final nodes.
  * node_sums: one work-item per CHUNK nodes, Kahan-compensated float32 sums of the interior
  * half areas and of the leaves' half area x count; fold_sums (one work-item) adds the chunk
  * partials the same way. Areas are scaled by the build's power-of-two area_scale; a root of

@@ -1,4 +1,5 @@
-/* The exact sweep (step 6): all n-1 planes between a node's primitives sorted by centroid,
+/* The exact sweep (method="sweep", in place of bin_chunks/evaluate_splits/the partition): all
+ * n-1 planes between a node's primitives sorted by centroid,
  * on each axis, from three presorted index lists (list a at lists[a*n_tri ...], each node's
  * segment sorted by (centroid a, triangle index)) kept sorted by stable partitions.
  *
@@ -128,8 +129,6 @@ __kernel void sweep_decide(__global const int *level, float area_scale, float c_
     node_axis[i] = best_axis;
     node_plane[i] = best_k;
 }
-
-inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_MEDIAN; }
 
 /* Side of every primitive of a splitting node: the first k of the chosen list go left
  * (index splits: the first n/2 of the x list). */

@@ -477,11 +477,15 @@ def test_importing_the_client_pulls_in_neither_the_service_nor_heavy_dependencie
     code = textwrap.dedent("""
         import json, sys
         import clbvh.client
-        print(json.dumps(sorted(sys.modules)))
+        lazy = "httpx" not in sys.modules  # the package imports its parts on first use
+        from clbvh.client import AsyncClient, BVH, Client, InstancedBVH, decode
+        print(json.dumps([lazy, sorted(sys.modules)]))
     """)
     output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=True).stdout
-    modules = set(json.loads(output))
+    lazy, names = json.loads(output)
+    modules = set(names)
+    assert lazy, "import clbvh.client alone does not import httpx"
     assert "clbvh.client" in modules and "httpx" in modules  # the probe itself works
     for forbidden in ("clbvh.service", "pyopencl", "trimesh", "fastapi",
                       "clbvh.client.intersect"):

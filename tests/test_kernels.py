@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 import pytest
-from clbvh.service.engine.builder import CHUNK, kernels_for, launch
+from clbvh.service.engine.builder import CHUNK, kernels_for
 from clbvh.service.engine.device import Device, default_device
 from clbvh.service.engine.options import SAH_DEPTH_LIMIT, BuildOptions
 from clbvh.service.engine.result import BuildResult
@@ -101,7 +101,8 @@ class Dev:
             pytest.fail(f"kernel {name}({', '.join(params)}): this test does not prepare "
                         f"{missing}; update it to the new signature")
         kernel = getattr(kernels_for(self.device, bins), name)
-        launch(kernel, self.device.queue, n, *(args[p] for p in params))
+        assert kernel.parameters == params, "the program's parameters are the source's"
+        kernel(self.device.queue, n, **{p: args[p] for p in params})
         self.device.queue.finish()
 
 

@@ -41,13 +41,12 @@ from .builder import (
     _area_scale,
     _half_area32,
     forest_trees,
-    launch,
     level_method,
-    rounded_count,
 )
 from .device import Device
 from .errors import DeviceError
 from .options import BuildOptions
+from .programs import rounded_count
 from .result import BuildResult
 
 
@@ -179,11 +178,14 @@ def _tree_sums(build: DeviceBuild, order: np.ndarray, bounds: np.ndarray,
     partial = build.buffer(8 * rounded_count(n_items))
     totals_buffer = build.buffer(8 * rounded_count(n_trees))
     tree_begin = up(bounds.astype(_I32))
-    launch(build.kern.tree_node_sums, build.queue, n_items, _I32(n_items), build.scale,
-           up(item_tree), up(item_begin), tree_begin, up(unit), up(order.astype(_I32)),
-           build.node_lo, build.node_hi, build.node_left, build.node_count, partial)
-    launch(build.kern.tree_fold_sums, build.queue, n_trees, _I32(n_trees), up(tree_items),
-           partial, totals_buffer)
+    build.kern.tree_node_sums(build.queue, n_items, n_items=n_items, area_scale=build.scale,
+                              item_tree=up(item_tree), item_begin=up(item_begin),
+                              tree_begin=tree_begin, tree_unit_areas=up(unit),
+                              node_order=up(order.astype(_I32)), node_lo=build.node_lo,
+                              node_hi=build.node_hi, node_left=build.node_left,
+                              node_count=build.node_count, partial=partial)
+    build.kern.tree_fold_sums(build.queue, n_trees, n_trees=n_trees, tree_items=up(tree_items),
+                              partial=partial, totals=totals_buffer)
     totals = np.empty((n_trees, 2), dtype=_F32)
     cl.enqueue_copy(build.queue, totals, totals_buffer, is_blocking=True)
     return totals

@@ -1,30 +1,36 @@
 """The device builder: greedy top-down SAH, breadth-first, every node of a level per launch.
 
-The host only sequences launches and reads one small ``level`` record per level (five
-ints: the level's node range, its chunk count, the deferred small nodes); all primitive and
-node data stay on the device from the upload to the single download at the end.
+The host only sequences launches and reads one small ``level`` record per level
+(``{begin, end, n_chunks, n_small, next_end, n_nodes}``, ``kernels/plan.cl``); all primitive
+and node data stay on the device from the upload to the single download at the end.
 
-One level (kernels in ``kernels/``, one concern per file):
+A build, by kernel (``kernels/``, one concern per file; the kernels' comments use the same
+names):
 
-1. ``plan_level``        what each node needs: leaf, deferred small subtree, index split, bins
-2. ``bin_chunks``        bin counting of nodes spread over several chunks
-3. ``evaluate_splits``   forward/backward prefix scans over the bins, arg-min, leaf decision
-4. ``allocate_children`` children numbered in level order (deterministic)
-5. ``emit_offsets``      per-node scan of the chunks' left counts, read off the bins
-6. ``partition_scatter`` the stable partition, with per-chunk child boxes
-7. ``finish_children``   child records from those boxes; the next level reads the
-                         scatter's target (two position buffers alternate by depth parity)
+* ``primitive_bounds``, then ``root_bounds`` (or ``forest_roots``): every primitive's box,
+  and the root(s).
+* Per level:
+  ``plan_level``         what each node needs: leaf, deferred small subtree, index split,
+                         bins; the level's chunks of CHUNK primitives
+  ``bin_chunks``         the bins of nodes spread over several chunks
+  ``evaluate_splits``    forward/backward prefix scans over the bins, arg-min, leaf decision
+  ``allocate_children``  children numbered in level order (deterministic)
+  ``emit_offsets``       per-node scan of the chunks' left counts, read off the bins
+  ``partition_scatter``  the stable partition, with per-chunk child boxes
+  ``finish_children``    child records from those boxes; the next level reads the scatter's
+                         target (two position buffers alternate by level parity)
+* ``build_subtrees`` finishes every deferred small node in one launch,
+  ``place_subtrees``/``relocate_subtrees`` append them after the level nodes, and
+  ``node_sums``/``fold_sums`` reduce the cost statistics.
 
-After the last level, ``build_subtrees`` finishes every deferred small node in one launch,
-``place_subtrees``/``relocate_subtrees`` append them, and ``node_sums``/``fold_sums`` reduce
-the cost statistics.
+Kernels are called with their arguments by name (``programs.py``).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pyopencl as cl
@@ -34,6 +40,7 @@ from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
 from .errors import DeviceError
 from .options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
+from .programs import BUILD_SOURCES, Kernels, kernels_of, rounded_count
 from .result import BuildResult
 
 #: Primitives per chunk work-item. Big enough that a chunk's private bins are amortised,
@@ -48,88 +55,14 @@ class BuildCancelled(Exception):
     """The caller set the cancellation event; the build stopped between levels."""
 
 
-def _kernel_dir() -> str:
-    from importlib import resources
-
-    return str(resources.files("clbvh.kernels"))
-
-
 def compile_options(bins: int) -> str:
-    return (f"-I {_kernel_dir()} -DBINS={bins} -DCHUNK={CHUNK} "
-            f"-DSAH_DEPTH_LIMIT={SAH_DEPTH_LIMIT} -DMAX_DEPTH={MAX_DEPTH} "
-            "-cl-fp32-correctly-rounded-divide-sqrt")
+    return (f"-DBINS={bins} -DCHUNK={CHUNK} -DSAH_DEPTH_LIMIT={SAH_DEPTH_LIMIT} "
+            f"-DMAX_DEPTH={MAX_DEPTH} -cl-fp32-correctly-rounded-divide-sqrt")
 
 
-@dataclass
-class _Kernels:
-    """The build's kernels for one (device, bins) pair.
-
-    Programs are built once per device (``Device.program`` caches them); kernel objects are
-    made per thread, because a pyopencl launch sets the arguments and enqueues in two steps:
-    two threads sharing a kernel object would swap each other's buffers."""
-
-    device: Device
-    bins: int
-    k: dict[str, cl.Kernel] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        options = compile_options(self.bins)
-        for source, names in _SOURCES.items():
-            program = self.device.program(source, options)
-            for name in names:
-                self.k[name] = cl.Kernel(program, name)
-
-    def __getattr__(self, name: str) -> cl.Kernel:
-        try:
-            return self.__dict__["k"][name]
-        except KeyError as exc:
-            raise AttributeError(name) from exc
-
-
-_SOURCES = {
-    "bounds.cl": ("primitive_bounds", "root_bounds", "forest_roots"),
-    "plan.cl": ("plan_level", "allocate_children"),
-    "binning.cl": ("bin_chunks",),
-    "split.cl": ("evaluate_splits",),
-    "partition.cl": ("emit_offsets", "partition_scatter", "finish_children", "gather_index"),
-    "subtree.cl": ("build_subtrees", "place_subtrees", "relocate_subtrees"),
-    "stats.cl": ("node_sums", "fold_sums", "tree_node_sums", "tree_fold_sums"),
-    "sweep.cl": ("sweep_chunk_boxes", "sweep_node_scan", "sweep_chunk_eval", "sweep_decide",
-                 "sweep_mark", "sweep_count", "sweep_emit", "sweep_scatter", "sweep_copy_back"),
-}
-
-#: Per-thread kernel sets (entries die with their thread), keyed by (device, bins).
-_thread_kernels = threading.local()
-
-
-def kernels_for(device: Device, bins: int) -> _Kernels:
-    """This thread's kernels for ``device`` and ``bins`` (programs shared, built once)."""
-    cache: dict[tuple[int, int], _Kernels] = getattr(_thread_kernels, "cache", None) or {}
-    _thread_kernels.cache = cache
-    key = (id(device), bins)
-    kernels = cache.get(key)
-    if kernels is None or kernels.device is not device:
-        kernels = _Kernels(device, bins)
-        cache[key] = kernels
-    return kernels
-
-
-#: Work-group size of every parallel launch. PoCL compiles a kernel once per local size, so
-#: a fixed size (with the global size rounded up; kernels check their bounds) compiles each
-#: kernel once instead of once per level shape.
-LOCAL_SIZE = 1
-
-
-def launch(kernel: cl.Kernel, queue: cl.CommandQueue, n: int, *args: object) -> cl.Event:
-    """Run ``kernel`` over ``n`` work-items (n == 1: a single serial work-item)."""
-    if n == 1:
-        return kernel(queue, (1,), (1,), *args)
-    rounded = (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
-    return kernel(queue, (rounded,), (LOCAL_SIZE,), *args)
-
-
-def rounded_count(n: int) -> int:
-    return (n + LOCAL_SIZE - 1) // LOCAL_SIZE * LOCAL_SIZE
+def kernels_for(device: Device, bins: int) -> Kernels:
+    """The build's kernels for ``device`` and ``bins`` (one program, built once)."""
+    return kernels_of(device, BUILD_SOURCES, compile_options(bins))
 
 
 def _area_scale(lo: np.ndarray, hi: np.ndarray) -> float:
@@ -171,10 +104,11 @@ def device_cost_sums(result: BuildResult, device: Device, options: BuildOptions,
 
     n_chunks = (n + CHUNK - 1) // CHUNK
     partial = cl.Buffer(ctx, mf.READ_WRITE, 8 * rounded_count(n_chunks))
-    launch(kern.node_sums, queue, n_chunks, _I32(n), _F32(scale), _I32(root_area == 0),
-           up(np.hstack([result.node_min, pad])), up(np.hstack([result.node_max, pad])),
-           up(result.left), up(result.count), partial)
-    launch(kern.fold_sums, queue, 1, _I32(n_chunks), partial)
+    kern.node_sums(queue, n_chunks, n_nodes=n, area_scale=scale, unit_areas=root_area == 0,
+                   node_lo=up(np.hstack([result.node_min, pad])),
+                   node_hi=up(np.hstack([result.node_max, pad])), node_left=up(result.left),
+                   node_count=up(result.count), partial=partial)
+    kern.fold_sums(queue, 1, n_partials=n_chunks, partial=partial)
     totals = np.empty(2, dtype=_F32)
     cl.enqueue_copy(queue, totals, partial, is_blocking=True)
     area = root_area or 1.0
@@ -240,15 +174,17 @@ class DeviceBuild:
         t_uploaded = time.perf_counter()
         self.phases["upload"] = t_uploaded - self.t_start
 
-        # Step 1: primitive bounds and the root(s).
+        # primitive_bounds: every primitive's box in position order; then the root(s).
         self.n_bound_chunks = n_bound = (n_tri + CHUNK - 1) // CHUNK
         part = float4s(4 * rounded_count(n_bound))
-        launch(kern.primitive_bounds, queue, n_bound, tri_buf, self.idx, _I32(n_tri), self.prim_lo,
-               self.prim_hi, part)
-        root_nodes = (self.node_lo, self.node_hi, self.node_clo, self.node_chi, self.node_first,
-                      self.node_count, self.node_left)
+        kern.primitive_bounds(queue, n_bound, tri=tri_buf, order=self.idx, n_tri=n_tri,
+                              prim_lo=self.prim_lo, prim_hi=self.prim_hi, part=part)
+        root_nodes = {"node_lo": self.node_lo, "node_hi": self.node_hi,
+                      "node_clo": self.node_clo, "node_chi": self.node_chi,
+                      "node_first": self.node_first, "node_count": self.node_count,
+                      "node_left": self.node_left}
         if forest is None:
-            launch(kern.root_bounds, queue, 1, part, _I32(n_bound), _I32(n_tri), *root_nodes)
+            kern.root_bounds(queue, 1, part=part, n_chunks=n_bound, n_tri=n_tri, **root_nodes)
             root_lo, root_hi = np.empty(4, dtype=_F32), np.empty(4, dtype=_F32)
             cl.enqueue_copy(queue, root_lo, self.node_lo, is_blocking=False)
             cl.enqueue_copy(queue, root_hi, self.node_hi, is_blocking=True)
@@ -256,8 +192,8 @@ class DeviceBuild:
             self.root_area = float(_half_area32(root_lo, root_hi, self.scale))
         else:
             roots = self.upload(np.ascontiguousarray(forest.roots, dtype=_I32))
-            launch(kern.forest_roots, queue, n_roots, roots, _I32(n_roots), self.prim_lo,
-                   self.prim_hi, *root_nodes)
+            kern.forest_roots(queue, n_roots, roots=roots, n_roots=n_roots, pos_lo=self.prim_lo,
+                              pos_hi=self.prim_hi, **root_nodes)
             self.scale, self.root_area = _F32(forest.scale), forest.root_area
         self.phases["bounds"] = time.perf_counter() - t_uploaded
         self.chunk_capacity = 0
@@ -333,10 +269,16 @@ class DeviceBuild:
                 self.chunks = self.buffer(16 * self.chunk_capacity)
                 method.grow(self.chunk_capacity)
             odd = (depth - depth_offset) & 1  # levels alternate between two position buffers
-            launch(kern.plan_level, queue, 1, self.level, _I32(depth), _I32(odd), threshold,
-                   max_leaf, self.node_first, self.node_count, self.node_clo, self.node_chi,
-                   self.node_mode, self.node_chunk_begin, self.node_chunk_end, self.chunks,
-                   self.small_nodes, self.small_depth, self.node_odd)
+            # plan_level: leaf, deferred small subtree, index split or binned split, and
+            # the level's chunks.
+            kern.plan_level(queue, 1, level=self.level, depth=depth, odd=odd,
+                            subtree_threshold=threshold, max_leaf=max_leaf,
+                            node_first=self.node_first, node_count=self.node_count,
+                            node_clo=self.node_clo, node_chi=self.node_chi,
+                            node_mode=self.node_mode, node_chunk_begin=self.node_chunk_begin,
+                            node_chunk_end=self.node_chunk_end, chunks=self.chunks,
+                            small_nodes=self.small_nodes, small_depth=self.small_depth,
+                            node_odd=self.node_odd)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             begin, end = int(self.level_host[0]), int(self.level_host[1])
             n_chunks = int(self.level_host[2])
@@ -383,20 +325,28 @@ class DeviceBuild:
             t_lo, t_hi = float4s(2 * n_tri), float4s(2 * n_tri)
             t_first, t_count, t_left = ints(2 * n_tri), ints(2 * n_tri), ints(2 * n_tri)
             subtree_size, subtree_offset = ints(n_small), ints(n_small)
-            ns = _I32(n_small)
-            launch(kern.build_subtrees, queue, n_small, self.small_nodes, self.small_depth,
-                   self.node_odd, ns, scale, _F32(options.c_trav), _F32(options.c_isect),
-                   _I32(options.max_leaf_size), _I32(options.adaptive_bins), self.node_first,
-                   self.node_count, self.node_lo, self.node_hi, self.node_clo, self.node_chi,
-                   self.idx, self.idx_tmp, self.prim_lo, self.prim_hi, self.tmp_lo, self.tmp_hi,
-                   t_lo, t_hi, t_first, t_count, t_left, subtree_size)
+            subtree = {"t_lo": t_lo, "t_hi": t_hi, "t_first": t_first, "t_count": t_count,
+                       "t_left": t_left}
+            kern.build_subtrees(queue, n_small, small_nodes=self.small_nodes,
+                                small_depth=self.small_depth, node_odd=self.node_odd,
+                                n_small=n_small, area_scale=scale, c_trav=options.c_trav,
+                                c_isect=options.c_isect, max_leaf=options.max_leaf_size,
+                                adaptive=options.adaptive_bins, node_first=self.node_first,
+                                node_count=self.node_count, node_lo=self.node_lo,
+                                node_hi=self.node_hi, node_clo=self.node_clo,
+                                node_chi=self.node_chi, idx_even=self.idx, idx_odd=self.idx_tmp,
+                                lo_even=self.prim_lo, hi_even=self.prim_hi, lo_odd=self.tmp_lo,
+                                hi_odd=self.tmp_hi, **subtree, subtree_size=subtree_size)
             self.method.finish()
-            launch(kern.place_subtrees, queue, 1, self.level, ns, _I32(n_level_nodes),
-                   subtree_size, subtree_offset)
-            launch(kern.relocate_subtrees, queue, n_small, self.small_nodes, self.small_depth,
-                   ns, subtree_size, subtree_offset, t_lo, t_hi, t_first, t_count, t_left,
-                   self.node_lo, self.node_hi, self.node_first, self.node_count,
-                   self.node_left, self.node_depth)
+            kern.place_subtrees(queue, 1, level=self.level, n_small=n_small,
+                                n_level_nodes=n_level_nodes, subtree_size=subtree_size,
+                                subtree_offset=subtree_offset)
+            kern.relocate_subtrees(queue, n_small, small_nodes=self.small_nodes,
+                                   small_depth=self.small_depth, n_small=n_small,
+                                   subtree_size=subtree_size, subtree_offset=subtree_offset,
+                                   **subtree, node_lo=self.node_lo, node_hi=self.node_hi,
+                                   node_first=self.node_first, node_count=self.node_count,
+                                   node_left=self.node_left, node_depth=self.node_depth)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             n_nodes = int(self.level_host[5])
         else:
@@ -414,9 +364,11 @@ class DeviceBuild:
         n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
         partial = self.buffer(8 * rounded_count(n_sum_chunks))
         if sums:
-            launch(kern.node_sums, queue, n_sum_chunks, _I32(n_nodes), scale, _I32(self.root_area
-                   == 0), self.node_lo, self.node_hi, self.node_left, self.node_count, partial)
-            launch(kern.fold_sums, queue, 1, _I32(n_sum_chunks), partial)
+            kern.node_sums(queue, n_sum_chunks, n_nodes=n_nodes, area_scale=scale,
+                           unit_areas=self.root_area == 0, node_lo=self.node_lo,
+                           node_hi=self.node_hi, node_left=self.node_left,
+                           node_count=self.node_count, partial=partial)
+            kern.fold_sums(queue, 1, n_partials=n_sum_chunks, partial=partial)
 
         t_down = time.perf_counter()
         lo4 = new_array((n_nodes, 4), _F32)
@@ -544,43 +496,64 @@ class BinnedLevels(LevelMethod):
 
     def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
         b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
-        adaptive = _I32(o.adaptive_bins)
+        adaptive = o.adaptive_bins
         # This level's data is in buffer `odd`; the scatter fills the other one for the next
         # level (no copy back).
         (idx, lo, hi), (to_idx, to_lo, to_hi) = b.position_buffers(odd)
         if n_chunks:
-            nc = _I32(n_chunks)
-            # 2. Bin counting of nodes spread over several chunks.
-            launch(kern.bin_chunks, queue, n_chunks, b.chunks, b.node_count, adaptive, b.node_clo,
-                   b.node_chi, lo, hi, self.chunk_bins, nc)
-            # 3. Split evaluation: prefix scans, arg-min, leaf decision.
-            launch(kern.evaluate_splits, queue, n_level, b.level, b.scale, _F32(o.c_trav),
-                   _F32(o.c_isect), _I32(o.max_leaf_size), adaptive, b.node_mode, b.node_axis,
-                   b.node_plane, b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count,
-                   b.node_lo, b.node_hi, b.node_clo, b.node_chi, lo, hi, b.chunks, self.chunk_bins,
-                   b.node_n_left)
-        # 4. Children numbered in level order.
-        launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
+            # bin_chunks: the bins of every chunk of a node spread over several chunks.
+            kern.bin_chunks(queue, n_chunks, chunks=b.chunks, node_count=b.node_count,
+                            adaptive=adaptive, node_clo=b.node_clo, node_chi=b.node_chi,
+                            pos_lo=lo, pos_hi=hi, chunk_bins=self.chunk_bins,
+                            n_chunks=n_chunks)
+            # evaluate_splits: prefix scans over the bins, arg-min, leaf decision.
+            kern.evaluate_splits(queue, n_level, level=b.level, area_scale=b.scale,
+                                 c_trav=o.c_trav, c_isect=o.c_isect, max_leaf=o.max_leaf_size,
+                                 adaptive=adaptive, node_mode=b.node_mode,
+                                 node_axis=b.node_axis, node_plane=b.node_plane,
+                                 node_chunk_begin=b.node_chunk_begin,
+                                 node_chunk_end=b.node_chunk_end, node_first=b.node_first,
+                                 node_count=b.node_count, node_lo=b.node_lo, node_hi=b.node_hi,
+                                 node_clo=b.node_clo, node_chi=b.node_chi, pos_lo=lo, pos_hi=hi,
+                                 chunks=b.chunks, chunk_bins=self.chunk_bins,
+                                 node_n_left=b.node_n_left)
+        # allocate_children: children numbered in level order.
+        kern.allocate_children(queue, 1, level=b.level, node_mode=b.node_mode,
+                               node_left=b.node_left)
         if n_chunks:
-            # 5.-7. Stable partition: chunk offsets from the bins, scatter, child records.
-            launch(kern.emit_offsets, queue, n_level, b.level, b.node_mode, b.node_axis,
-                   b.node_plane, b.node_left, b.node_chunk_begin, b.node_chunk_end, b.chunks,
-                   self.chunk_bins, b.node_first, b.node_count, b.node_n_left, self.chunk_left)
-            launch(kern.partition_scatter, queue, n_chunks, b.chunks, nc, adaptive, b.node_mode,
-                   b.node_axis, b.node_plane, b.node_first, b.node_left, b.node_count,
-                   b.node_n_left, b.node_clo, b.node_chi, idx, lo, hi, self.chunk_left, to_idx,
-                   to_lo, to_hi, self.chunk_boxes)
-            launch(kern.finish_children, queue, n_level, b.level, b.node_mode, b.node_left,
-                   b.node_chunk_begin, b.node_chunk_end, b.node_lo, b.node_hi, b.node_clo,
-                   b.node_chi, self.chunk_boxes)
+            # The stable partition: emit_offsets (each chunk's first left and right position,
+            # read off the bins), partition_scatter (into the other position buffer, with
+            # per-chunk child boxes), finish_children (the child records).
+            kern.emit_offsets(queue, n_level, level=b.level, node_mode=b.node_mode,
+                              node_axis=b.node_axis, node_plane=b.node_plane,
+                              node_left=b.node_left, node_chunk_begin=b.node_chunk_begin,
+                              node_chunk_end=b.node_chunk_end, chunks=b.chunks,
+                              chunk_bins=self.chunk_bins, node_first=b.node_first,
+                              node_count=b.node_count, node_n_left=b.node_n_left,
+                              chunk_left=self.chunk_left)
+            kern.partition_scatter(queue, n_chunks, chunks=b.chunks, n_chunks=n_chunks,
+                                   adaptive=adaptive, node_mode=b.node_mode,
+                                   node_axis=b.node_axis, node_plane=b.node_plane,
+                                   node_first=b.node_first, node_left=b.node_left,
+                                   node_count=b.node_count, node_n_left=b.node_n_left,
+                                   node_clo=b.node_clo, node_chi=b.node_chi, idx=idx, pos_lo=lo,
+                                   pos_hi=hi, chunk_left=self.chunk_left, idx_tmp=to_idx,
+                                   tmp_lo=to_lo, tmp_hi=to_hi, chunk_boxes=self.chunk_boxes)
+            kern.finish_children(queue, n_level, level=b.level, node_mode=b.node_mode,
+                                 node_left=b.node_left, node_chunk_begin=b.node_chunk_begin,
+                                 node_chunk_end=b.node_chunk_end, node_lo=b.node_lo,
+                                 node_hi=b.node_hi, node_clo=b.node_clo, node_chi=b.node_chi,
+                                 chunk_boxes=self.chunk_boxes)
 
     def finish(self, with_small: bool = False) -> None:
         """Bring the indices of leaves made at odd levels (and, ``with_small``, of deferred
         nodes left unbuilt) into buffer 0."""
         b = self.b
         n_level_nodes = int(b.level_host[1])
-        launch(b.kern.gather_index, b.queue, n_level_nodes, _I32(n_level_nodes), _I32(with_small),
-               b.node_left, b.node_mode, b.node_odd, b.node_first, b.node_count, b.idx_tmp, b.idx)
+        b.kern.gather_index(b.queue, n_level_nodes, n_level_nodes=n_level_nodes,
+                            with_small=with_small, node_left=b.node_left, node_mode=b.node_mode,
+                            node_odd=b.node_odd, node_first=b.node_first,
+                            node_count=b.node_count, idx_odd=b.idx_tmp, idx_even=b.idx)
 
 
 def _half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.float32:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 
 from .errors import DeviceError, OptionError
+from .programs import compile_program, configure_pocl_cache, program_source
 
 # pyopencl is imported lazily so that the CLI can print a clear error without it.
 try:  # pragma: no cover - import guard
@@ -53,7 +54,10 @@ class Device:
     is_sub_device: bool = False
     context: object = field(init=False)
     queue: object = field(init=False)
-    _programs: dict[tuple[str, str], object] = field(init=False, default_factory=dict)
+    _programs: dict[tuple[object, str], object] = field(init=False, default_factory=dict)
+    #: Named kernel sets of its programs (``programs.kernels_of``).
+    kernels: dict[tuple[object, str], object] = field(init=False, default_factory=dict,
+                                                      repr=False)
     _lock: threading.Lock = field(init=False, default_factory=threading.Lock)
     #: Builds currently running on this device (maintained by the scheduler).
     in_flight: int = field(init=False, default=0)
@@ -91,8 +95,9 @@ class Device:
             "healthy": self.healthy,
         }
 
-    def program(self, source_name: str, options: str = "") -> object:
-        """The program built from ``kernels/<source_name>`` with ``options``, cached.
+    def program(self, source_name: str | tuple[str, ...], options: str = "") -> object:
+        """The program built from ``kernels/<source_name>`` (a file, or several compiled as
+        one program) with ``options``, cached here and on disk (``programs.py``).
 
         A sub-device builds it for its parent too (once per program, the first sibling to
         need it), so the parent is as warm as its sub-devices when a pool of them hands it
@@ -102,9 +107,9 @@ class Device:
         with self._lock:
             program = self._programs.get(key)
             if program is None:
-                source = kernel_source(source_name)
                 try:
-                    program = cl.Program(self.context, source).build(options=options)
+                    program = compile_program(self.context, program_source(source_name),
+                                              options)
                 except cl.Error as exc:  # build log is in the message
                     raise DeviceError(f"OpenCL program {source_name} failed to build: {exc}",
                                       device=self.name) from exc
@@ -132,6 +137,7 @@ def cpu_devices() -> list[object]:
     """Every OpenCL CPU device on the machine, platform by platform."""
     _require_opencl()
     found: list[object] = []
+    configure_pocl_cache()
     try:
         platforms = cl.get_platforms()
     except cl.Error as exc:

@@ -245,19 +245,16 @@ def refit_on_device(topology: Topology, triangles: np.ndarray, device: Device) -
     """Refit ``topology`` over ``triangles`` on ``device`` (``kernels/refit.cl``)."""
     import pyopencl as cl
 
-    from .builder import launch
+    from .programs import kernels_of
 
     tri = _check_triangles(topology, triangles)
     plan = topology.plan
-    program = device.program("refit.cl", f"-DCHUNK={CHUNK}")
+    kernels = kernels_of(device, "refit.cl", f"-DCHUNK={CHUNK}")
     target = _queue_of(device)
     n = topology.node_count
     node_lo = np.empty((n, 3), dtype=_I32)
     node_hi = np.empty((n, 3), dtype=_I32)
     try:
-        # Kernel objects per call: argument setting is not thread-safe on a shared kernel.
-        leaves_kernel = cl.Kernel(program, "refit_leaves")
-        interior_kernel = cl.Kernel(program, "refit_interior")
         with target.lock:
             queue, ctx, mf = target.queue, device.context, cl.mem_flags
             started = time.perf_counter()
@@ -284,13 +281,15 @@ def refit_on_device(topology: Topology, triangles: np.ndarray, device: Device) -
             uploaded = time.perf_counter()
 
             n_leaves = int(plan.leaves.shape[0])
-            launch(leaves_kernel, queue, _chunks(n_leaves), _I32(n_leaves), leaves_buf,
-                   first_buf, count_buf, prim_buf, tri_buf, lo_buf, hi_buf)
+            kernels.refit_leaves(queue, _chunks(n_leaves), n_leaves=n_leaves, leaves=leaves_buf,
+                                 first=first_buf, count=count_buf, prim_index=prim_buf,
+                                 tri=tri_buf, node_lo=lo_buf, node_hi=hi_buf)
             queue.finish()
             leaves_done = time.perf_counter()
             for begin, end in zip(plan.levels[:-1], plan.levels[1:], strict=True):
-                launch(interior_kernel, queue, _chunks(int(end - begin)), _I32(begin),
-                       _I32(end), order_buf, left_buf, lo_buf, hi_buf)
+                kernels.refit_interior(queue, _chunks(int(end - begin)), begin=begin, end=end,
+                                       order=order_buf, left=left_buf, node_lo=lo_buf,
+                                       node_hi=hi_buf)
             queue.finish()
             interior_done = time.perf_counter()
 

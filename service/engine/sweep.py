@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .builder import _F32, _I32, DeviceBuild, Forest, LevelMethod, launch
+from .builder import _F32, _I32, DeviceBuild, Forest, LevelMethod
 
 
 def sorted_lists(triangles: np.ndarray, forest: Forest | None = None) -> np.ndarray:
@@ -57,32 +57,49 @@ class SweepLevels(LevelMethod):
 
     def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
         b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
-        nt = _I32(b.n_tri)
+        nt = b.n_tri
         if n_chunks:
-            nc = _I32(n_chunks)
-            launch(kern.sweep_chunk_boxes, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
-                   self.lists, b.prim_lo, b.prim_hi, self.chunk_box)
-            launch(kern.sweep_node_scan, queue, n_level, b.level, b.node_mode, b.node_chunk_begin,
-                   b.node_chunk_end, self.chunk_box, self.chunk_before, self.chunk_after)
-            launch(kern.sweep_chunk_eval, queue, n_chunks, b.chunks, nc, nt, b.scale, b.node_mode,
-                   b.node_first, b.node_count, self.lists, b.prim_lo, b.prim_hi, self.chunk_before,
-                   self.chunk_after, self.left_area, self.chunk_best)
-            launch(kern.sweep_decide, queue, n_level, b.level, b.scale, _F32(o.c_trav),
-                   _F32(o.c_isect), _I32(o.max_leaf_size), b.node_mode, b.node_axis, b.node_plane,
-                   b.node_chunk_begin, b.node_chunk_end, b.node_count, b.node_lo, b.node_hi,
-                   self.chunk_best)
-        launch(kern.allocate_children, queue, 1, b.level, b.node_mode, b.node_left)
+            # Every plane's cost: chunk boxes, their per-node prefix scans, each chunk's best.
+            kern.sweep_chunk_boxes(queue, n_chunks, chunks=b.chunks, n_chunks=n_chunks, n_tri=nt,
+                                   node_mode=b.node_mode, lists=self.lists, prim_lo=b.prim_lo,
+                                   prim_hi=b.prim_hi, chunk_box=self.chunk_box)
+            kern.sweep_node_scan(queue, n_level, level=b.level, node_mode=b.node_mode,
+                                 node_chunk_begin=b.node_chunk_begin,
+                                 node_chunk_end=b.node_chunk_end, chunk_box=self.chunk_box,
+                                 chunk_before=self.chunk_before, chunk_after=self.chunk_after)
+            kern.sweep_chunk_eval(queue, n_chunks, chunks=b.chunks, n_chunks=n_chunks, n_tri=nt,
+                                  area_scale=b.scale, node_mode=b.node_mode,
+                                  node_first=b.node_first, node_count=b.node_count,
+                                  lists=self.lists, prim_lo=b.prim_lo, prim_hi=b.prim_hi,
+                                  chunk_before=self.chunk_before, chunk_after=self.chunk_after,
+                                  left_area=self.left_area, chunk_best=self.chunk_best)
+            kern.sweep_decide(queue, n_level, level=b.level, area_scale=b.scale,
+                              c_trav=o.c_trav, c_isect=o.c_isect, max_leaf=o.max_leaf_size,
+                              node_mode=b.node_mode, node_axis=b.node_axis,
+                              node_plane=b.node_plane, node_chunk_begin=b.node_chunk_begin,
+                              node_chunk_end=b.node_chunk_end, node_count=b.node_count,
+                              node_lo=b.node_lo, node_hi=b.node_hi, chunk_best=self.chunk_best)
+        kern.allocate_children(queue, 1, level=b.level, node_mode=b.node_mode,
+                               node_left=b.node_left)
         if n_chunks:
-            launch(kern.sweep_mark, queue, n_chunks, b.chunks, nc, nt, b.node_mode, b.node_axis,
-                   b.node_plane, b.node_first, b.node_count, self.lists, self.side)
-            launch(kern.sweep_count, queue, n_chunks, b.chunks, nc, nt, b.node_mode, self.lists,
-                   self.side, b.prim_lo, b.prim_hi, self.chunk_left, self.chunk_boxes)
-            launch(kern.sweep_emit, queue, n_level, b.level, b.node_mode, b.node_left,
-                   b.node_chunk_begin, b.node_chunk_end, b.node_first, b.node_count, b.node_lo,
-                   b.node_hi, b.node_clo, b.node_chi, b.node_n_left, self.chunk_left,
-                   self.chunk_boxes)
-            launch(kern.sweep_scatter, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
-                   b.node_first, b.node_n_left, self.lists, self.side, self.chunk_left,
-                   self.lists_tmp)
-            launch(kern.sweep_copy_back, queue, n_chunks, b.chunks, nc, nt, b.node_mode,
-                   self.lists_tmp, self.lists)
+            # The stable partition of all three lists: sides, counts, child records, scatter.
+            chunked = {"chunks": b.chunks, "n_chunks": n_chunks, "n_tri": nt,
+                       "node_mode": b.node_mode}
+            kern.sweep_mark(queue, n_chunks, **chunked, node_axis=b.node_axis,
+                            node_plane=b.node_plane, node_first=b.node_first,
+                            node_count=b.node_count, lists=self.lists, side=self.side)
+            kern.sweep_count(queue, n_chunks, **chunked, lists=self.lists, side=self.side,
+                             prim_lo=b.prim_lo, prim_hi=b.prim_hi, chunk_left=self.chunk_left,
+                             chunk_boxes=self.chunk_boxes)
+            kern.sweep_emit(queue, n_level, level=b.level, node_mode=b.node_mode,
+                            node_left=b.node_left, node_chunk_begin=b.node_chunk_begin,
+                            node_chunk_end=b.node_chunk_end, node_first=b.node_first,
+                            node_count=b.node_count, node_lo=b.node_lo, node_hi=b.node_hi,
+                            node_clo=b.node_clo, node_chi=b.node_chi,
+                            node_n_left=b.node_n_left, chunk_left=self.chunk_left,
+                            chunk_boxes=self.chunk_boxes)
+            kern.sweep_scatter(queue, n_chunks, **chunked, node_first=b.node_first,
+                               node_n_left=b.node_n_left, lists=self.lists, side=self.side,
+                               chunk_left=self.chunk_left, lists_tmp=self.lists_tmp)
+            kern.sweep_copy_back(queue, n_chunks, **chunked, lists_tmp=self.lists_tmp,
+                                 lists=self.lists)

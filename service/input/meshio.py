@@ -34,6 +34,7 @@ import io
 import math
 import os
 import re
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -138,10 +139,8 @@ def load_triangles(
     Raises a :class:`MeshError` subclass for every problem with the input.
     """
     fmt = normalize_format(format) if format is not None else None
-    try:
-        import trimesh
-    except ImportError:  # pragma: no cover - service extra not installed
-        trimesh = None  # type: ignore[assignment]
+    # A trimesh object exists only once trimesh is imported: do not import it to ask.
+    trimesh = sys.modules.get("trimesh")
 
     if isinstance(source, bytes | bytearray | memoryview):
         return _from_bytes(source, fmt, drop_invalid, max_triangles, copy)
