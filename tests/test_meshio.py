@@ -400,7 +400,7 @@ def _write_ply(order: str, vertex_props: list[tuple[str, str]], face_props: list
 
 
 def test_every_corpus_ply_reads_as_trimesh_reads_it(corpus) -> None:
-    from clbvh.service.input.meshio import _binary_ply as numpy_path
+    from clbvh.service.input.ply import binary_ply as numpy_path
 
     files = sorted(corpus.glob("*.ply"))
     assert files
@@ -423,7 +423,7 @@ def test_every_corpus_ply_reads_as_trimesh_reads_it(corpus) -> None:
                               ("uchar", "red")], ["list int int vertex_index", "uchar flags"]),
 ])
 def test_binary_ply_layouts_read_as_trimesh_reads_them(order, vertex_props, face_props):
-    from clbvh.service.input.meshio import _binary_ply as numpy_path
+    from clbvh.service.input.ply import binary_ply as numpy_path
 
     rng = np.random.default_rng(5)
     vertices = rng.standard_normal((40, 3)) * 1e3
@@ -435,7 +435,7 @@ def test_binary_ply_layouts_read_as_trimesh_reads_them(order, vertex_props, face
 
 
 def test_other_plys_still_go_through_trimesh():
-    from clbvh.service.input.meshio import _binary_ply as numpy_path
+    from clbvh.service.input.ply import binary_ply as numpy_path
 
     props = [("float", "x"), ("float", "y"), ("float", "z")]
     quads = _write_ply("binary_little_endian", props, ["list uchar int vertex_indices"],
@@ -502,15 +502,15 @@ def test_raw_triangles_in_a_handed_over_buffer_are_used_in_place():
 def test_the_parallel_gather_is_the_serial_one(monkeypatch, faces):
     """The two-thread gather of large meshes (pieces taken as threads get free) gives the
     bytes of one ``np.take``, whatever the piece boundaries."""
-    from clbvh.service.input import meshio
+    from clbvh.service.input import validate
 
     rng = np.random.default_rng(faces)
     vertices = rng.normal(size=(faces // 2 + 3, 3)).astype(np.float32)
     indices = rng.integers(0, vertices.shape[0], (faces, 3)).astype(np.int32)
-    serial = meshio._from_indexed(vertices, indices, False, None, "ply").array.copy()
+    serial = validate.from_indexed(vertices, indices, False, None, "ply").array.copy()
     assert np.array_equal(serial, vertices[indices])
-    monkeypatch.setattr(meshio, "PARALLEL_GATHER_FACES", 8)
+    monkeypatch.setattr(validate, "PARALLEL_GATHER_FACES", 8)
     for pieces in (1, 3, 8, 64):
-        monkeypatch.setattr(meshio, "GATHER_PIECES", pieces)
-        parallel = meshio._from_indexed(vertices, indices, False, None, "ply").array
+        monkeypatch.setattr(validate, "GATHER_PIECES", pieces)
+        parallel = validate.from_indexed(vertices, indices, False, None, "ply").array
         assert parallel.tobytes() == serial.tobytes()
