@@ -1,4 +1,4 @@
-"""glb/gltf scenes answered as two levels (``engine/instancing.py``) when the request's
+"""glb/gltf scenes answered as two levels (``input/scenes.py``) when the request's
 ``instancing`` mode and ``Accept`` ask for it, or when ``auto`` finds repeated geometry."""
 
 from __future__ import annotations

@@ -64,7 +64,7 @@ def _fuzz(args: argparse.Namespace, corpus: Path) -> None:
     with atheris.instrument_imports(include=["clbvh"]):
         # Everything the targets reach, imported here so that it is instrumented.
         import clbvh.client.wire
-        import clbvh.service.engine.instancing
+        import clbvh.service.input.scenes
         import clbvh.service.engine.refit
         import clbvh.service.input.meshio  # noqa: F401
 

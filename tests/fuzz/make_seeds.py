@@ -112,7 +112,7 @@ def _leaf_arrays() -> dict[str, np.ndarray]:
 
 
 def instanced_seeds() -> dict[str, bytes]:
-    from clbvh.service.engine.instancing import build_instanced
+    from clbvh.service.input.scenes import build_instanced
 
     return {"scene.inst": build_instanced(_scene(True).export(file_type="glb")).to_bytes()}
 

@@ -50,7 +50,7 @@ def _mesh(fmt: str | None) -> Callable[[bytes], None]:
 
 def scene(data: bytes) -> None:
     """glb/gltf bytes read as an instanced scene (``instancing=keep``'s path)."""
-    from clbvh.service.engine.instancing import scene_instances
+    from clbvh.service.input.scenes import scene_instances
 
     scene_instances(data, None, max_triangles=MAX_TRIANGLES)
 

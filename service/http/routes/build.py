@@ -109,7 +109,7 @@ async def build_bvh(
     instancing: Literal["auto", "keep", "flatten"] = Query(
         "auto", description="glb/gltf scenes: keep instances as a two-level BVH "
         "(application/x-clbvh-instanced), flatten them, or auto: keep when a mesh is "
-        "placed more than once and Accept allows it (engine/instancing.py)"),
+        "placed more than once and Accept allows it (input/scenes.py)"),
     dedupe: Literal["name", "content"] = Query(
         "name", description="Kept scenes: meshes are distinct by geometry name, or "
         "also by content"),
