@@ -389,8 +389,10 @@ def test_any_flipped_byte_is_detected(blob, mask):
 
 
 def assert_traversable(arrays: dict[str, np.ndarray], triangle_count: int) -> None:
-    """Walk the tree from the root: every node once, every index in range."""
+    """Walk the tree from the root: every node once, every index in range, every slot of
+    prim_index in one leaf, every triangle at most once, finite boxes with min <= max."""
     seen = np.zeros(len(arrays["left"]), dtype=int)
+    slots = np.zeros(len(arrays["prim_index"]), dtype=int)
     stack = [0]
     while stack:
         node = stack.pop()
@@ -398,11 +400,16 @@ def assert_traversable(arrays: dict[str, np.ndarray], triangle_count: int) -> No
         if arrays["left"][node] == -1:
             start, length = arrays["first"][node], arrays["count"][node]
             assert length >= 1 and start >= 0 and start + length <= len(arrays["prim_index"])
+            slots[start: start + length] += 1
         else:
             assert arrays["right"][node] == arrays["left"][node] + 1 > node + 1
             stack += [int(arrays["left"][node]), int(arrays["right"][node])]
     assert (seen == 1).all()
+    assert (slots == 1).all()
     assert ((arrays["prim_index"] >= 0) & (arrays["prim_index"] < triangle_count)).all()
+    assert np.unique(arrays["prim_index"]).size == len(arrays["prim_index"])
+    lo, hi = np.asarray(arrays["node_min"]), np.asarray(arrays["node_max"])
+    assert np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()
 
 
 def test_without_checksum_damaged_structure_never_escapes_as_another_exception(blob):
@@ -468,6 +475,52 @@ def test_structural_damage_behind_a_valid_checksum_is_refused(blob):
         wire.decode(patched(blob, node_offset(blob, leaf, 24), "<i", 10**6))
     with pytest.raises(FormatError, match="negative count"):
         wire.decode(patched(blob, node_offset(blob, leaf, 28), "<i", -1))
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_the_tree_checks_refuse_overlapping_leaves_repeated_triangles_and_bad_boxes(version):
+    """Damage only the whole-tree checks see (everything else about the blob is right, the
+    checksum included): refused by decode and check_arrays with the checks, decoded as
+    written without them, and refused by encode."""
+    arrays = small_tree(seed=3, triangles=24, max_leaf_size=1)  # one slot per leaf
+    blob = wire.encode(arrays, {"n": 1}, version=version)
+    header = wire.read_header(blob)
+    layout = wire.section_layout(header.node_count, header.interior_count, header.prim_count,
+                                 header.stats_length, header.version)
+    a, b = (int(n) for n in np.flatnonzero(arrays["left"] == -1)[:2])
+
+    def field(node: int, offset: int) -> int:
+        return layout.nodes_offset + 32 * node + offset
+
+    damaged = [
+        # leaf b takes leaf a's slot: the counts still add up, every range is in bounds
+        ("do not tile prim_index", patched(blob, field(b, 24), "<i", int(arrays["first"][a]))),
+        ("triangle .* more than once", patched(blob, layout.prim_index_offset + 4, "<i",
+                                               int(arrays["prim_index"][0]))),
+        ("box that is not finite", patched(blob, field(a, 4), "<f", float("inf"))),
+        ("box that is not finite", patched(blob, field(a, 0), "<f", float("nan"))),
+        ("box with min > max", patched(blob, field(a, 12), "<f",
+                                       float(arrays["node_min"][a, 0]) - 1.0)),
+    ]
+    for message, data in damaged:
+        with pytest.raises(FormatError, match=message):
+            wire.decode(data)
+        decoded, _ = wire.decode(data, check_tree=False)  # the CRC says: as written
+        with pytest.raises(FormatError, match=message):
+            wire.check_arrays(decoded, header.triangle_count)
+        with pytest.raises(FormatError, match=message):
+            wire.encode(decoded, {}, triangle_count=header.triangle_count)
+    # a finite box wider than float32's range (its extent overflows) is still a box
+    wide = {**arrays, "node_min": np.full_like(arrays["node_min"], -3e38),
+            "node_max": np.full_like(arrays["node_max"], 3e38)}
+    wire.check_arrays(wide, header.triangle_count)
+    # prim_index far sparser than its triangles (T > 4M): the repeat is found by sorting
+    wire.check_arrays(arrays, 10**6)
+    repeated, _ = wire.decode(damaged[1][1], check_tree=False)
+    with pytest.raises(FormatError, match="more than once"):
+        wire.check_arrays(repeated, 10**6)
+        assert wire.encode(decoded, {"n": 1}, triangle_count=header.triangle_count,
+                           check_tree=False, version=version) == data
 
 
 @pytest.mark.parametrize("version", [1, 2])

@@ -119,7 +119,8 @@ def _derive_links(records: np.ndarray, interior_first: np.ndarray, prim_index: n
     link[...] = records["right_or_first"]
     if check_tree:
         count = np.array(records["count"], dtype=np.int32)  # read several times
-        interior_nodes, leaf = check_structure(link, count, interior_first, prim_index,
+        interior_nodes, leaf = check_structure(records["min"], records["max"], link, count,
+                                               interior_first, prim_index,
                                                header.triangle_count)
     else:
         leaf = records["count"] != 0

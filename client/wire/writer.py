@@ -171,8 +171,8 @@ class BlobWriter:
         if self._check_tree:
             self._link = np.where(leaf, first, right)
             self._interior_first = np.compress(interior, first)
-            check_structure(self._link, count, self._interior_first, self._prim_index,
-                            self._counts[3])
+            check_structure(self._node_min, self._node_max, self._link, count,
+                            self._interior_first, self._prim_index, self._counts[3])
         self._leaf, self._interior = leaf, interior
         self._checked = True
 
