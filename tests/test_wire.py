@@ -540,6 +540,13 @@ def test_bad_statistics_and_padding_behind_a_valid_checksum_are_refused(version)
     dirty_padding = with_checksum(blob[: start + 7] + b"\x01" + blob[start + 8 :])
     with pytest.raises(FormatError, match="padding"):
         wire.decode(dirty_padding)
+    nine = wire.encode(arrays, {"a": 123}, version=version)  # '{"a":123}': NaN's length
+    at = wire.section_layout(header.node_count, header.interior_count, header.prim_count,
+                             9, version).stats_offset
+    assert nine[at: at + 9] == b'{"a":123}'
+    not_strict = with_checksum(nine[:at] + b'{"a":NaN}' + nine[at + 9:])  # Python reads it
+    with pytest.raises(FormatError, match="NaN or Infinity"):
+        wire.decode(not_strict)
 
 
 #: Per-node damage to a tree's arrays and the error naming it (the writer's own checks).

@@ -31,9 +31,14 @@ def encode_stats(stats: Mapping[str, object] | None) -> bytes:
     return text.encode("utf-8")
 
 
+def _refuse_constant(name: str) -> object:
+    raise ValueError(f"{name} is not a JSON value (RFC 8259 has no NaN or Infinity)")
+
+
 def decode_stats(raw: memoryview) -> dict[str, object]:
+    """The statistics section as a dict: strict UTF-8 JSON, an object at the top."""
     try:
-        stats = json.loads(bytes(raw).decode("utf-8"))
+        stats = json.loads(bytes(raw).decode("utf-8"), parse_constant=_refuse_constant)
     except (UnicodeDecodeError, ValueError) as exc:
         raise FormatError(f"statistics are not UTF-8 JSON: {exc}") from exc
     if not isinstance(stats, dict):
