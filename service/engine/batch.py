@@ -33,8 +33,6 @@ import numpy as np
 import pyopencl as cl
 
 from .builder import (
-    _F32,
-    _I32,
     CHUNK,
     DeviceBuild,
     Forest,
@@ -47,6 +45,9 @@ from .geometry import area_scale, half_area32
 from .options import BuildOptions
 from .programs import rounded_count
 from .result import BuildResult
+
+_F32 = np.float32
+_I32 = np.int32
 
 
 def root_box(triangles: np.ndarray) -> np.ndarray:

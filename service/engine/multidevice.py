@@ -59,7 +59,6 @@ import numpy as np
 import pyopencl as cl
 
 from .builder import (
-    _I32,
     BuildCancelled,
     DeviceBuild,
     Forest,
@@ -72,6 +71,8 @@ from .device import Device
 from .errors import DeviceError, OptionError
 from .options import BuildOptions
 from .result import BuildResult
+
+_I32 = np.int32
 
 log = logging.getLogger("clbvh.multidevice")
 

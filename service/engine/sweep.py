@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .builder import _F32, _I32, DeviceBuild, Forest, LevelMethod
+from .builder import DeviceBuild, Forest, LevelMethod
+
+_F32 = np.float32
+_I32 = np.int32
 
 
 def sorted_lists(triangles: np.ndarray, forest: Forest | None = None) -> np.ndarray:
