@@ -79,7 +79,7 @@ class MethodNotAllowed(HTTPError):
 class NotAcceptable(HTTPError):
     """The request's ``Accept`` excludes the media type its answer has (406)."""
 
-    kind = "http_error"
+    kind = "not_acceptable"
 
 
 class HTTPProblem(HTTPError):
@@ -120,11 +120,20 @@ STATUSES: dict[type[Exception], int] = {
 RETRY_STATUSES = frozenset({503})
 
 
+#: Statuses no client reads: 499 is logged for a client that went away.
+UNSENT_STATUSES = frozenset({499})
+
+
+def status_of_class(error_class: type[BaseException]) -> int:
+    """The HTTP status of errors of ``error_class`` (nearest entry of ``STATUSES``)."""
+    for cls in error_class.__mro__:
+        if cls in STATUSES:
+            return STATUSES[cls]
+    return 500
+
+
 def status_of(error: BaseException) -> int:
     """The HTTP status of an error (the table in the module docstring)."""
     if isinstance(error, HTTPProblem):
         return error.status
-    for cls in type(error).__mro__:
-        if cls in STATUSES:
-            return STATUSES[cls]
-    return 500
+    return status_of_class(type(error))

@@ -1,5 +1,6 @@
 """Every error becomes a JSON answer with the status of ``errors.status_of``, counted in the
-metrics; the headers RFC 9110 asks for (``Retry-After``, ``WWW-Authenticate``) go with it."""
+metrics; the headers RFC 9110 asks for (``Retry-After``, ``WWW-Authenticate``, ``Allow``)
+go with it."""
 
 from __future__ import annotations
 
@@ -40,6 +41,8 @@ def error_response(request: Request, state: ServiceState,
         headers["Retry-After"] = str(state.settings.retry_after_seconds)
     elif status == 401:
         headers["WWW-Authenticate"] = "Bearer"
+    elif isinstance(error, MethodNotAllowed) and error.allow:
+        headers["Allow"] = error.allow  # RFC 9110: a 405 lists the methods the route has
     return JSONResponse(plain_json(error.to_dict()), status_code=status, headers=headers)
 
 
@@ -62,7 +65,10 @@ def router_problem(exc: StarletteHTTPException) -> HTTPError:
     if exc.status_code == 404:
         return NotFound(message)
     if exc.status_code == 405:
-        return MethodNotAllowed(message, allow=(exc.headers or {}).get("Allow", ""))
+        allow = (exc.headers or {}).get("Allow", "")
+        allowed = sorted(m.strip() for m in allow.split(",") if m.strip())
+        return MethodNotAllowed(f"method not allowed; this route allows "
+                                f"{', '.join(allowed)}", allow=allow, allowed=allowed)
     return HTTPProblem(message, exc.status_code)
 
 

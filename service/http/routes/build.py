@@ -10,12 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from clbvh.client.wire import BVH_MEDIA_TYPE, TRIANGLES_MEDIA_TYPE
+from clbvh.client.wire import TRIANGLES_MEDIA_TYPE
 from fastapi import Depends, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from ...engine.errors import OptionError
+from ...engine.errors import DeviceError, MeshError, MeshTooLarge, OptionError
 from ...engine.options import BuildOptions, resolve_options
 from ...input.meshio import Triangles
 from .. import cache as response_cache
@@ -23,8 +23,11 @@ from ..answers import INLINE_TRIANGLES, answer_entry, keep_result
 from ..body import inline_parse, parse_triangles, read_body
 from ..cache import CacheEntry
 from ..dispatch import schedule_build
+from ..errors import BodyTooLarge, NotAcceptable, Unauthorized
 from ..instanced import instanced_answer
-from ..negotiation import JSON_MEDIA_TYPE, request_format, wants_json
+from ..negotiation import request_format, wants_json
+from ..openapi import BINARY, error_responses, tree_answer
+from ..scheduler import Busy
 from ..state import ServiceState, State
 from ..streaming import STREAM_TRIANGLES, streamed_answer
 from ..timing import Timing
@@ -36,6 +39,10 @@ router = v1_router()
 OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
                 "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
 KNOWN_QUERY = frozenset({*OPTION_NAMES, "format", "stats_only", "instancing", "dedupe"})
+#: Options of which a query may give one only (``resolve_options``), and the spec's key
+#: that lists such groups.
+EXCLUSIVE_OPTIONS = ("quality", "max_cost_overhead")
+EXCLUSIVE_KEY = "x-mutually-exclusive-parameters"
 
 
 def build_options(
@@ -52,10 +59,11 @@ def build_options(
     adaptive_bins: bool | None = Query(None, description="Fewer bins for small nodes: "
                                        "min(bins, 4 + n/16)"),
     quality: Literal["fast", "balanced", "high"] | None = Query(
-        None, description="Preset of bins/method; explicit options override it"),
+        None, description="Preset of bins/method; explicit options override it. Exclusive "
+        "with max_cost_overhead (both: 422)"),
     max_cost_overhead: float | None = Query(
-        None, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
-        "fastest preset within it"),
+        None, ge=0, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
+        "fastest preset within it. Exclusive with quality (both: 422)"),
 ) -> BuildOptions:
     """The build options of the query (a route dependency); an unknown name is a 422."""
     unknown = sorted(set(request.query_params) - KNOWN_QUERY)
@@ -93,11 +101,19 @@ class BuildRequest:
     "/bvh",
     summary="Build the BVH of a mesh",
     response_class=Response,
-    responses={200: {"content": {BVH_MEDIA_TYPE: {}, JSON_MEDIA_TYPE: {}},
-                     "description": "The wire blob, or the statistics as JSON"}},
-    openapi_extra={"requestBody": {"required": True, "content": {
-        "application/octet-stream": {}, TRIANGLES_MEDIA_TYPE: {}, "model/ply": {},
-        "model/obj": {}, "model/stl": {}, "model/gltf-binary": {}}}},
+    responses={200: tree_answer("The wire blob (a kept glb/gltf scene: the instanced "
+                                "container), or the statistics as JSON", instanced=True),
+               **error_responses(MeshError, MeshTooLarge, BodyTooLarge, OptionError,
+                                 Unauthorized, NotAcceptable, Busy, DeviceError)},
+    openapi_extra={
+        "requestBody": {"required": True, "content": {
+            media_type: BINARY for media_type in (
+                "application/octet-stream", TRIANGLES_MEDIA_TYPE, "model/ply", "model/obj",
+                "model/stl", "model/gltf-binary", "model/gltf+json", "application/x-npy")}},
+        # Query parameters are described one by one: the pair that excludes itself is
+        # stated here (and in both parameters' descriptions).
+        EXCLUSIVE_KEY: [list(EXCLUSIVE_OPTIONS)],
+    },
 )
 async def build_bvh(
     request: Request,

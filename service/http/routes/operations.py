@@ -7,7 +7,10 @@ from typing import Any
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
 
+from ..errors import Unauthorized
+from ..openapi import RETRY_AFTER, NotReady, error_responses
 from ..state import ServiceState, State
 from . import v1_router
 
@@ -17,18 +20,24 @@ devices_router = v1_router()
 probes_router = APIRouter()
 
 
-@devices_router.get("/devices", summary="The OpenCL devices builds run on")
+@devices_router.get("/devices", summary="The OpenCL devices builds run on",
+                    responses=error_responses(Unauthorized))
 async def list_devices(state: State) -> list[dict[str, Any]]:
     return [device.describe() for device in state.devices]
 
 
 @probes_router.get("/health",
-                   summary="Liveness: the process answers (always open, no device work)")
+                   summary="Liveness: the process answers (always open, no device work)",
+                   responses=error_responses())
 async def health() -> dict[str, Any]:
     return {"status": "ok"}
 
 
-@probes_router.get("/ready", summary="Readiness: devices open and programs compiled")
+@probes_router.get("/ready", summary="Readiness: devices open and programs compiled",
+                   responses={503: {"description": "Not ready: starting, warming up, or no "
+                                    "healthy device", "model": NotReady,
+                                    "headers": RETRY_AFTER},
+                              **error_responses()})
 async def ready(state: State) -> JSONResponse:
     scheduler = state.scheduler
     if scheduler is not None and scheduler.ready:
@@ -50,6 +59,10 @@ def not_ready_reason(state: ServiceState) -> str:
     return "no healthy device"
 
 
-@probes_router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+@probes_router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+                   responses={200: {"description": "The Prometheus text exposition",
+                                    "content": {CONTENT_TYPE_LATEST: {
+                                        "schema": {"type": "string"}}}},
+                              **error_responses()})
 async def metrics(state: State) -> Response:
     return Response(state.metrics.render(), media_type=state.metrics.content_type)

@@ -10,13 +10,14 @@ from fastapi import Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from ...engine.errors import DeviceError, OptionError, UnsupportedFormat
+from ...engine.errors import DeviceError, MeshError, OptionError, UnsupportedFormat
 from ...engine.refit import RAW_TRIANGLE_BYTES, TopologyMismatch
 from ...engine.stats import plain_json
 from ..answers import encode_result
 from ..body import declared_length, inline_parse, parse_triangles, read_body
-from ..errors import TreeNotFound
-from ..negotiation import JSON_MEDIA_TYPE, content_type, wants_json
+from ..errors import BodyTooLarge, TreeNotFound, Unauthorized
+from ..negotiation import content_type, wants_json
+from ..openapi import BINARY, error_responses, tree_answer
 from ..scheduler import Busy
 from ..state import ServiceState, State
 from ..store import StoredTree
@@ -33,11 +34,15 @@ REFIT_CONTENT_TYPES = ("", TRIANGLES_MEDIA_TYPE, "application/octet-stream")
     "/bvh/{tree_id}/refit",
     summary="Refit a built tree to moved vertices (same triangles, same order)",
     response_class=Response,
-    responses={200: {"content": {BVH_MEDIA_TYPE: {}, JSON_MEDIA_TYPE: {}},
-                     "description": "The refit tree's wire blob, or its statistics"},
-               404: {"description": "No tree with this id (unknown, expired, evicted)"}},
+    responses={200: tree_answer("The refit tree's wire blob, or its statistics"),
+               **error_responses(
+                   MeshError, TreeNotFound, BodyTooLarge, OptionError, Unauthorized, Busy,
+                   DeviceError, descriptions={
+                       400: "The body is not the tree's triangles: another count, another "
+                            "media type, non-finite or out-of-range coordinates",
+                       422: "An unknown query option (a refit knows stats_only)"})},
     openapi_extra={"requestBody": {"required": True, "content": {
-        TRIANGLES_MEDIA_TYPE: {}}}},
+        media_type: BINARY for media_type in REFIT_CONTENT_TYPES if media_type}}},
 )
 async def refit_bvh(
     request: Request, tree_id: str,
