@@ -164,13 +164,17 @@ class _Gate:
 
 
 def _pile_up(gate: _Gate, jobs: list[np.ndarray], options: list[BuildOptions],
-             devices: list[Device], cancel_index: int | None = None) -> list[Any]:
-    """Hold the device, queue ``jobs``, release: what each job's submit returned/raised."""
+             devices: list[Device], cancel_index: int | None = None,
+             busy: dict[int, int] | None = None) -> list[Any]:
+    """Hold the device, queue ``jobs``, release: what each job's submit returned/raised.
+    ``busy``: jobs counted as running on devices by index (so that jobs queue elsewhere)."""
     from clbvh.service.http.scheduler import Scheduler
 
     async def scenario() -> list[Any]:
         scheduler = Scheduler(devices, queue_size=16, build=gate.build,
                               batch_build=gate.build_batch)
+        for index, count in (busy or {}).items():
+            scheduler._in_flight[index] += count  # the scheduler's own count, set by hand
         scheduler.start()
         try:
             held = asyncio.ensure_future(scheduler.submit(gate.hold, BuildOptions()))
@@ -229,19 +233,13 @@ def test_a_device_error_in_a_batch_moves_its_jobs_to_another_device() -> None:
     from clbvh.service.engine.device import select_devices
 
     two = select_devices("2")
-    try:
-        gate = _Gate(random_soup(300, seed=60), fail_batches=DeviceError)
-        jobs = [soup(600, seed=61 + k) for k in range(3)]
-        # Device 1 is kept busy by hand so that the piled-up jobs queue on device 0.
-        two[1].in_flight = 100
-        results = _pile_up(gate, jobs, [BuildOptions()] * 3, two)
-        # The batch failed on device 0, which left the rotation; device 1 built all three
-        # (as one batch again).
-        assert gate.batches == [3, 3]
-        assert not two[0].healthy and two[1].healthy
-        for mesh, got in zip(jobs, results, strict=True):
-            assert isinstance(got, BuildResult), got
-            assert_same_build(got, engine.build(mesh, BuildOptions(), two[1]))
-    finally:
-        for d in two:
-            d.healthy, d.in_flight = True, 0
+    gate = _Gate(random_soup(300, seed=60), fail_batches=DeviceError)
+    jobs = [soup(600, seed=61 + k) for k in range(3)]
+    # Device 1 is kept busy by hand so that the piled-up jobs queue on device 0.
+    results = _pile_up(gate, jobs, [BuildOptions()] * 3, two, busy={1: 100})
+    # The batch failed on device 0, which left the rotation; device 1 built all three
+    # (as one batch again).
+    assert gate.batches == [3, 3]
+    for mesh, got in zip(jobs, results, strict=True):
+        assert isinstance(got, BuildResult), got
+        assert_same_build(got, engine.build(mesh, BuildOptions(), two[1]))

@@ -27,7 +27,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -83,14 +82,6 @@ def two() -> list[Device]:
     return select_devices("2")
 
 
-@pytest.fixture(autouse=True)
-def _healthy_again(one: list[Device], two: list[Device]) -> Iterator[None]:
-    """Tests that take a shared device out of rotation must not leak that."""
-    yield
-    for device in (*one, *two, two[0].parent):
-        device.healthy, device.in_flight = True, 0
-
-
 @pytest.fixture(scope="module")
 def reference(one: list[Device]) -> dict[str, BuildResult]:
     """The shared build of MESH through a pool of one, per method (thresholds lowered)."""
@@ -143,9 +134,9 @@ def test_the_policy_builds_a_large_mesh_on_one_device_with_all_the_cores(
 
 
 def _stand_in(index: int, units: int, kind: str = "cpu", parent: Any = None) -> Any:
-    """A device for ``pool_plan`` only: index, compute units, kind, parent, health."""
+    """A device for ``pool_plan`` only: index, compute units, kind, parent."""
     return SimpleNamespace(index=index, compute_units=units, host_cores=kind == "cpu",
-                           parent=parent, healthy=True)
+                           parent=parent)
 
 
 def test_pool_plan_shares_only_across_devices_with_their_own_cores(
@@ -157,13 +148,12 @@ def test_pool_plan_shares_only_across_devices_with_their_own_cores(
     # Sub-devices: their parent first, then the sub-devices (fallbacks) in pool order.
     plan = multidevice.pool_plan(subs)
     assert not plan.shared and [d.index for d in plan.devices] == [PARENT_INDEX, 0, 1]
-    big.healthy = False
-    assert [d.index for d in multidevice.pool_plan(subs).devices] == [0, 1]
+    # A parent out of rotation (the caller's exclude) is never chosen.
+    assert [d.index for d in multidevice.pool_plan(subs, exclude=[big]).devices] == [0, 1]
     # CPU devices: the most compute units first, ties in pool order.
     cpus = [_stand_in(0, 2), _stand_in(1, 6), _stand_in(2, 6)]
     assert [d.index for d in multidevice.pool_plan(cpus).devices] == [1, 2, 0]
-    cpus[1].healthy = False
-    assert [d.index for d in multidevice.pool_plan(cpus).devices] == [2, 0]
+    assert [d.index for d in multidevice.pool_plan(cpus, exclude=[cpus[1]]).devices] == [2, 0]
     # Devices with their own cores (GPUs): shared over the healthy ones, even a pool of one.
     gpus = [_stand_in(0, 20, "gpu"), _stand_in(1, 20, "gpu"), _stand_in(2, 4)]
     plan = multidevice.pool_plan(gpus)
@@ -177,10 +167,8 @@ def test_pool_plan_shares_only_across_devices_with_their_own_cores(
     assert not multidevice.pool_plan(cpus, share="auto").shared
     monkeypatch.setattr(multidevice, "SHARE", "never")
     assert not multidevice.pool_plan(gpus).shared
-    for device in (*subs, *cpus, *gpus):
-        device.healthy = False
     with pytest.raises(DeviceError, match="no healthy device"):
-        multidevice.pool_plan(cpus)
+        multidevice.pool_plan(cpus, exclude=cpus)
 
 
 # ------------------------------------------------------------------------------ identity
@@ -387,16 +375,16 @@ def test_a_failed_device_is_retried_inside_the_shared_build(
     assert_same_arrays(result, reference["binned"])
     check_tree(result, MESH, BuildOptions())
     survivor = two[1 - victim]
-    assert two[victim].healthy is False and survivor.healthy is True
     assert [(f["index"], f["phase"]) for f in result.stats["device_failures"]] == [
         (victim, phase)]
     assert "CL_OUT_OF_RESOURCES" in result.stats["device_failures"][0]["error"]
     assert (victim, phase) in failing.calls
     # The failed share ran again on the survivor.
     assert failing.calls.count((survivor.index, phase)) >= 1 + (phase == "forest")
-    assert any("taken out of rotation" in r.getMessage() for r in caplog.records)
-    # The next build skips the failed device and still gives the same bytes.
-    again = engine.build(MESH, BuildOptions(), devices=two)
+    assert any(f"failed in the {phase} phase" in r.getMessage() for r in caplog.records)
+    # The engine reports, the caller takes the device out: a pool of the survivor gives
+    # the same bytes.
+    again = engine.build(MESH, BuildOptions(), devices=[survivor])
     assert again.stats["device_failures"] == [] and again.stats["devices_used"] == 1
     assert_same_arrays(again, reference["binned"])
 
@@ -412,18 +400,18 @@ def test_a_program_build_error_on_a_fresh_device(forced: None, monkeypatch: pyte
     monkeypatch.setattr(fresh[1], "program", broken)
     result = engine.build(MESH, BuildOptions(method="sweep"), devices=fresh)
     assert_same_arrays(result, reference["sweep"])
-    assert fresh[1].healthy is False and fresh[0].healthy is True
-    assert result.stats["device_failures"][0]["phase"] == "forest"
+    assert [(f["index"], f["phase"]) for f in result.stats["device_failures"]] == [
+        (1, "forest")]
 
 
 def test_no_device_left_is_a_device_error(forced: None, monkeypatch: pytest.MonkeyPatch,
                                           two: list[Device]) -> None:
     _Failing(monkeypatch, list(two), "forest")
-    with pytest.raises(DeviceError, match="no healthy device left"):
+    with pytest.raises(DeviceError, match="no healthy device left") as caught:
         engine.build(MESH, BuildOptions(), devices=two)
-    assert not any(d.healthy for d in two)
+    assert sorted(f["index"] for f in caught.value.details["failures"]) == [0, 1]
     with pytest.raises(DeviceError, match="no healthy device"):
-        engine.build(MESH, BuildOptions(), devices=two)
+        engine.build(MESH, BuildOptions(), devices=two, exclude=two)
 
 
 def test_the_policy_fails_over_from_the_parent_to_the_sub_devices(
@@ -437,17 +425,17 @@ def test_the_policy_fails_over_from_the_parent_to_the_sub_devices(
     assert [(f["index"], f["phase"]) for f in result.stats["device_failures"]] == [
         (PARENT_INDEX, "whole"), (0, "whole")]
     assert result.stats["pool_device"] == 1
-    assert parent.healthy is False and two[0].healthy is False and two[1].healthy is True
-    assert any("taken out of rotation" in r.getMessage() for r in caplog.records)
-    # The next build goes straight to the survivor; with none left it is a DeviceError.
+    assert any("failed in the whole phase" in r.getMessage() for r in caplog.records)
+    # Without the reported devices (the caller's rotation) the next build goes straight to
+    # the survivor; with none left it is a DeviceError that names them.
     failing.calls.clear()
-    again = engine.build(MESH, BuildOptions(), devices=two)
+    again = engine.build(MESH, BuildOptions(), devices=[two[1]], exclude=[parent])
     assert failing.calls == [(1, "whole")] and again.stats["device_failures"] == []
     assert_same_arrays(again, whole["binned"])
     _Failing(monkeypatch, [two[1]], "whole")
-    with pytest.raises(DeviceError, match="no healthy device left for the whole phase"):
-        engine.build(MESH, BuildOptions(), devices=two)
-    assert not any(d.healthy for d in (*two, parent))
+    with pytest.raises(DeviceError, match="no healthy device left for the whole phase") as caught:
+        engine.build(MESH, BuildOptions(), devices=[two[1]], exclude=[parent])
+    assert [f["index"] for f in caught.value.details["failures"]] == [1]
 
 
 def test_a_parent_that_cannot_build_a_program_leaves_its_sub_devices_serving(
@@ -464,9 +452,14 @@ def test_a_parent_that_cannot_build_a_program_leaves_its_sub_devices_serving(
     small = random_soup(2000, seed=3)
     assert_same_arrays(engine.build(small, BuildOptions(), fresh[0]),
                        engine.build(small, BuildOptions(), one[0]))
-    assert parent.healthy is False and fresh[0].healthy is True
     assert any("parent of sub-device 0" in r.getMessage() for r in caplog.records)
+    # A pool build that picks the parent fails over to a sub-device and reports it ...
     result = engine.build(MESH, BuildOptions(), devices=fresh)
+    assert result.stats["pool_device"] == 0
+    assert [f["index"] for f in result.stats["device_failures"]] == [PARENT_INDEX]
+    assert_same_arrays(result, whole["binned"])
+    # ... and once the caller excludes it, the pool goes to the sub-device at once.
+    result = engine.build(MESH, BuildOptions(), devices=fresh, exclude=[parent])
     assert result.stats["pool_device"] == 0 and result.stats["device_failures"] == []
     assert_same_arrays(result, whole["binned"])
 
@@ -487,6 +480,8 @@ class Recorder:
     """``engine.build`` that records where each build ran and how busy the devices were."""
 
     def __init__(self) -> None:
+        #: The scheduler whose ``in_flight`` is recorded (set once it exists).
+        self.scheduler: Any = None
         self.calls: list[dict[str, Any]] = []
         self.active: collections.Counter[int] = collections.Counter()
         self.peak: collections.Counter[int] = collections.Counter()
@@ -498,7 +493,7 @@ class Recorder:
         used = list(devices) if devices else [device]
         with self._lock:
             self.calls.append({"device": device.index, "pool": [d.index for d in used],
-                               "in_flight": [d.in_flight for d in used],
+                               "in_flight": [self.scheduler.in_flight(d) for d in used],
                                "triangles": len(getattr(triangles, "array", triangles))})
             for d in used:
                 self.active[d.index] += 1
@@ -523,7 +518,8 @@ def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
     small = random_soup(3000, seed=11)
     small_ref = engine.build(small, BuildOptions(), device=two[0])
     recorder, metrics = Recorder(), Metrics()
-    scheduler = Scheduler(two, queue_size=8, metrics=metrics, build=recorder)
+    scheduler = recorder.scheduler = Scheduler(two, queue_size=8, metrics=metrics,
+                                               build=recorder)
     scheduler.start()
 
     async def scenario() -> None:
@@ -541,7 +537,7 @@ def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
         assert recorder.calls == [{"device": 0, "pool": [0, 1], "in_flight": [1, 1],
                                    "triangles": MESH.shape[0]}]
         assert result.stats["devices_used"] == 2
-        assert [d.in_flight for d in two] == [0, 0]
+        assert [scheduler.in_flight(d) for d in two] == [0, 0]
         assert metrics.shared_builds._value.get() == 1
         recorder.calls.clear()
 
@@ -554,7 +550,7 @@ def test_scheduler_least_loaded_small_builds_and_shared_large_ones(
             assert_same_arrays(result, small_ref)
         assert recorder.peak[0] == 1 and recorder.peak[1] == 1
         assert sorted(len(c["pool"]) for c in recorder.calls) == [1, 1, 1, 2]
-        assert [d.in_flight for d in two] == [0, 0] and scheduler.pending == 0
+        assert [scheduler.in_flight(d) for d in two] == [0, 0] and scheduler.pending == 0
 
     try:
         _run(scenario())
@@ -570,13 +566,14 @@ def test_scheduler_takes_a_device_failed_in_a_shared_build_out_of_rotation(
 
     _Failing(monkeypatch, [two[1]], "forest")
     recorder, metrics = Recorder(), Metrics()
-    scheduler = Scheduler(two, queue_size=8, metrics=metrics, build=recorder)
+    scheduler = recorder.scheduler = Scheduler(two, queue_size=8, metrics=metrics,
+                                               build=recorder)
     scheduler.start()
 
     async def scenario() -> None:
         result = await scheduler.submit(MESH)
         assert_same_arrays(result, reference["binned"])
-        assert two[1].healthy is False and scheduler.healthy_devices() == [two[0]]
+        assert not scheduler.is_healthy(two[1]) and scheduler.healthy_devices() == [two[0]]
         assert metrics.device_failures.labels("1")._value.get() == 1
         assert metrics.device_healthy.labels("1")._value.get() == 0
         assert metrics.retries.labels("shared")._value.get() == 1
@@ -600,7 +597,7 @@ def test_a_scheduler_of_one_cpu_device_builds_large_meshes_unshared(
     from clbvh.service.http.scheduler import Scheduler
 
     recorder = Recorder()
-    scheduler = Scheduler(one, build=recorder)
+    scheduler = recorder.scheduler = Scheduler(one, build=recorder)
     scheduler.start()
     try:
         result = _run(scheduler.submit(MESH))
@@ -621,7 +618,7 @@ def test_schedulers_of_one_device_and_two_sub_devices_give_the_same_bytes(
     results, calls = [], []
     for devices in (one, two):
         recorder = Recorder()
-        scheduler = Scheduler(devices, build=recorder)
+        scheduler = recorder.scheduler = Scheduler(devices, build=recorder)
         scheduler.start()
         try:
             results.append(_run(scheduler.submit(MESH)))

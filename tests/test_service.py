@@ -564,8 +564,7 @@ def test_devices_health_ready_docs_and_logs(client: Client, server: Server) -> N
 
 
 def _fake_devices(n: int) -> list[SimpleNamespace]:
-    return [SimpleNamespace(index=i, name=f"fake{i}", in_flight=0, healthy=True)
-            for i in range(n)]
+    return [SimpleNamespace(index=i, name=f"fake{i}") for i in range(n)]
 
 
 def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -> None:
@@ -597,11 +596,12 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
             # Least loaded: two jobs in parallel land on different devices.
             results = await asyncio.gather(scheduler.submit("a"), scheduler.submit("b"))
             assert sorted(d for _, d in results) == [0, 1]
-            # A device error marks device 0 unhealthy and the job succeeds on device 1.
-            scheduler.devices[1].in_flight = 5  # make device 0 the least loaded
+            # A device error takes device 0 (idle, the lowest index: first pick) out of
+            # rotation and the job succeeds on device 1.
+            assert [scheduler.in_flight(d) for d in devices] == [0, 0]
             assert await scheduler.submit("fails-on-0") == ("fails-on-0", 1)
-            scheduler.devices[1].in_flight = 0
-            assert devices[0].healthy is False and ("fails-on-0", 0) in calls
+            assert not scheduler.is_healthy(devices[0]) and ("fails-on-0", 0) in calls
+            assert scheduler.healthy_devices() == [devices[1]]
             assert metrics.device_failures.labels("0")._value.get() == 1
         finally:
             scheduler.close()
@@ -613,7 +613,7 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
         scheduler.start()
         try:
             blocked = asyncio.ensure_future(scheduler.submit("block"))
-            while single[0].in_flight != 1:
+            while scheduler.in_flight(single[0]) != 1:
                 await asyncio.sleep(0.01)
             queued = asyncio.ensure_future(scheduler.submit("queued"))
             await asyncio.sleep(0.05)
@@ -634,20 +634,102 @@ def test_scheduler_retries_a_failed_device_elsewhere_and_cancels_queued_jobs() -
             assert ("queued", 0) not in calls  # the cancelled job never ran
             # A running build gets its cancel event set and frees the device.
             running = asyncio.ensure_future(scheduler.submit("until-cancelled"))
-            while single[0].in_flight != 1:
+            while scheduler.in_flight(single[0]) != 1:
                 await asyncio.sleep(0.01)
             running.cancel()
             with pytest.raises(asyncio.CancelledError):
                 await running
-            while single[0].in_flight:
+            while scheduler.in_flight(single[0]):
                 await asyncio.sleep(0.01)
             assert await scheduler.submit("next") == ("next", 0)
-            assert single[0].healthy  # a cancelled build is not a device failure
+            assert scheduler.is_healthy(single[0])  # a cancel is not a device failure
         finally:
             release.set()
             scheduler.close()
 
     asyncio.run(asyncio.wait_for(scenario(), 30))
+
+
+def test_the_scheduler_runs_other_device_work_like_a_build() -> None:
+    """A refit is device work on the scheduler: run by the device's worker (counted in its
+    ``in_flight``), retried elsewhere after a device error that takes the device out of
+    rotation, and admitted against the same queue as builds."""
+    from clbvh.service.http.scheduler import Busy, Scheduler
+
+    release = threading.Event()
+
+    def build(triangles, options, device, cancel=None):
+        release.wait(10)
+        return (triangles, device.index)
+
+    async def scenario() -> None:
+        devices = _fake_devices(2)
+        scheduler = Scheduler(devices, queue_size=1, build=build)
+        scheduler.start()
+        ran: list[tuple[int, str, int]] = []
+
+        def work(device):
+            ran.append((device.index, threading.current_thread().name,
+                        scheduler.in_flight(device)))
+            if device.index == 0:
+                raise DeviceError("simulated device loss during a refit")
+            return "refit"
+
+        try:
+            assert await scheduler.run(work) == "refit"
+            assert ran == [(0, "clbvh-device-0", 1), (1, "clbvh-device-1", 1)]
+            assert not scheduler.is_healthy(devices[0])
+            assert [scheduler.in_flight(d) for d in devices] == [0, 0]
+            # One healthy device left; two admission slots (queue_size x devices): a
+            # running build, then a queued refit and a queued build fill them.
+            blocked = asyncio.ensure_future(scheduler.submit("block"))
+            while scheduler.in_flight(devices[1]) != 1:
+                await asyncio.sleep(0.01)
+            queued = [asyncio.ensure_future(scheduler.run(work)),
+                      asyncio.ensure_future(scheduler.submit("queued"))]
+            while scheduler.pending != 2:
+                await asyncio.sleep(0.01)
+            with pytest.raises(Busy):
+                await scheduler.run(work)
+            release.set()
+            assert await blocked == ("block", 1)
+            assert await asyncio.gather(*queued) == ["refit", ("queued", 1)]
+        finally:
+            release.set()
+            scheduler.close()
+
+    asyncio.run(asyncio.wait_for(scenario(), 30))
+
+
+def test_a_parent_a_pool_build_reports_failed_is_excluded_from_later_pool_builds() -> None:
+    """The engine reports the devices a pool build lost (a sub-devices' parent too); the
+    scheduler keeps them out of rotation and tells later pool builds to leave them out."""
+    from clbvh.service.http.scheduler import Scheduler
+
+    parent = SimpleNamespace(index=-1, name="parent")
+    devices = [SimpleNamespace(index=i, name=f"sub{i}", parent=parent) for i in range(2)]
+    calls: list[dict] = []
+
+    def build(triangles, options, device, cancel=None, devices=None, exclude=()):
+        calls.append({"pool": [d.index for d in devices or []],
+                      "exclude": [d.index for d in exclude]})
+        lost = [{"index": -1, "name": "parent", "phase": "whole", "error": "simulated"}]
+        return SimpleNamespace(stats={"device_failures": lost if len(calls) == 1 else []})
+
+    async def scenario() -> None:
+        scheduler = Scheduler(devices, build=build, shared_min_triangles=10)
+        scheduler.start()
+        try:
+            mesh = np.zeros((10, 3, 3), np.float32)
+            await scheduler.submit(mesh)
+            assert not scheduler.is_healthy(parent)
+            assert scheduler.healthy_devices() == devices  # its sub-devices still serve
+            await scheduler.submit(mesh)
+        finally:
+            scheduler.close()
+
+    asyncio.run(asyncio.wait_for(scenario(), 30))
+    assert calls == [{"pool": [0, 1], "exclude": []}, {"pool": [0, 1], "exclude": [-1]}]
 
 
 def test_an_unexpected_exception_is_a_json_500(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -8,7 +8,7 @@ them. It takes the device as an argument; ``None`` means the process default dev
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
@@ -41,7 +41,8 @@ def on_host(n_triangles: int, options: BuildOptions) -> bool:
 
 def build(triangles: object, options: BuildOptions | None = None, device: Device | None = None,
           cancel: threading.Event | None = None,
-          devices: list[Device] | None = None, statistics: bool = True) -> BuildResult:
+          devices: list[Device] | None = None, statistics: bool = True,
+          exclude: Collection[Device] = ()) -> BuildResult:
     """Build the SAH BVH of ``triangles`` (see README, "Options").
 
     ``device``: one device builds the whole tree (default: the process default device);
@@ -49,7 +50,8 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     ``devices``: a device pool; a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` is
     built as the pool's policy says (``multidevice.pool_build``: shared by the pool, or on
     its device with the most compute; the output is the same for a pool of any size),
-    smaller ones on the first device.
+    smaller ones on the first device; ``exclude``: devices out of rotation that the pool
+    would otherwise reach (a failed parent of sub-devices).
     ``statistics=False`` leaves out the float64 host statistics (``finish_statistics``
     adds them later, with the same result): the service sends the tree while they run.
     """
@@ -64,7 +66,7 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     elif devices:
         from .multidevice import pool_build  # the pool's policy: shared, or one device
 
-        result = pool_build(array, options, list(devices), cancel)
+        result = pool_build(array, options, list(devices), cancel, exclude=exclude)
     else:
         result = build_on_device(array, options, device or default_device(), cancel)
     # Before the host statistics, so that the keys keep one order however they are added.

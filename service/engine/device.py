@@ -55,10 +55,6 @@ class Device:
     queue: object = field(init=False)
     _programs: dict[tuple[str, str], object] = field(init=False, default_factory=dict)
     _lock: threading.Lock = field(init=False, default_factory=threading.Lock)
-    #: Builds currently running on this device (maintained by the scheduler).
-    in_flight: int = field(init=False, default=0)
-    #: False once the device has failed and was taken out of rotation.
-    healthy: bool = field(init=False, default=True)
     #: A sub-device's parent (the device it was split from, with all the compute units of
     #: its siblings), shared by the siblings; ``None`` for a device that was not split.
     parent: Device | None = field(init=False, default=None, repr=False)
@@ -87,8 +83,6 @@ class Device:
             "name": self.name,
             "compute_units": self.compute_units,
             "sub_device": self.is_sub_device,
-            "in_flight": self.in_flight,
-            "healthy": self.healthy,
         }
 
     def program(self, source_name: str, options: str = "") -> object:
@@ -96,8 +90,8 @@ class Device:
 
         A sub-device builds it for its parent too (once per program, the first sibling to
         need it), so the parent is as warm as its sub-devices when a pool of them hands it
-        a large build; a parent that cannot build it is taken out of rotation (logged), the
-        sub-device keeps its program."""
+        a large build; a parent that cannot build it is logged (a pool build that picks it
+        then fails over and reports it), the sub-device keeps its program."""
         key = (source_name, options)
         with self._lock:
             program = self._programs.get(key)
@@ -109,7 +103,7 @@ class Device:
                     raise DeviceError(f"OpenCL program {source_name} failed to build: {exc}",
                                       device=self.name) from exc
                 self._programs[key] = program
-                warm_parent = self.parent is not None and self.parent.healthy
+                warm_parent = self.parent is not None
             else:
                 warm_parent = False
         if warm_parent:
@@ -117,9 +111,8 @@ class Device:
             try:
                 self.parent.program(source_name, options)
             except DeviceError as exc:
-                self.parent.healthy = False
-                log.error("the parent of sub-device %s could not build %s, taken out of "
-                          "rotation: %s", self.index, source_name, exc.message)
+                log.error("the parent of sub-device %s could not build %s: %s", self.index,
+                          source_name, exc.message)
         return program
 
 

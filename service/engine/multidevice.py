@@ -13,8 +13,9 @@ pays the stitch on top (bench/results/multidevice.md), so the pool builds the me
 service makes (``engine.build(tri, device=...)``), so on a host of CPU devices 1, 2 or 4
 devices give byte-identical arrays. ``CLBVH_SHARE`` (or :data:`SHARE`, or ``share=``)
 overrides the policy: ``always`` shares whatever the pool, ``never`` never shares.
-A failure of the chosen device (``DeviceError``) takes it out of rotation and the build is
-redone unshared on the next candidate (the other devices by compute units): same bytes.
+A failure of the chosen device (``DeviceError``) is reported (``stats["device_failures"]``)
+and the build is redone unshared on the next candidate (the other devices by compute
+units): same bytes.
 
 **Shared build** (:func:`shared_build`):
 
@@ -34,12 +35,15 @@ every build of at least ``SHARED_MIN_TRIANGLES``, including a pool of one. Its n
 differs from the unshared build's (same decisions, same SAH cost).
 
 Device failures: a :class:`DeviceError` (an OpenCL error, a program that fails to build, a
-device out of resources) in any phase takes that device out of rotation
-(``Device.healthy = False``, logged, listed in ``stats["device_failures"]``) and its share
-is redone on another healthy device of the pool: the top levels and the cost sums on the
-next healthy device, a failed forest group on the healthy device with the least work
-queued. A group's subtrees do not depend on the device that builds them, so the output
-stays byte-identical. Only when no device of the pool is left does the build fail.
+device out of resources) in any phase drops that device from the rest of the build
+(logged, listed in ``stats["device_failures"]``, or in the ``failures`` of the
+``DeviceError`` when the build fails) and its share is redone on another device of the
+pool: the top levels and the cost sums on the next one, a failed forest group on the one
+with the least work queued. A group's subtrees do not depend on the device that builds
+them, so the output stays byte-identical. Only when no device of the pool is left does the
+build fail. Which devices are in rotation is the caller's (the scheduler's): it passes the
+devices a pool may use, and ``exclude`` for those a pool would otherwise reach (a failed
+parent of sub-devices).
 Each device builds its groups one after another (one thread per device): pyopencl kernel
 objects are shared per device and are not safe to launch from two threads at once.
 """
@@ -50,7 +54,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import TypeVar
@@ -114,10 +118,11 @@ class PoolPlan:
     reason: str
 
 
-def pool_plan(devices: list[Device], share: str | None = None) -> PoolPlan:
-    """The policy of the module docstring for the healthy devices of ``devices``."""
+def pool_plan(devices: list[Device], share: str | None = None,
+              exclude: Collection[Device] = ()) -> PoolPlan:
+    """The policy of the module docstring for ``devices`` (none of ``exclude``)."""
     mode = share_mode(share)
-    healthy = [d for d in devices if d.healthy]
+    healthy = [d for d in devices if not _among(d, exclude)]
     if not healthy:
         raise DeviceError("no healthy device in the pool")
     if mode == "always":
@@ -128,7 +133,7 @@ def pool_plan(devices: list[Device], share: str | None = None) -> PoolPlan:
     candidates: list[Device] = []
     for device in healthy:
         parent = device.parent
-        if parent is not None and parent.healthy and all(parent is not c for c in candidates):
+        if parent is not None and not _among(parent, (*exclude, *candidates)):
             candidates.append(parent)
     candidates += healthy
     candidates.sort(key=lambda d: -d.compute_units)  # stable: pool order among equals
@@ -137,15 +142,21 @@ def pool_plan(devices: list[Device], share: str | None = None) -> PoolPlan:
     return PoolPlan(False, candidates, reason)
 
 
+def _among(device: Device, devices: Collection[Device]) -> bool:
+    """Whether ``device`` is one of ``devices`` (by identity: devices are not values)."""
+    return any(device is other for other in devices)
+
+
 def pool_build(triangles: np.ndarray, options: BuildOptions, devices: list[Device],
-               cancel: threading.Event | None = None, share: str | None = None
-               ) -> BuildResult:
+               cancel: threading.Event | None = None, share: str | None = None,
+               exclude: Collection[Device] = ()) -> BuildResult:
     """Build with a device pool (``engine.build(devices=...)``): a mesh below
     ``SHARED_MIN_TRIANGLES`` on the pool's first device; a larger one as
-    :func:`pool_plan` says, shared or on one device with failover."""
+    :func:`pool_plan` says, shared or on one device with failover. ``exclude``: devices
+    out of rotation that the pool would otherwise reach (a parent of sub-devices)."""
     if triangles.shape[0] < SHARED_MIN_TRIANGLES:
         return build_on_device(triangles, options, devices[0], cancel)
-    plan = pool_plan(devices, share)
+    plan = pool_plan(devices, share, exclude)
     if plan.shared:
         result = shared_build(triangles, options, plan.devices, cancel)
     else:
@@ -156,8 +167,8 @@ def pool_build(triangles: np.ndarray, options: BuildOptions, devices: list[Devic
 
 def whole_build(triangles: np.ndarray, options: BuildOptions, candidates: list[Device],
                 cancel: threading.Event | None = None) -> BuildResult:
-    """The unshared build (``build_on_device``) on the first healthy candidate; a device
-    that fails is taken out of rotation and the next one builds (same bytes)."""
+    """The unshared build (``build_on_device``) on the first candidate; a device that
+    fails is reported and the next one builds (same bytes)."""
     pool = _Pool(candidates)
     device, result = pool.run("whole", lambda d: build_on_device(triangles, options, d,
                                                                  cancel))
@@ -186,7 +197,7 @@ class _Pool:
     """The devices of one pool build (shared or whole) and the failures met on the way."""
 
     def __init__(self, devices: list[Device]) -> None:
-        self.devices = [d for d in devices if d.healthy]
+        self.devices = list(devices)
         if not self.devices:
             raise DeviceError("no healthy device in the pool")
         self.failures: list[dict[str, object]] = []
@@ -194,21 +205,20 @@ class _Pool:
         self._lock = threading.Lock()
 
     def healthy(self, among: list[Device] | None = None) -> list[Device]:
-        """The devices (of ``among``, default the pool) neither unhealthy nor failed here."""
+        """The devices (of ``among``, default the pool) that have not failed in this build."""
         return [d for d in (self.devices if among is None else among)
-                if d.healthy and id(d) not in self._failed]
+                if id(d) not in self._failed]
 
     def fail(self, device: Device, exc: DeviceError, phase: str) -> None:
-        """Take ``device`` out of rotation (once) and record why."""
+        """Drop ``device`` from this build (once) and record why, for the caller."""
         with self._lock:
             if id(device) in self._failed:
                 return
             self._failed.add(id(device))
-            device.healthy = False
             self.failures.append({"index": device.index, "name": device.name,
                                   "phase": phase, "error": exc.message})
-        log.error("device %s (%s) failed in the %s phase of a pool build, taken out of "
-                  "rotation: %s", device.index, device.name, phase, exc.message)
+        log.error("device %s (%s) failed in the %s phase of a pool build: %s", device.index,
+                  device.name, phase, exc.message)
 
     def run(self, phase: str, work: Callable[[Device], _T]) -> tuple[Device, _T]:
         """``work(device)`` on the first healthy device, then the next ones while they fail."""

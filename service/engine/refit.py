@@ -22,7 +22,6 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,9 +29,6 @@ from .device import Device
 from .errors import DeviceError, MeshError
 from .options import BuildOptions
 from .result import BuildResult
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ..http.store import StoredTree
 
 #: Leaves, or interior nodes of a level, per work-item.
 CHUNK = 64
@@ -48,15 +44,15 @@ class TopologyMismatch(MeshError):
     kind = "topology_mismatch"
 
     @classmethod
-    def of(cls, tree: StoredTree, nbytes: int) -> TopologyMismatch:
-        expected = tree.topology.triangle_count
+    def of(cls, tree_id: str, expected: int, nbytes: int) -> TopologyMismatch:
+        """The refusal of ``nbytes`` of body for tree ``tree_id`` of ``expected`` triangles."""
         whole = nbytes % RAW_TRIANGLE_BYTES == 0
         got = (f"{nbytes // RAW_TRIANGLE_BYTES} triangles ({nbytes} bytes)" if whole else
                f"{nbytes} bytes, not a whole number of {RAW_TRIANGLE_BYTES}-byte triangles")
-        return cls(f"tree {tree.tree_id} was built over {expected} triangles "
+        return cls(f"tree {tree_id} was built over {expected} triangles "
                    f"({RAW_TRIANGLE_BYTES * expected} bytes of raw triangles); the refit "
                    f"body has {got}: a refit takes new positions of the same triangles, "
-                   "in the build's order", tree_id=tree.tree_id, expected_triangles=expected,
+                   "in the build's order", tree_id=tree_id, expected_triangles=expected,
                    triangles=nbytes // RAW_TRIANGLE_BYTES if whole else None, bytes=nbytes)
 
 

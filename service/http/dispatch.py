@@ -1,37 +1,63 @@
-"""A request's build, handed to the scheduler and cancelled if the client goes away."""
+"""A request's job (a build, a refit), handed to the scheduler and cancelled if the client
+goes away."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
+from collections.abc import Coroutine
 from typing import Any
 
+import numpy as np
 from fastapi import Request
 
 from ..engine.errors import ClbvhError
 from ..engine.options import BuildOptions
+from ..engine.refit import RefitOutput, Topology
 from .scheduler import Cancelled
 from .state import ServiceState
 
 
 async def schedule_build(request: Request, state: ServiceState, triangles: Any,
                          options: BuildOptions, statistics: bool = True) -> Any:
-    """Submit to the scheduler; if the client disconnects first, cancel the job.
+    """A build on the scheduler, cancelled if the client disconnects first.
     ``statistics=False``: the result comes without its host statistics."""
     scheduler = state.running_scheduler()
-    build = asyncio.ensure_future(scheduler.submit(triangles, options, statistics=statistics))
+    return await unless_disconnected(
+        request, scheduler.submit(triangles, options, statistics=statistics), "build")
+
+
+async def schedule_refit(request: Request, state: ServiceState, topology: Topology,
+                         triangles: np.ndarray) -> RefitOutput:
+    """A refit of ``topology`` on the scheduler (a device's worker, as builds run), cancelled
+    if the client disconnects first."""
+    from ..engine.refit import refit_on_device
+
+    scheduler = state.running_scheduler()
+    work = functools.partial(refit_on_device, topology, triangles)
+    output: RefitOutput = await unless_disconnected(request, scheduler.run(work, triangles),
+                                                    "refit")
+    return output
+
+
+async def unless_disconnected(request: Request, job: Coroutine[Any, Any, Any],
+                              what: str) -> Any:
+    """``job``'s result; if the client disconnects first, the job is cancelled (the
+    scheduler drops it if queued, or asks it to stop) and ``Cancelled`` raised."""
+    running = asyncio.ensure_future(job)
     gone = asyncio.ensure_future(disconnected(request))
     try:
-        await asyncio.wait({build, gone}, return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait({running, gone}, return_when=asyncio.FIRST_COMPLETED)
     finally:
-        if not build.done():
-            build.cancel()
+        if not running.done():
+            running.cancel()
             with contextlib.suppress(asyncio.CancelledError, ClbvhError):
-                await build
+                await running
         gone.cancel()
-    if build.cancelled():
-        raise Cancelled("the client disconnected before the build finished")
-    return build.result()
+    if running.cancelled():
+        raise Cancelled(f"the client disconnected before the {what} finished")
+    return running.result()
 
 
 async def disconnected(request: Request) -> None:

@@ -11,8 +11,13 @@ Flow of one job::
     [, devices=every healthy device, for a large mesh]) --> concurrent Future --> awaited
     by the request
 
-* **Least loaded**: a job goes to the healthy device with the fewest builds running
-  (``Device.in_flight``) plus waiting in its queue; ties go to the lowest index.
+* **Least loaded**: a job goes to the healthy device with the fewest jobs running
+  (:meth:`Scheduler.in_flight`) plus waiting in its queue; ties go to the lowest index.
+  Which devices are in rotation and what runs on each is the scheduler's alone: the engine
+  reports the devices that failed, the scheduler takes them out.
+* **Other device work** (:meth:`Scheduler.run`, e.g. a refit): admitted, queued, run by
+  the device's worker and retried on a device failure like a build, never batched or
+  shared.
 * **Large builds**: a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` triangles
   (``shared_min_triangles``) goes to the device pool:
   ``engine.build(..., devices=[its device, *the other healthy devices])``, whose policy
@@ -21,9 +26,10 @@ Flow of one job::
   waits until the other devices are idle (and warmed up), and no other job starts until it
   is done, so no device runs two builds at a time (pyopencl kernel objects are shared per
   device and not thread-safe) and the build has every core; every device of the pool counts
-  it in ``in_flight``. A scheduler of one device takes the same path with a pool of one, so
-  the output never depends on how many devices are configured or still up. Smaller meshes
-  build on one device.
+  it in ``in_flight``. Devices out of rotation that a pool would reach through a
+  sub-device (its parent) are passed as ``exclude``. A scheduler of one device takes the
+  same path with a pool of one, so the output never depends on how many devices are
+  configured or still up. Smaller meshes build on one device.
 * **Batches**: when a worker starts a small job, it also takes the jobs queued behind it
   on its device with the same options that ``engine.batchable`` admits (up to
   ``batch_max_jobs`` and ``engine.BATCH_TOTAL_TRIANGLES``) and builds them all with one
@@ -39,13 +45,14 @@ Flow of one job::
   ``cancel.is_set()`` between levels and stops by raising (any exception); the scheduler
   passes ``cancel=`` only when ``build`` accepts it, and treats whatever a cancelled build
   raises or returns as a cancellation, never as a device failure.
-* **Device failure**: a :class:`DeviceError` marks the device unhealthy (counted in
+* **Device failure**: a :class:`DeviceError` takes the device out of rotation (counted in
   metrics), its queued jobs move to other healthy devices, and the failed job is retried
   once on each healthy device it has not yet tried. With no device left the job fails
-  with :class:`DeviceError` (503). Inside a shared build, ``multidevice.shared_build``
-  itself redoes a failed device's share on another device of the pool (the output is the
-  same) and marks the device unhealthy; the scheduler then takes it out of rotation here
-  too (log, metrics, its queue moved), whether the build succeeded or not.
+  with :class:`DeviceError` (503). Inside a pool build, ``multidevice`` itself redoes a
+  failed device's share on another device of the pool (the output is the same) and
+  reports it (``stats["device_failures"]``, or the ``failures`` of its ``DeviceError``);
+  the scheduler takes each reported device out of rotation (log, metrics, its queue
+  moved), whether the build succeeded or not.
 """
 
 from __future__ import annotations
@@ -106,7 +113,7 @@ class _AllCancelled:
 @dataclass(eq=False)
 class _Job:
     triangles: np.ndarray
-    options: BuildOptions
+    options: BuildOptions | None
     future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
     cancel: threading.Event = field(default_factory=threading.Event)
     tried: set[int] = field(default_factory=set)
@@ -121,6 +128,8 @@ class _Job:
     #: False: the engine leaves the host statistics to the caller (``engine.build``'s
     #: ``statistics``), who computes them while it sends the tree.
     statistics: bool = True
+    #: Device work other than a build (``Scheduler.run``): ``work(device)``.
+    work: Callable[[Device], Any] | None = None
 
 
 def triangle_count(triangles: object) -> int:
@@ -154,6 +163,7 @@ class Scheduler:
         self.batch_max_jobs = batch_max_jobs
         self._accepts_cancel: bool | None = None
         self._accepts_devices: bool | None = None
+        self._accepts_exclude = False
         #: Meshes this large are built by all devices (``None``: the engine's
         #: ``multidevice.SHARED_MIN_TRIANGLES``, read when a job starts).
         self.shared_min_triangles = shared_min_triangles
@@ -167,6 +177,10 @@ class Scheduler:
         self._threads: list[threading.Thread] = []
         self._warm: dict[int, bool] = {}
         self._warmup: Callable[[Device], None] | None = None
+        #: By device index: in rotation (a device's parent too, index ``PARENT_INDEX``,
+        #: once a pool build reports it failed), and jobs running.
+        self._healthy: dict[int, bool] = {d.index: True for d in self.devices}
+        self._in_flight: dict[int, int] = {d.index: 0 for d in self.devices}
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -204,15 +218,28 @@ class Scheduler:
     def ready(self) -> bool:
         """Every device has finished its warm-up and at least one is healthy."""
         with self._lock:
-            return (len(self._warm) == len(self.devices)
-                    and any(d.healthy for d in self.devices))
+            return len(self._warm) == len(self.devices) and any(
+                self.is_healthy(d) for d in self.devices)
 
     @property
     def pending(self) -> int:
         return self._pending
 
+    def is_healthy(self, device: Device) -> bool:
+        """Whether ``device`` is in rotation (one of the scheduler's, or a parent of them)."""
+        return self._healthy.get(device.index, True)
+
+    def in_flight(self, device: Device) -> int:
+        """Jobs running on ``device`` (a pool build counts on every device it holds)."""
+        return self._in_flight.get(device.index, 0)
+
     def healthy_devices(self) -> list[Device]:
-        return [d for d in self.devices if d.healthy]
+        return [d for d in self.devices if self.is_healthy(d)]
+
+    def describe(self, device: Device) -> dict[str, object]:
+        """The device as ``/v1/devices`` lists it: what it is, and its state here."""
+        return {**device.describe(), "in_flight": self.in_flight(device),
+                "healthy": self.is_healthy(device)}
 
     # ------------------------------------------------------------------ submission
 
@@ -226,16 +253,24 @@ class Scheduler:
         task cancels the job (see the module docstring).
         """
         job = self.enqueue(triangles, options or BuildOptions(), statistics=statistics)
+        return await self._await(job)
+
+    async def run(self, work: Callable[[Device], Any], triangles: Any = None) -> Any:
+        """``work(device)`` on the least-loaded healthy device's worker (e.g. a refit),
+        admitted, cancelled and retried on a device failure as a build is."""
+        return await self._await(self.enqueue(triangles, None, work=work))
+
+    async def _await(self, job: _Job) -> Any:
         try:
             return await asyncio.wrap_future(job.future)
         except asyncio.CancelledError:
             self.cancel(job)
             raise
 
-    def enqueue(self, triangles: np.ndarray, options: BuildOptions, *,
-                statistics: bool = True) -> _Job:
+    def enqueue(self, triangles: np.ndarray, options: BuildOptions | None, *,
+                statistics: bool = True, work: Callable[[Device], Any] | None = None) -> _Job:
         """Admit a job (or raise :class:`Busy`) and queue it on a device."""
-        job = _Job(triangles, options, statistics=statistics)
+        job = _Job(triangles, options, statistics=statistics, work=work)
         with self._lock:
             if self._stopping:
                 raise ShuttingDown("the service is shutting down",
@@ -273,11 +308,12 @@ class Scheduler:
 
     def _pick(self, job: _Job) -> Device | None:
         """The least-loaded healthy device the job has not tried (lock held)."""
-        candidates = [d for d in self.devices if d.healthy and d.index not in job.tried]
+        candidates = [d for d in self.devices
+                      if self.is_healthy(d) and d.index not in job.tried]
         if not candidates:
             return None
-        return min(candidates, key=lambda d: (d.in_flight + len(self._queues[d.index]),
-                                              d.index))
+        return min(candidates, key=lambda d: (self._in_flight[d.index]
+                                              + len(self._queues[d.index]), d.index))
 
     def _push(self, job: _Job, device: Device, front: bool = False) -> None:
         job.device = device.index
@@ -309,7 +345,7 @@ class Scheduler:
                     return
                 job = queue.popleft()
                 self._release(job)
-                if not device.healthy:
+                if not self.is_healthy(device):
                     # Taken out of rotation while the job waited: hand it on.
                     if not self._reroute(job):
                         _fail(job, DeviceError("no healthy OpenCL device is left"))
@@ -324,10 +360,10 @@ class Scheduler:
                 job.shared = self._is_shared(job)
                 if job.shared and not self._hold_all_devices(job, device):
                     continue
-                job.pool = ([device, *(d for d in self.devices if d.healthy and d is not device)]
+                job.pool = ([device, *(d for d in self.healthy_devices() if d is not device)]
                             if job.shared else [device])
                 for held in job.pool:
-                    held.in_flight += 1
+                    self._in_flight[held.index] += 1
                 batch = [job, *self._companions(job, queue, device)]
             self._update_queue_metric()
             if len(batch) > 1:
@@ -339,7 +375,7 @@ class Scheduler:
                     device: Device) -> list[_Job]:
         """The queued jobs a batch started by ``job`` takes along, each made running and
         counted on ``device`` (lock held). None unless ``job`` itself may batch."""
-        if not self._batching or job.shared:
+        if not self._batching or job.shared or job.work is not None:
             return []
         from ..engine.api import BATCH_TOTAL_TRIANGLES, batchable
 
@@ -351,7 +387,8 @@ class Scheduler:
             if len(taken) + 1 >= self.batch_max_jobs:
                 break
             n = triangle_count(other.triangles)
-            if (other.options != job.options or other.cancel.is_set() or not other.statistics
+            if (other.work is not None or other.options != job.options
+                    or other.cancel.is_set() or not other.statistics
                     or not batchable(n, other.options) or total + n > BATCH_TOTAL_TRIANGLES):
                 continue
             queue.remove(other)
@@ -360,7 +397,7 @@ class Scheduler:
                 continue  # its requester gave up while it waited
             total += n
             other.pool = [device]
-            device.in_flight += 1
+            self._in_flight[device.index] += 1
             taken.append(other)
         return taken
 
@@ -399,7 +436,7 @@ class Scheduler:
     def _is_shared(self, job: _Job) -> bool:
         """Whether the job holds every device and goes to the pool (a large mesh, a
         pool-aware build function)."""
-        if not self._accepts_devices:
+        if not self._accepts_devices or job.work is not None:
             return False
         threshold = self.shared_min_triangles
         if threshold is None:
@@ -411,7 +448,7 @@ class Scheduler:
         idle. False if the job was cancelled or the scheduler stops meanwhile."""
         self._exclusive = job
         while not (self._stopping or job.cancel.is_set()) and (
-                len(self._warm) < len(self.devices) or any(d.in_flight for d in self.devices)):
+                len(self._warm) < len(self.devices) or any(self._in_flight.values())):
             self._lock.wait()
         if self._stopping or job.cancel.is_set():
             self._exclusive = None
@@ -431,7 +468,7 @@ class Scheduler:
         """The running job gives back its devices (lock held); returns them."""
         pool, job.pool = job.pool, []
         for held in pool:
-            held.in_flight -= 1
+            self._in_flight[held.index] -= 1
         if self._exclusive is job:
             self._exclusive = None
         self._lock.notify_all()
@@ -450,8 +487,8 @@ class Scheduler:
             if job.cancel.is_set():
                 self._finish(job, device, error=Cancelled("the build was cancelled"))
                 return
-            # A shared build marks the devices it lost; a single build loses its device.
-            failed = [d for d in pool if not d.healthy] if job.shared else [device]
+            # A pool build reports the devices it lost; a single build loses its device.
+            failed = self._reported(exc.details.get("failures"), pool) if job.shared else []
             for lost in failed or [device]:
                 self._mark_unhealthy(lost, exc)
                 job.tried.add(lost.index)
@@ -493,17 +530,35 @@ class Scheduler:
                 _fail(job, exc)
 
     def _after_shared(self, result: BuildResult, pool: list[Device]) -> None:
-        """Devices a successful shared build lost (its share redone elsewhere): out of
-        rotation here too."""
+        """Devices a successful pool build reports it lost (their share redone elsewhere):
+        out of rotation."""
         stats = getattr(result, "stats", None)
         failures = stats.get("device_failures", []) if isinstance(stats, dict) else []
-        for lost in (d for d in pool if not d.healthy):
+        for lost in self._reported(failures, pool):
             why = next((f.get("error") for f in failures if f.get("index") == lost.index),
                        "failed during a shared build")
             self._mark_unhealthy(lost, DeviceError(f"{why} (its share was rebuilt on another "
                                                    "device)", device=lost.name))
             if self.metrics is not None:
                 self.metrics.retries.labels("shared").inc()
+
+    def _reported(self, failures: object, pool: list[Device]) -> list[Device]:
+        """The devices (of ``pool`` and their parents) that a pool build's ``failures``
+        (``[{"index": ..., "name": ...}, ...]``) name, each once."""
+        if not isinstance(failures, list):
+            return []
+        reachable = [*pool, *(p for p in self._parents() if all(p is not d for d in pool))]
+        named = {(f.get("index"), f.get("name")) for f in failures if isinstance(f, dict)}
+        return [d for d in reachable if (d.index, d.name) in named]
+
+    def _parents(self) -> list[Device]:
+        """The parents of the scheduler's sub-devices, each once."""
+        parents: list[Device] = []
+        for device in self.devices:
+            parent = getattr(device, "parent", None)
+            if parent is not None and all(parent is not p for p in parents):
+                parents.append(parent)
+        return parents
 
     def _finish(self, job: _Job, device: Device, *, result: BuildResult | None = None,
                 error: BaseException | None = None) -> None:
@@ -518,12 +573,17 @@ class Scheduler:
                 job.future.set_result(result)
 
     def _call_build(self, job: _Job, device: Device) -> BuildResult:
+        if job.work is not None:
+            return job.work(device)
         build = self._build_fn()
         kwargs: dict[str, Any] = {}
         if self._accepts_cancel:
             kwargs["cancel"] = job.cancel
         if job.shared:
             kwargs["devices"] = list(job.pool)
+            excluded = [p for p in self._parents() if not self.is_healthy(p)]
+            if excluded and self._accepts_exclude:
+                kwargs["exclude"] = excluded
         if not job.statistics:  # only asked of the engine's build (never of a batch)
             kwargs["statistics"] = False
         return build(job.triangles, job.options, device, **kwargs)
@@ -540,9 +600,10 @@ class Scheduler:
                 params = inspect.signature(self._build).parameters
                 var_kw = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
                 cancel, devices = "cancel" in params or var_kw, "devices" in params or var_kw
+                self._accepts_exclude = "exclude" in params or var_kw
             except (TypeError, ValueError):
                 cancel = devices = False
-            # ``_accepts_cancel`` last: the other workers take it as "both are known".
+            # ``_accepts_cancel`` last: the other workers take it as "all are known".
             self._accepts_devices = devices
             self._accepts_cancel = cancel
         return self._build
@@ -565,10 +626,11 @@ class Scheduler:
         log.error("device %s (%s) taken out of rotation: %s: %s", device.index, device.name,
                   type(exc).__name__, exc)
         with self._lock:
-            device.healthy = False
-            # Whatever waits here goes to the devices still healthy.
-            stranded = list(self._queues[device.index])
-            self._queues[device.index].clear()
+            self._healthy[device.index] = False
+            # Whatever waits here goes to the devices still healthy (a parent has no queue).
+            queue = self._queues.get(device.index, collections.deque())
+            stranded = list(queue)
+            queue.clear()
             orphans = [job for job in stranded if not self._reroute(job)]
             for job in orphans:
                 self._release(job)
@@ -587,11 +649,11 @@ class Scheduler:
 
     def _set_in_flight_metric(self, device: Device) -> None:
         if self.metrics is not None:
-            self.metrics.in_flight.labels(str(device.index)).set(device.in_flight)
+            self.metrics.in_flight.labels(str(device.index)).set(self.in_flight(device))
 
     def _set_health_metric(self, device: Device) -> None:
         if self.metrics is not None:
-            self.metrics.device_healthy.labels(str(device.index)).set(int(device.healthy))
+            self.metrics.device_healthy.labels(str(device.index)).set(int(self.is_healthy(device)))
 
 
 def _fail(job: _Job, error: BaseException) -> None:

@@ -35,7 +35,6 @@ class ServiceState:
         self.cache = ResponseCache(settings.cache_bytes)
         self.trees = TreeStore(settings.tree_store_bytes, settings.tree_ttl_seconds)
         self.metrics.registry.register(ReuseCollector(self.cache, self.trees))
-        self.refits_running = 0
 
     def start(self) -> None:
         """Open the devices and start the scheduler (its workers warm up in the background:

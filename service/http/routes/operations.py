@@ -23,7 +23,11 @@ probes_router = APIRouter()
 @devices_router.get("/devices", summary="The OpenCL devices builds run on",
                     responses=error_responses(Unauthorized))
 async def list_devices(state: State) -> list[dict[str, Any]]:
-    return [device.describe() for device in state.devices]
+    scheduler = state.scheduler
+    if scheduler is None:  # never started: nothing runs, nothing is in rotation
+        return [{**device.describe(), "in_flight": 0, "healthy": False}
+                for device in state.devices]
+    return [scheduler.describe(device) for device in scheduler.devices]
 
 
 @probes_router.get("/health",
@@ -54,7 +58,7 @@ def not_ready_reason(state: ServiceState) -> str:
         return state.startup_error.message
     if state.scheduler is None:
         return "starting"
-    if any(d.healthy for d in state.devices):
+    if state.scheduler.healthy_devices():
         return "devices are warming up (compiling programs)"
     return "no healthy device"
 

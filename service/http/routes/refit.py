@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from clbvh.client.wire import BVH_MEDIA_TYPE, TRIANGLES_MEDIA_TYPE
 from fastapi import Query, Request
@@ -11,10 +9,11 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from ...engine.errors import DeviceError, MeshError, OptionError, UnsupportedFormat
-from ...engine.refit import RAW_TRIANGLE_BYTES, TopologyMismatch
+from ...engine.refit import RAW_TRIANGLE_BYTES, RefitOutput, TopologyMismatch, refit_statistics
 from ...engine.stats import plain_json
 from ..answers import encode_result
 from ..body import declared_length, inline_parse, parse_triangles, read_body
+from ..dispatch import schedule_refit
 from ..errors import BodyTooLarge, TreeNotFound, Unauthorized
 from ..negotiation import content_type, wants_json
 from ..openapi import BINARY, error_responses, tree_answer
@@ -59,12 +58,12 @@ async def refit_bvh(
     expected = RAW_TRIANGLE_BYTES * tree.topology.triangle_count
     declared = declared_length(request)
     if declared is not None and declared >= 0 and declared != expected:
-        raise TopologyMismatch.of(tree, declared)
+        raise TopologyMismatch.of(tree_id, tree.topology.triangle_count, declared)
     timing = Timing()
     body = await read_body(request, state.settings.max_body_bytes)
     timing.body_complete("read", "read body")
     if len(body) != expected:
-        raise TopologyMismatch.of(tree, len(body))
+        raise TopologyMismatch.of(tree_id, tree.topology.triangle_count, len(body))
     triangles = await parse_triangles(body, "raw", max_triangles=state.settings.max_triangles,
                                       inline=inline_parse(body, "raw"))
     del body
@@ -98,26 +97,9 @@ def find_tree(state: ServiceState, tree_id: str) -> StoredTree:
 
 async def refit_and_answer(request: Request, state: ServiceState, tree: StoredTree,
                            triangles: np.ndarray, as_json: bool, timing: Timing) -> Response:
-    """Refit ``tree`` on the least busy healthy device, answer the blob or statistics."""
-    from ...engine.refit import refit_on_device
-
-    scheduler = state.running_scheduler()
-    devices = scheduler.healthy_devices()
-    if not devices:
-        raise DeviceError("no healthy OpenCL device is left to refit on",
-                          retry_after=state.settings.retry_after_seconds)
-    capacity = state.settings.queue_size * len(devices)
-    if state.refits_running >= capacity:
-        raise Busy(f"all {capacity} refit slots are taken; retry in "
-                   f"{state.settings.retry_after_seconds:g} s",
-                   retry_after=state.settings.retry_after_seconds, queue_size=capacity)
-    device = min(devices, key=lambda d: (d.in_flight, d.index))
-    state.refits_running += 1
-    try:
-        output = await run_in_threadpool(refit_on_device, tree.topology, triangles, device)
-    finally:
-        state.refits_running -= 1
-    timing.lap("refit", "refit on the device")
+    """Refit ``tree`` through the scheduler, answer the blob or the statistics."""
+    output = await schedule_refit(request, state, tree.topology, triangles)
+    timing.lap("refit", "queue wait + refit on the device")
     state.trees.record_refit(tree)
     stats, blob = await run_in_threadpool(refit_answer, tree, output, not as_json)
     timing.lap("encode", "statistics + wire encode")
@@ -126,11 +108,9 @@ async def refit_and_answer(request: Request, state: ServiceState, tree: StoredTr
     return timed(Response(blob, media_type=BVH_MEDIA_TYPE), timing, tree.tree_id, None)
 
 
-def refit_answer(tree: StoredTree, output: Any, encode: bool
+def refit_answer(tree: StoredTree, output: RefitOutput, encode: bool
                  ) -> tuple[dict, bytes | memoryview]:
     """The refit tree's statistics and (if ``encode``) its wire blob."""
-    from ...engine.refit import refit_statistics
-
     result = tree.topology.result(output.node_min, output.node_max)
     result.stats = refit_statistics(result, tree.options, tree.build_stats, output)
     result.stats["tree_id"] = tree.tree_id
