@@ -40,10 +40,10 @@ class Metrics:
                                    "build.", buckets=TRIANGLE_BUCKETS, registry=r)
         self.errors = Counter("clbvh_errors", "Requests answered with an error, by kind.",
                               ["kind"], registry=r)
-        self.queue_depth = Gauge("clbvh_queue_depth", "Builds admitted and not yet started.",
-                                 registry=r)
-        self.in_flight = Gauge("clbvh_device_in_flight", "Builds running on each device.",
-                               ["device"], registry=r)
+        self.queue_depth = Gauge("clbvh_queue_depth", "Jobs (builds, refits) admitted and "
+                                 "not yet started.", registry=r)
+        self.in_flight = Gauge("clbvh_device_in_flight", "Jobs (builds, refits) running on "
+                               "each device.", ["device"], registry=r)
         self.device_failures = Counter("clbvh_device_failures", "Device errors; a failing "
                                        "device is taken out of rotation.", ["device"],
                                        registry=r)
