@@ -113,7 +113,9 @@ STATUSES: dict[type[Exception], int] = {
     DeviceError: 503,
     Cancelled: 499,  # nginx's "client closed request": nobody is there to read it
     InternalError: 500,
-    ClbvhError: 400,  # an engine error without an entry of its own is the caller's doing
+    # Without an entry of its own, an error raised on purpose is the caller's doing.
+    ClbvhError: 400,
+    HTTPError: 400,  # an HTTPProblem instance has its own status
 }
 
 #: Statuses whose answers carry ``Retry-After``.

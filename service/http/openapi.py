@@ -42,7 +42,7 @@ DESCRIPTIONS = {
          "triangle count is not the tree's",
     401: "A valid API key is required (Authorization: Bearer <key>)",
     404: "No stored tree has this id: unknown, expired or evicted",
-    406: "instancing=keep answers application/x-clbvh-instanced, which Accept excludes",
+    406: f"instancing=keep answers {INSTANCED_MEDIA_TYPE}, which Accept excludes",
     413: "The body is larger than max_body_bytes, or the mesh has more triangles than "
          "max_triangles",
     422: "A query option is unknown or out of its domain (the body names the option); "

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from clbvh.client.wire import TRIANGLES_MEDIA_TYPE
+from clbvh.client.wire import INSTANCED_MEDIA_TYPE, TRIANGLES_MEDIA_TYPE
 from fastapi import Depends, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
@@ -124,7 +124,7 @@ async def build_bvh(
     stats_only: bool = Query(False, description="Return only the statistics as JSON"),
     instancing: Literal["auto", "keep", "flatten"] = Query(
         "auto", description="glb/gltf scenes: keep instances as a two-level BVH "
-        "(application/x-clbvh-instanced), flatten them, or auto: keep when a mesh is "
+        f"({INSTANCED_MEDIA_TYPE}), flatten them, or auto: keep when a mesh is "
         "placed more than once and Accept allows it (engine/instancing.py)"),
     dedupe: Literal["name", "content"] = Query(
         "name", description="Kept scenes: meshes are distinct by geometry name, or "
