@@ -21,8 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 from clbvh.client.protocol import RAW_TRIANGLE_BYTES
@@ -32,14 +31,15 @@ from .device import Device
 from .errors import DeviceError, MeshError
 from .options import BuildOptions
 from .result import BuildResult
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ..http.store import StoredTree
+from .topology import RefitPlan, Topology, plan_refit
 
 #: Leaves, or interior nodes of a level, per work-item.
 CHUNK = 64
 
 _I32 = np.int32
+
+__all__ = ["RefitPlan", "Topology", "TopologyMismatch", "plan_refit", "refit_numpy",
+           "refit_on_device", "refit_statistics"]
 
 
 class TopologyMismatch(MeshError):
@@ -48,105 +48,16 @@ class TopologyMismatch(MeshError):
     kind = "topology_mismatch"
 
     @classmethod
-    def of(cls, tree: StoredTree, nbytes: int) -> TopologyMismatch:
-        expected = tree.topology.triangle_count
+    def of(cls, tree_id: str, expected: int, nbytes: int) -> TopologyMismatch:
+        """The refusal of ``nbytes`` of body for tree ``tree_id`` of ``expected`` triangles."""
         whole = nbytes % RAW_TRIANGLE_BYTES == 0
         got = (f"{nbytes // RAW_TRIANGLE_BYTES} triangles ({nbytes} bytes)" if whole else
                f"{nbytes} bytes, not a whole number of {RAW_TRIANGLE_BYTES}-byte triangles")
-        return cls(f"tree {tree.tree_id} was built over {expected} triangles "
+        return cls(f"tree {tree_id} was built over {expected} triangles "
                    f"({RAW_TRIANGLE_BYTES * expected} bytes of raw triangles); the refit "
                    f"body has {got}: a refit takes new positions of the same triangles, "
-                   "in the build's order", tree_id=tree.tree_id, expected_triangles=expected,
+                   "in the build's order", tree_id=tree_id, expected_triangles=expected,
                    triangles=nbytes // RAW_TRIANGLE_BYTES if whole else None, bytes=nbytes)
-
-
-@dataclass(frozen=True)
-class RefitPlan:
-    """The order of a refit: the leaves, then the interior nodes level by level, deepest
-    level first (``order[levels[k]:levels[k + 1]]`` is one launch)."""
-
-    leaves: np.ndarray  # (L,) int32 leaf node indices, ascending
-    order: np.ndarray  # (I,) int32 interior node indices, deepest level first
-    levels: np.ndarray  # (levels + 1,) int64 offsets into ``order``
-
-    @property
-    def nbytes(self) -> int:
-        return int(self.leaves.nbytes + self.order.nbytes + self.levels.nbytes)
-
-
-def plan_refit(left: np.ndarray) -> RefitPlan:
-    """The leaves and the interior nodes grouped by depth, deepest first."""
-    from .stats import node_depths
-
-    left = np.asarray(left)
-    depth = node_depths(left)
-    interior = np.flatnonzero(left >= 0)
-    leaves = np.flatnonzero(left < 0).astype(_I32)
-    interior_depth = depth[interior]
-    order = interior[np.argsort(-interior_depth, kind="stable")].astype(_I32)
-    per_level = np.bincount(interior_depth)[::-1] if interior.size else np.zeros(0, np.int64)
-    per_level = per_level[per_level > 0]
-    levels = np.concatenate([[0], np.cumsum(per_level)]).astype(np.int64)
-    return RefitPlan(leaves=leaves, order=order, levels=levels)
-
-
-@dataclass
-class Topology:
-    """What a refit keeps of a tree: its links and primitive ranges (``service/result.py``)."""
-
-    left: np.ndarray
-    first: np.ndarray
-    count: np.ndarray
-    prim_index: np.ndarray
-    #: Triangles the tree indexes (``prim_index`` entries are below it): a refit must send
-    #: exactly this many.
-    triangle_count: int
-    _plan: RefitPlan | None = field(default=None, repr=False)
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-
-    @classmethod
-    def of(cls, tree: object, triangle_count: int | None = None) -> Topology:
-        """The topology of a ``BuildResult``, a client ``BVH`` or decoded wire arrays."""
-        get = tree.__getitem__ if isinstance(tree, dict) else lambda name: getattr(tree, name)
-        prim_index = np.ascontiguousarray(get("prim_index"), dtype=_I32)
-        return cls(left=np.ascontiguousarray(get("left"), dtype=_I32),
-                   first=np.ascontiguousarray(get("first"), dtype=_I32),
-                   count=np.ascontiguousarray(get("count"), dtype=_I32),
-                   prim_index=prim_index,
-                   triangle_count=int(prim_index.shape[0] if triangle_count is None
-                                      else triangle_count))
-
-    def detached(self) -> Topology:
-        """The same topology in arrays of its own (not views of a build's pooled buffers,
-        which go back to the host pool only when nothing refers to them)."""
-        return Topology(left=self.left.copy(), first=self.first.copy(),
-                        count=self.count.copy(), prim_index=self.prim_index.copy(),
-                        triangle_count=self.triangle_count, _plan=self._plan)
-
-    @property
-    def node_count(self) -> int:
-        return int(self.left.shape[0])
-
-    @property
-    def plan(self) -> RefitPlan:
-        """The refit order, computed on first use (a level walk: ~10 ms per 100k nodes)."""
-        with self._lock:
-            if self._plan is None:
-                self._plan = plan_refit(self.left)
-            return self._plan
-
-    @property
-    def nbytes(self) -> int:
-        """Host memory of the topology, with its plan (counted even before it exists)."""
-        arrays = self.left.nbytes + self.first.nbytes + self.count.nbytes
-        plan = 4 * self.node_count + 8 * 130  # leaves + order, level offsets
-        return int(arrays + self.prim_index.nbytes + plan)
-
-    def result(self, node_min: np.ndarray, node_max: np.ndarray) -> BuildResult:
-        """A ``BuildResult`` with these boxes and this topology."""
-        right = np.where(self.left >= 0, self.left + 1, -1).astype(_I32)
-        return BuildResult(node_min=node_min, node_max=node_max, left=self.left, right=right,
-                           first=self.first, count=self.count, prim_index=self.prim_index)
 
 
 # ------------------------------------------------------------------------------ order keys

@@ -79,7 +79,7 @@ class MethodNotAllowed(HTTPError):
 class NotAcceptable(HTTPError):
     """The request's ``Accept`` excludes the media type its answer has (406)."""
 
-    kind = "http_error"
+    kind = "not_acceptable"
 
 
 class HTTPProblem(HTTPError):
@@ -113,18 +113,29 @@ STATUSES: dict[type[Exception], int] = {
     DeviceError: 503,
     Cancelled: 499,  # nginx's "client closed request": nobody is there to read it
     InternalError: 500,
-    ClbvhError: 400,  # an engine error without an entry of its own is the caller's doing
+    # Without an entry of its own, an error raised on purpose is the caller's doing.
+    ClbvhError: 400,
+    HTTPError: 400,  # an HTTPProblem instance has its own status
 }
 
 #: Statuses whose answers carry ``Retry-After``.
 RETRY_STATUSES = frozenset({503})
 
 
+#: Statuses no client reads: 499 is logged for a client that went away.
+UNSENT_STATUSES = frozenset({499})
+
+
+def status_of_class(error_class: type[BaseException]) -> int:
+    """The HTTP status of errors of ``error_class`` (nearest entry of ``STATUSES``)."""
+    for cls in error_class.__mro__:
+        if cls in STATUSES:
+            return STATUSES[cls]
+    return 500
+
+
 def status_of(error: BaseException) -> int:
     """The HTTP status of an error (the table in the module docstring)."""
     if isinstance(error, HTTPProblem):
         return error.status
-    for cls in type(error).__mro__:
-        if cls in STATUSES:
-            return STATUSES[cls]
-    return 500
+    return status_of_class(type(error))

@@ -19,8 +19,8 @@ from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
 from ..engine.options import BuildOptions
-from ..engine.refit import Topology
 from ..engine.stats import plain_json
+from ..engine.topology import Topology
 from .cache import CacheEntry
 from .state import ServiceState
 from .store import new_tree_id

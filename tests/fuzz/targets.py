@@ -89,7 +89,8 @@ def _refit_topology() -> Any:
 def refit(data: bytes) -> None:
     """A refit body as the service reads it: its length against the tree's, the raw
     triangles, then the refit (the numpy twin of the device's)."""
-    from clbvh.service.engine.refit import RAW_TRIANGLE_BYTES, TopologyMismatch, refit_numpy
+    from clbvh.client.protocol import RAW_TRIANGLE_BYTES
+    from clbvh.service.engine.refit import TopologyMismatch, refit_numpy
     from clbvh.service.input.meshio import load_triangles
 
     topology = _refit_topology()
