@@ -239,6 +239,8 @@ def compare_hits(runs: list[dict[str, Any]]) -> None:
         inst["hit_mismatches"] = int((np.isfinite(t_inst) != np.isfinite(t_flat)).sum())
         inst["max_t_relative_difference"] = float(
             (np.abs(t_inst[both] - t_flat[both]) / t_flat[both]).max()) if both.any() else 0.0
+    for run in runs:  # scratch files, gone after the run: not part of the record
+        run.pop("hits_file", None)
 
 
 def _mb(value: float) -> str:

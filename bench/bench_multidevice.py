@@ -418,16 +418,6 @@ def measure(names: list[str], repeats: int, code_root: Path | None) -> dict[str,
     return runs
 
 
-def busy_processes(limit: int = 4) -> list[str]:
-    """The processes using the most CPU right now (``ps``), to show what else ran."""
-    try:
-        listing = subprocess.run(["ps", "-eo", "pcpu,args", "--sort=-pcpu"],
-                                 capture_output=True, text=True, check=False).stdout
-    except OSError:
-        return []
-    return [line.strip()[:120] for line in listing.splitlines()[1:limit + 1]]
-
-
 def _ms(seconds: float) -> str:
     return f"{1000 * seconds:.0f}"
 
@@ -535,14 +525,11 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
         ("Method", method_text(meta)),
     ]
     code = f" (`--code {meta['code']}`)" if meta["code"] else " (working tree)"
-    busy = "".join(
-        f"\n\nBusiest processes at {when}: " + "; ".join(f"`{p}`" for p in meta[key])
-        for when, key in (("start", "busy_start"), ("end", "busy_end")) if meta.get(key))
     note = f"\n\n{meta['note']}" if meta.get("note") else ""
     preamble = (f"Commit `{meta['code_sha'][:12]}`{code}, {meta['time']}. Machine: "
                 f"{meta['load_start']['cpus']} CPUs, shared with other engineers.\n\n"
                 f"`uptime` at start: `{meta['load_start']['uptime']}`\n\n"
-                f"`uptime` at end: `{meta['load_end']['uptime']}`{busy}{note}\n")
+                f"`uptime` at end: `{meta['load_end']['uptime']}`{note}\n")
     write_report(out / "multidevice.md", "Multi-device builds", sections, preamble)
     write_json(out / "multidevice.json", {"meta": meta, "runs": runs, "verdicts": verdicts})
     if plot:
@@ -551,14 +538,16 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
 
 
 def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
+    """"Where the time goes": throughput, one large build, the noise, more devices."""
     cpus = int(meta["load_start"]["cpus"])
-    one = runs[BASELINE]
-    service = one["latency"]["unshared"]
-    shared1 = one["latency"]["shared"]
-    total1 = shared1["best_seconds"]
-    parts = []
+    parts = [throughput_analysis(runs, cpus), latency_analysis(runs),
+             noise_analysis(runs, cpus), scaling_analysis(runs)]
+    return "\n\n".join(parts) + "\n"
 
-    # Throughput: CPU per build against the cores there are.
+
+def throughput_analysis(runs: dict[str, dict[str, Any]], cpus: int) -> str:
+    """Throughput: CPU per build against the cores there are."""
+    one = runs[BASELINE]
     tp1, prof1 = one["throughput"], one["profile"]
     ceiling = cpus / tp1["cpu_per_build"]
     lines = [
@@ -609,9 +598,16 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         f"{THROUGHPUT_TARGET * tp1['builds_per_second']:.1f} builds/s, i.e. at most "
         f"{1000 * cpus / (THROUGHPUT_TARGET * tp1['builds_per_second']):.1f} ms of CPU per "
         f"build on {cpus} cores that nothing else uses.")
-    parts.append("\n\n".join(lines))
+    return "\n\n".join(lines)
 
-    # Latency: the policy, and what sharing would cost.
+
+def latency_analysis(runs: dict[str, dict[str, Any]]) -> str:
+    """One large build: the policy's, and what sharing it across devices would cost."""
+    one = runs[BASELINE]
+    service = one["latency"]["unshared"]
+    shared1 = one["latency"]["shared"]
+    total1 = shared1["best_seconds"]
+
     def phases(lat: dict[str, Any]) -> str:
         return (f"levels {_ms(lat['levels'])}, subtrees {_ms(lat['subtrees'])}, download "
                 f"{_ms(lat['download'])} ms")
@@ -619,7 +615,7 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
     phase_lines = "; ".join(
         f"{name} policy {phases(r['latency']['policy'])}" for name, r in runs.items()
         if "levels" in r["latency"]["policy"])
-    parts.append(
+    return (
         f"**One large build.** The policy builds {LATENCY_MESH} unshared on the device with "
         "the most compute — the parent device for 2 sub-devices, device 0 for 2 pthread "
         "devices (each already has every core) — which is the very build the 1-device "
@@ -645,13 +641,18 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         "faults and huge-page compaction on this loaded machine, i.e. at the process's "
         "memory state, not at the device).")
 
+
+def noise_analysis(runs: dict[str, dict[str, Any]], cpus: int) -> str:
+    """How far apart the samples of the same build are within the run."""
+    service = runs[BASELINE]["latency"]["unshared"]
+
     def spread(samples: list[float]) -> float:
         return max(samples) / min(samples)
 
     spreads = {name: spread(r["latency"]["policy"]["samples"]) for name, r in runs.items()}
     spreads["1-device service"] = spread(service["samples"])
     tp_spreads = {name: spread(r["throughput"]["round_seconds"]) for name, r in runs.items()}
-    parts.append(
+    return (
         "**Noise.** Slowest/fastest sample of the same build within this run: "
         + ", ".join(f"{name} {x:.2f}×" for name, x in spreads.items())
         + f" ({LATENCY_MESH}, policy); "
@@ -660,11 +661,17 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         f"spread are not significant; load averages above {cpus} on this {cpus}-core machine "
         "mean another process held a core for much of the run (see `uptime` above).")
 
+
+def scaling_analysis(runs: dict[str, dict[str, Any]]) -> str:
+    """More devices: Amdahl's law over the 1-device shared build's parts."""
+    service = runs[BASELINE]["latency"]["unshared"]
+    shared1 = runs[BASELINE]["latency"]["shared"]
+    total1 = shared1["best_seconds"]
     serial = shared1["top"] + shared1["stitch"]
     rest = total1 - serial - shared1["forests"]
     expect = ", ".join(
         f"{n} devices ≈ {_ms(serial + shared1['forests'] / n + rest)} ms" for n in (2, 4, 8))
-    parts.append(
+    return (
         "**More devices.** On CPU devices of one host the answer is the policy's: a large "
         "build runs on one device with all the cores, and more devices (sub-devices, pthread "
         "devices) change nothing; throughput gains at most what one device leaves idle "
@@ -678,7 +685,6 @@ def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         f"build ({_ms(service['best_seconds'])} ms) only once the forests' share outweighs "
         "the decomposition's cost. Small builds scale with devices that bring cores: each "
         "build stays on one device, so N such devices run N builds at once.")
-    return "\n\n".join(parts) + "\n"
 
 
 def method_text(meta: dict[str, Any]) -> str:
@@ -778,11 +784,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     meta: dict[str, Any] = {"code": args.code or "", "repeats": args.repeats,
                             "git": git_state(("service", "kernels")),
                             "time": time.strftime("%Y-%m-%d %H:%M:%S %z"),
-                            "load_start": machine_load(), "busy_start": busy_processes(),
+                            "load_start": machine_load(),
                             "note": args.note or ""}
     meta["code_sha"] = code_sha or meta["git"]["commit"]
     runs = measure(names, args.repeats, code_root)
-    meta["load_end"], meta["busy_end"] = machine_load(), busy_processes()
+    meta["load_end"] = machine_load()
     if set(names) != set(CONFIGS):
         print(json.dumps(runs, indent=1))
         return 0

@@ -57,6 +57,7 @@ from common import (
     git_state,
     machine_load,
     markdown_table,
+    portable_path,
     resolve_meshes,
     write_json,
     write_report,
@@ -671,13 +672,11 @@ def _sample_summary(samples: list[Sample]) -> dict[str, Any]:
     }
 
 
-def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]:
-    meta = data["meta"]
-    meshes = data["meshes"]
+def target_lines(data: dict[str, Any]) -> list[str]:
+    """One PASS / FAIL / N/A line per target: the overhead on the large meshes, the
+    8-client throughput."""
+    meta, meshes = data["meta"], data["meshes"]
     targets: list[str] = []
-    sections: list[tuple[str, str]] = []
-
-    # ---- targets
     large = [m for m in meshes if m["triangles"] >= LARGE_TRIANGLES]
     for mesh in large:
         for body in ("ply", "raw"):
@@ -704,9 +703,12 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
             f"({t['cpu']['client_cores']:.2f} cores), server {t['cpu']['server_cores']:.2f}")
     if not tp:
         targets.append("N/A   throughput target: no 8-client cache-off run of the PLY body")
-    sections.append(("Targets", "```\n" + "\n".join(targets) + "\n```"))
+    return targets
 
-    # ---- machine
+
+def machine_section(data: dict[str, Any]) -> str:
+    """The load at the start and end, the quiet wait, and the CPU of each phase."""
+    meta, meshes = data["meta"], data["meshes"]
     quiet = meta["quiet_wait"]
     lines = [
         f"* start: `{meta['load_start']['uptime']}`",
@@ -732,11 +734,13 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         rows.append([f"throughput: {t['label']}", f"{t['load1_before']:.2f} → "
                      f"{t['load1_after']:.2f}", f"{c['client_cores']:.2f}",
                      f"{c['server_cores']:.2f}", f"{c['others_cores']:.2f}"])
-    sections.append(("Machine load", "\n".join(lines) + "\n\n" + markdown_table(
+    return "\n".join(lines) + "\n\n" + markdown_table(
         ["phase", "1-min load", "bench process (clients + in-process) cores",
-         "server cores", "others cores"], rows)))
+         "server cores", "others cores"], rows)
 
-    # ---- latency
+
+def latency_section(meshes: list[dict[str, Any]]) -> str:
+    """Service against in-process, median / best, and the sizes on the wire."""
     rows = []
     for mesh in meshes:
         ip = mesh["inproc"]
@@ -772,45 +776,48 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         [[m["name"], f"{m['ply_bytes'] / 1e6:.2f} MB", f"{m['raw_bytes'] / 1e6:.2f} MB",
           f"{m['service']['ply']['response_bytes'] / 1e6:.2f} MB"]
          for m in meshes])
-    sections.append(("Latency: service vs in-process", body + "\nSizes on the wire:\n\n"
-                     + sizes))
+    return body + "\nSizes on the wire:\n\n" + sizes
 
-    # ---- breakdown
+
+def server_split(mesh: dict[str, Any], key: str) -> dict[str, float]:
+    """The server time of one request kind split into parse, build, host statistics,
+    encode + tree store and the rest (medians, seconds)."""
+    ip = mesh["inproc"]
+    s = mesh["service"][key]
+    phases = s.get("phases", {})
+    measured = all(n in phases for n in ("parse", "encode", "store"))
+    # The server's own phases where it reports them, else in-process estimates.
+    parse = (phases["parse"]["median"] if measured
+             else ip["parse_ply" if key == "ply" else "parse_raw"]["median"])
+    build = s["build_seconds"]["median"]
+    # The host statistics after the path the server takes (shared for large meshes);
+    # a streamed answer computes them during its download, outside the server time.
+    host = (0.0 if s.get("streamed") else
+            ip["shared_host_stats" if ip["shared_build"]["n"] else "host_stats"]["median"])
+    enc = (phases["encode"]["median"] + phases["store"]["median"] if measured
+           else ip["encode"]["median"] + ip["tree_store"]["median"])
+    server = s["server"]["median"]
+    return {"parse": parse, "build": build, "host": host, "encode": enc, "server": server,
+            "other": server - parse - build - host - enc}
+
+
+def breakdown_table(meshes: list[dict[str, Any]]) -> str:
+    """Where each request's time goes, client and server side (medians, ms)."""
     rows = []
-    step_rows: list[list[str]] = []
     for mesh in meshes:
         ip = mesh["inproc"]
         for key in ("ply", "raw"):
             s = mesh["service"][key]
-            phases = s.get("phases", {})
-            measured = all(n in phases for n in ("parse", "encode", "store"))
-            # The server's own phases where it reports them, else in-process estimates.
-            parse = (phases["parse"]["median"] if measured
-                     else ip["parse_ply" if key == "ply" else "parse_raw"]["median"])
-            build = s["build_seconds"]["median"]
-            # The host statistics after the path the server takes (shared for large meshes);
-            # a streamed answer computes them during its download, outside the server time.
-            host = (0.0 if s.get("streamed") else
-                    ip["shared_host_stats" if ip["shared_build"]["n"] else "host_stats"]["median"])
-            enc = (phases["encode"]["median"] + phases["store"]["median"] if measured
-                   else ip["encode"]["median"] + ip["tree_store"]["median"])
-            server = s["server"]["median"]
-            other = server - parse - build - host - enc
+            split = server_split(mesh, key)
             rows.append([
                 f"{mesh['name']} ({key})", _ms(s["total"]["median"]), _ms(s["prep"]["median"]),
-                _ms(s["upload_http"]["median"]), _ms(server), _ms(parse), _ms(build),
-                _ms(host), _ms(enc), _ms(other), _ms(s["download"]["median"]),
+                _ms(s["upload_http"]["median"]), _ms(split["server"]), _ms(split["parse"]),
+                _ms(split["build"]), _ms(split["host"]), _ms(split["encode"]),
+                _ms(split["other"]), _ms(s["download"]["median"]),
                 _ms(s["decode"]["median"]), _ms(ip["build"]["median"]),
                 _ms(ip["build_seconds"]["median"]),
             ])
-            steps = (s["prep"]["median"] + s["upload_http"]["median"] + parse + enc
-                     + s["download"]["median"] + s["decode"]["median"])
-            step_rows.append([
-                f"{mesh['name']} ({key})", _ms(ip["build"]["median"]), _ms(steps),
-                _pct(steps / ip["build"]["median"]),
-                _ms(s["total"]["median"] - ip["build"]["median"] - steps),
-            ])
-    body = (
+    return (
         "Medians in ms of the same requests as above. Measured on each request: client prep "
         "(`Client.build` called → request handed to httpx's transport: the file read or the "
         "array → bytes), **upload + HTTP** (handed over → response headers, minus the "
@@ -838,13 +845,34 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
                           "parse", "build (server)", "host stats*", "encode + tree store",
                           "queue + other", "download", "decode", "in-process build",
                           "in-process build_seconds"], rows))
-    body += (
+
+
+def added_steps_table(meshes: list[dict[str, Any]]) -> str:
+    """The steps a request adds to the build, whatever the load, against the build."""
+    step_rows: list[list[str]] = []
+    for mesh in meshes:
+        ip = mesh["inproc"]
+        for key in ("ply", "raw"):
+            s = mesh["service"][key]
+            split = server_split(mesh, key)
+            steps = (s["prep"]["median"] + s["upload_http"]["median"] + split["parse"]
+                     + split["encode"] + s["download"]["median"] + s["decode"]["median"])
+            step_rows.append([
+                f"{mesh['name']} ({key})", _ms(ip["build"]["median"]), _ms(steps),
+                _pct(steps / ip["build"]["median"]),
+                _ms(s["total"]["median"] - ip["build"]["median"] - steps),
+            ])
+    return (
         "\nThe steps a request adds whatever the load (client prep + upload + HTTP + parse* + "
         "encode + tree store* + download + decode), against the in-process build; the rest "
         "of the overhead is the server's build, host statistics and hand-offs running "
         "slower than in-process (contention on the 2 shared cores, queueing):\n\n"
         + markdown_table(["request", "in-process build", "added steps", "added / build",
                           "rest of the overhead"], step_rows))
+
+
+def cpu_table(meshes: list[dict[str, Any]]) -> str:
+    """CPU per request: the server's, the client's and the in-process build's."""
     cpu_rows = []
     for mesh in meshes:
         ip = mesh["inproc"]
@@ -856,7 +884,7 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
                 _ms(ip["build"]["median"]), _ms(ip["build_cpu"]["median"]),
                 _ms(s["server_cpu"]["median"] - ip["build_cpu"]["median"]),
             ])
-    body += (
+    return (
         "\nCPU per request (medians, ms; the server's threads from /proc/<pid>/task/*/schedstat, "
         "PoCL's included; this process from `time.process_time()`): the "
         "server process during the request, this process (the client) during it, and the "
@@ -864,6 +892,10 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         "the device's launches, or for a core the other jobs hold).\n\n" + markdown_table(
             ["request", "service latency", "server CPU", "client CPU", "in-process build",
              "in-process build CPU", "server CPU − build CPU"], cpu_rows))
+
+
+def phase_table(meshes: list[dict[str, Any]]) -> str:
+    """The server's own phases from ``Server-Timing``; empty if it reports none."""
     phase_rows = []
     for mesh in meshes:
         for key in ("ply", "raw"):
@@ -873,30 +905,44 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
                 phase_rows.append([f"{mesh['name']} ({key})", _ms(s["server"]["median"]),
                                    *(_ms(phases[n]["median"]) if n in phases else "-"
                                      for n in PHASES)])
-    if phase_rows:
-        body += (
-            "\nThe server's own phases (medians, ms), from its `Server-Timing` header: "
-            "**read** = the route's wait for the body (the upload; before the server time), "
-            "**parse** (+ validate), **cache** (keys and lookup; cache on only), **build** "
-            "(submit → result: queue wait + device build + float64 host statistics), of which "
-            "**device** = `build_seconds`, **encode** (statistics JSON + wire blob), "
-            "**store** (tree store), **answer** (the response object). The phases after read "
-            "add up to the server time.\n\n" + markdown_table(
-                ["request", "server", *PHASES], phase_rows))
+    if not phase_rows:
+        return ""
+    return (
+        "\nThe server's own phases (medians, ms), from its `Server-Timing` header: "
+        "**read** = the route's wait for the body (the upload; before the server time), "
+        "**parse** (+ validate), **cache** (keys and lookup; cache on only), **build** "
+        "(submit → result: queue wait + device build + float64 host statistics), of which "
+        "**device** = `build_seconds`, **encode** (statistics JSON + wire blob), "
+        "**store** (tree store), **answer** (the response object). The phases after read "
+        "add up to the server time.\n\n" + markdown_table(
+            ["request", "server", *PHASES], phase_rows))
+
+
+def shared_path_table(meshes: list[dict[str, Any]]) -> str:
+    """In-process timings of the scheduler's shared path; empty if no mesh took it."""
     shared_rows = [[m["name"], _ms(m["inproc"]["build"]["median"]),
                     _ms(m["inproc"]["build_seconds"]["median"]),
                     _ms(m["inproc"]["shared_build"]["median"]),
                     _ms(m["inproc"]["shared_build_seconds"]["median"])]
                    for m in meshes if m["inproc"]["shared_build"]["n"]]
-    if shared_rows:
-        body += ("\nLarge meshes take the scheduler's shared path in the service "
-                 "(`engine.build(..., devices=[device])`, a pool of one); the same two calls "
-                 "in-process (medians, ms):\n\n" + markdown_table(
-                     ["mesh", "engine.build wall", "its build_seconds",
-                      "engine.build(devices=[d]) wall", "its build_seconds"], shared_rows))
-    sections.append(("Where the overhead goes", body))
+    if not shared_rows:
+        return ""
+    return ("\nLarge meshes take the scheduler's shared path in the service "
+            "(`engine.build(..., devices=[device])`, a pool of one); the same two calls "
+            "in-process (medians, ms):\n\n" + markdown_table(
+                ["mesh", "engine.build wall", "its build_seconds",
+                 "engine.build(devices=[d]) wall", "its build_seconds"], shared_rows))
 
-    # ---- throughput
+
+def overhead_section(meshes: list[dict[str, Any]]) -> str:
+    """Where the overhead goes: the breakdown and the tables that explain it."""
+    return (breakdown_table(meshes) + added_steps_table(meshes) + cpu_table(meshes)
+            + phase_table(meshes) + shared_path_table(meshes))
+
+
+def throughput_section(data: dict[str, Any]) -> str:
+    """Builds per second from concurrent clients, cache off and (labelled) on."""
+    meta = data["meta"]
     rows = []
     for t in data["throughput"]:
         cache = ", ".join(f"{k}: {v}" for k, v in sorted(t["cache"].items()))
@@ -909,7 +955,7 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
             f"{t['cpu']['client_cores']:.2f}", f"{t['cpu']['server_cores']:.2f}",
             f"{t['cpu']['others_cores']:.2f}", cache or "-",
         ])
-    body = (
+    return (
         f"Each client is a thread with its own `Client` (no retries: a 503 would count as an "
         f"error), building the same mesh back to back, for at most {meta['duration']:g} s or "
         f"{meta['max_requests']} requests. **The load generator runs on the same "
@@ -925,31 +971,38 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
             ["run", "cache", "devices", "clients", "builds/s", "requests", "errors",
              "latency ms median / p90 / p99", "client cores", "server cores", "others cores",
              "X-Clbvh-Cache"], rows))
-    sections.append(("Throughput", body))
 
-    # ---- cached latency
-    if any(m.get("cached") for m in meshes):
-        rows = []
-        for m in meshes:
-            for key in ("ply", "raw"):
-                c = m["cached"].get(key)
-                if not c:
-                    continue
-                rows.append([f"{m['name']} ({key})", str(c["total"]["n"]),
-                             f"{_ms(c['total']['median'])} / {_ms(c['total']['best'])}",
-                             _ms(c["server"]["median"]), _ms(c["upload_http"]["median"]),
-                             _ms(c["download"]["median"]), _ms(c["decode"]["median"]),
-                             ", ".join(c["cache"])])
-        sections.append(("Cache enabled: latency of repeated identical requests", (
-            "Labelled separately: with the response cache on (`CLBVH_CACHE_BYTES="
-            f"{CACHE_ON_BYTES}`), the same request repeated after the miss that filled it. "
-            "No build runs; these are not build latencies. Medians in ms.\n\n"
-            + markdown_table(["request", "N", "total median / best", "server",
-                              "upload + HTTP", "download", "decode", "X-Clbvh-Cache"], rows))))
 
+def cached_section(meshes: list[dict[str, Any]]) -> str | None:
+    """Latency of repeated identical requests with the cache on; None without such runs."""
+    if not any(m.get("cached") for m in meshes):
+        return None
+    rows = []
+    for m in meshes:
+        for key in ("ply", "raw"):
+            c = m["cached"].get(key)
+            if not c:
+                continue
+            rows.append([f"{m['name']} ({key})", str(c["total"]["n"]),
+                         f"{_ms(c['total']['median'])} / {_ms(c['total']['best'])}",
+                         _ms(c["server"]["median"]), _ms(c["upload_http"]["median"]),
+                         _ms(c["download"]["median"]), _ms(c["decode"]["median"]),
+                         ", ".join(c["cache"])])
+    return (
+        "Labelled separately: with the response cache on (`CLBVH_CACHE_BYTES="
+        f"{CACHE_ON_BYTES}`), the same request repeated after the miss that filled it. "
+        "No build runs; these are not build latencies. Medians in ms.\n\n"
+        + markdown_table(["request", "N", "total median / best", "server",
+                          "upload + HTTP", "download", "decode", "X-Clbvh-Cache"], rows))
+
+
+def notes_text(meta: dict[str, Any]) -> str:
     notes = list(meta["notes"])
-    sections.append(("Notes", "\n".join(f"* {n}" for n in notes) if notes else "none"))
+    return "\n".join(f"* {n}" for n in notes) if notes else "none"
 
+
+def preamble(meta: dict[str, Any], meshes: list[dict[str, Any]]) -> str:
+    """The command, the code, the server, its timing headers and the corpus."""
     preamble_lines = [
         f"Generated by `{meta['command']}` on {meta['time']}"
         + (" — **QUICK RUN** (development settings, not the committed results)"
@@ -969,7 +1022,25 @@ def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]
         + "), `X-Clbvh-Cache`",
         f"* corpus: `{meta['corpus']}`",
     ]
-    return "\n".join(preamble_lines), sections, targets
+    return "\n".join(preamble_lines)
+
+
+def render(data: dict[str, Any]) -> tuple[str, list[tuple[str, str]], list[str]]:
+    """The report of a run (the saved JSON): (preamble, sections, target lines)."""
+    meta, meshes = data["meta"], data["meshes"]
+    targets = target_lines(data)
+    sections = [
+        ("Targets", "```\n" + "\n".join(targets) + "\n```"),
+        ("Machine load", machine_section(data)),
+        ("Latency: service vs in-process", latency_section(meshes)),
+        ("Where the overhead goes", overhead_section(meshes)),
+        ("Throughput", throughput_section(data)),
+    ]
+    cached = cached_section(meshes)
+    if cached is not None:
+        sections.append(("Cache enabled: latency of repeated identical requests", cached))
+    sections.append(("Notes", notes_text(meta)))
+    return preamble(meta, meshes), sections, targets
 
 
 # --------------------------------------------------------------------------- main
@@ -999,7 +1070,7 @@ def _versions() -> dict[str, str]:
     return versions
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--meshes", default=DEFAULT_MESHES,
                         help=f"comma-separated corpus names or paths (default {DEFAULT_MESHES})")
@@ -1032,25 +1103,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rerender", type=Path, metavar="JSON",
                         help="only rewrite the .md next to JSON from it (no measurement)")
     args = parser.parse_args(argv)
-    if args.rerender:
-        import json
-
-        data = json.loads(args.rerender.read_text(encoding="utf-8"))
-        preamble, sections, targets = render(data)
-        report = write_report(args.rerender.with_suffix(".md"), "clbvh service benchmark",
-                              sections, preamble + "\n\n(Report re-rendered from "
-                              f"`{args.rerender.name}` on {time.strftime('%Y-%m-%d %H:%M %Z')}.)")
-        print("\n".join(targets))
-        print(f"wrote {report}")
-        return 0
     if args.quick:
         if args.meshes == DEFAULT_MESHES:
             args.meshes = "suzanne,bunny"
         args.repeats, args.repeats_large = 2, 1
         args.duration, args.wait_quiet = 3.0, 0.0
-    out = args.out or (Path(tempfile.gettempdir()) / "clbvh-bench-quick" if args.quick
-                       else REPO / "bench" / "results")
+    return args
 
+
+def rerender(source: Path) -> int:
+    """Rewrite the report next to a saved ``service.json``, measuring nothing."""
+    import json
+
+    data = json.loads(source.read_text(encoding="utf-8"))
+    preamble_text, sections, targets = render(data)
+    report = write_report(source.with_suffix(".md"), "clbvh service benchmark",
+                          sections, preamble_text + "\n\n(Report re-rendered from "
+                          f"`{source.name}` on {time.strftime('%Y-%m-%d %H:%M %Z')}.)")
+    print("\n".join(targets))
+    print(f"wrote {report}")
+    return 0
+
+
+def stop_servers_on_exit() -> None:
+    """Stop every server this process started, on exit, SIGTERM or SIGHUP."""
     atexit.register(_stop_all)
 
     def on_signal(signum: int, frame: object) -> None:
@@ -1059,40 +1135,47 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGHUP, on_signal)
 
-    notes: list[str] = []
-    code_root: Path | None = None
-    if args.code:
-        code_root, sha = code_snapshot(args.code)
+
+def code_under_test(code: str | None) -> tuple[Path | None, str]:
+    """(the snapshot folder to import clbvh from, or None for the working tree; how the
+    report names the code)."""
+    if code:
+        code_root, sha = code_snapshot(code)
         sys.path.insert(0, str(code_root))
-        code_description = (f"commit `{sha[:12]}` (`--code {args.code}`, extracted with git "
-                            "archive, in this process and the server; the working tree's "
-                            "uncommitted edits are not in it)")
-    else:
-        state = git_state(["service", "client", "kernels"])
-        code_description = (f"working tree at `{state['commit'][:12]}`"
-                            + (f" with {len(state['changed'])} uncommitted changes in "
-                               "service/ client/ kernels/" if state["changed"] else ""))
-    paths = resolve_meshes(args.meshes)
-    throughput_path = resolve_meshes(args.throughput_mesh)[0]
+        return code_root, (f"commit `{sha[:12]}` (`--code {code}`, extracted with git "
+                           "archive, in this process and the server; the working tree's "
+                           "uncommitted edits are not in it)")
+    state = git_state(["service", "client", "kernels"])
+    return None, (f"working tree at `{state['commit'][:12]}`"
+                  + (f" with {len(state['changed'])} uncommitted changes in "
+                     "service/ client/ kernels/" if state["changed"] else ""))
 
-    versions = _versions()  # before the servers start: what they run on
-    print(f"uptime: {machine_load()['uptime']}", flush=True)
-    quiet = wait_for_quiet(args.wait_quiet, args.quiet_load, args.quiet_cores)
-    load_start = machine_load()
-    print(f"start: {load_start['uptime']}", flush=True)
 
+def import_clbvh(code_root: Path | None) -> None:
+    """Import clbvh now (after ``--code``'s path is set) and check it came from there."""
     import clbvh.service
 
     if code_root is not None and not str(Path(clbvh.service.__file__)).startswith(str(code_root)):
         raise RuntimeError(f"clbvh imported from {clbvh.service.__file__}, not the snapshot")
     from clbvh.client.wire import triangles_to_bytes  # noqa: F401
-    from clbvh.service.engine.device import select_devices
-    from clbvh.service.engine.options import BuildOptions
+
+
+@dataclass
+class Measured:
+    """What the servers measured: per-mesh latency runs, their CPU, the throughput runs."""
+
+    runs: list[MeshRun]
+    cpu: dict[str, dict[str, float]]
+    throughput: list[dict[str, Any]]
+
+
+def measure_servers(args: argparse.Namespace, code_root: Path | None, paths: list[Path],
+                    throughput_path: Path, options: Any, device: Any,
+                    log_dir: Path) -> Measured:
+    """Latency and throughput with the cache off, then (labelled) with it on, then the
+    extra device configuration; each server is stopped before the next starts."""
     from clbvh.service.input.meshio import load_triangles
 
-    options = BuildOptions()
-    device = select_devices(args.devices)[0]
-    log_dir = Path(tempfile.mkdtemp(prefix="clbvh-bench-service-"))
     throughput: list[dict[str, Any]] = []
     tp_triangles = np.ascontiguousarray(load_triangles(throughput_path).array, dtype="<f4")
 
@@ -1138,9 +1221,14 @@ def main(argv: list[str] | None = None) -> int:
                         [("ply", throughput_path, args.clients)])
     finally:
         _stop_all()
+    return Measured(runs, cpu, throughput)
 
+
+def summarise_meshes(measured: Measured, notes: list[str]) -> list[dict[str, Any]]:
+    """Each mesh's summaries (in-process, service, cached) and overheads; the runs' notes
+    are added to ``notes``."""
     meshes: list[dict[str, Any]] = []
-    for run in runs:
+    for run in measured.runs:
         notes.extend(run.notes)
         inproc = {k: _summary(v) for k, v in run.inproc.items()}
         service = {k: _sample_summary(v) for k, v in run.service.items()}
@@ -1152,12 +1240,43 @@ def main(argv: list[str] | None = None) -> int:
                 "best": (s["total"]["best"] - ref["best"]) / ref["best"],
             }
         meshes.append({
-            "name": run.name, "path": run.path, "triangles": run.triangles,
+            "name": run.name, "path": portable_path(run.path), "triangles": run.triangles,
             "ply_bytes": run.ply_bytes, "raw_bytes": run.raw_bytes,
             "inproc": inproc, "inproc_samples": run.inproc, "service": service,
-            "overhead": overhead, "cpu": cpu[run.name],
+            "overhead": overhead, "cpu": measured.cpu[run.name],
             "cached": {k: _sample_summary(v) for k, v in run.cached.items()},
         })
+    return meshes
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.rerender:
+        return rerender(args.rerender)
+    out = args.out or (Path(tempfile.gettempdir()) / "clbvh-bench-quick" if args.quick
+                       else REPO / "bench" / "results")
+    stop_servers_on_exit()
+    code_root, code_description = code_under_test(args.code)
+    paths = resolve_meshes(args.meshes)
+    throughput_path = resolve_meshes(args.throughput_mesh)[0]
+
+    versions = _versions()  # before the servers start: what they run on
+    print(f"uptime: {machine_load()['uptime']}", flush=True)
+    quiet = wait_for_quiet(args.wait_quiet, args.quiet_load, args.quiet_cores)
+    load_start = machine_load()
+    print(f"start: {load_start['uptime']}", flush=True)
+
+    import_clbvh(code_root)
+    from clbvh.service.engine.device import select_devices
+    from clbvh.service.engine.options import BuildOptions
+
+    options = BuildOptions()
+    device = select_devices(args.devices)[0]
+    log_dir = Path(tempfile.mkdtemp(prefix="clbvh-bench-service-"))
+    measured = measure_servers(args, code_root, paths, throughput_path, options, device,
+                               log_dir)
+    notes: list[str] = []
+    meshes = summarise_meshes(measured, notes)
     load_end = machine_load()
     command = "python bench/bench_service.py" + ("" if not argv and len(sys.argv) < 2
                                                  else " " + " ".join(argv or sys.argv[1:]))
@@ -1166,15 +1285,17 @@ def main(argv: list[str] | None = None) -> int:
         "code_description": code_description, "git": git_state(["service", "client",
                                                                  "kernels", "bench"]),
         "devices_spec": args.devices, "device": device.name, "versions": versions,
-        "corpus": corpus_dir(), "cpus": os.cpu_count(), "duration": args.duration,
-        "max_requests": args.max_requests, "options": asdict(options),
-        "quiet_wait": quiet, "load_start": load_start, "load_end": load_end, "notes": notes,
+        "corpus": portable_path(corpus_dir()), "cpus": os.cpu_count(),
+        "duration": args.duration, "max_requests": args.max_requests,
+        "options": asdict(options), "quiet_wait": quiet, "load_start": load_start,
+        "load_end": load_end, "notes": notes,
     }
-    data = {"meta": meta, "meshes": meshes, "throughput": throughput}
-    preamble, sections, targets = render(data)
+    data = {"meta": meta, "meshes": meshes, "throughput": measured.throughput}
+    preamble_text, sections, targets = render(data)
     data["targets"] = targets
     write_json(out / "service.json", data)
-    report = write_report(out / "service.md", "clbvh service benchmark", sections, preamble)
+    report = write_report(out / "service.md", "clbvh service benchmark", sections,
+                          preamble_text)
     print("\n".join(targets))
     print(f"wrote {report} and {out / 'service.json'}")
     import shutil

@@ -8,7 +8,13 @@
 * Timing: :func:`best_of` (warm-up runs, then the best of N) and :class:`Timing`, which also
   collects samples taken elsewhere (e.g. interleaved rounds) with :meth:`Timing.add`.
 * Output: :func:`markdown_table`, :func:`write_report` (a Markdown file of sections),
-  :func:`write_json` (numpy-safe), :func:`machine_load`, :func:`git_state`.
+  :func:`write_json` (numpy-safe), :func:`write_text`, :func:`machine_load` (load averages,
+  no process lists), :func:`git_state`.
+* Portable names: reports are committed, so they name no machine's folders.
+  :func:`portable_path` gives a path relative to the repository (``../shared/meshes``), a
+  code snapshot's file as ``<commit>:<path in the tree>``, anything else in the temp or
+  home folder as ``$TMPDIR/...`` or ``~/...``; every writer above passes its text through
+  :func:`portable_text`, which does that to each absolute path in it.
 * Code under test: :func:`code_snapshot` extracts ``service/``, ``client/`` and
   ``kernels/`` of a git revision as a ``clbvh`` package in a temp folder; put that folder
   first on ``sys.path`` *before* importing ``clbvh`` to benchmark committed code while
@@ -26,6 +32,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import tarfile
@@ -121,6 +128,64 @@ def load_mesh(path: Path) -> Mesh:
                 faces=np.ascontiguousarray(mesh.faces, dtype=np.uint32))
 
 
+# --------------------------------------------------------------------------- portable names
+
+#: ``code_snapshot``'s folder: ``clbvh-<commit>-<random>/clbvh/<path in the tree>``.
+_SNAPSHOT = re.compile(r"clbvh-(?P<sha>[0-9a-f]{8,40})-[^/]+(?:/clbvh)?(?:/(?P<rest>.*))?")
+#: An absolute path inside text: a slash not preceded by a name character, a dot or a slash
+#: (so not ``a/b``, ``../x`` nor the ``//`` of a URL), then one or more path components.
+_ABSOLUTE = re.compile(r"(?<![\w.~$/-])(?:/[\w.+@%=-]+)+/?")
+
+
+def _under(path: Path, folder: Path) -> str | None:
+    """``path`` relative to ``folder`` as a POSIX string (``""`` for the folder itself),
+    or None when it is not inside it."""
+    try:
+        inside = path.relative_to(folder).as_posix()
+    except ValueError:
+        return None
+    return "" if inside == "." else inside
+
+
+def portable_path(path: Path | str) -> str:
+    """How a committed report names ``path``: the same text on every machine.
+
+    Relative paths stay as given. Inside the repository or its parent folder: relative to
+    the repository (``service/engine/builder.py``, ``../shared/meshes/bunny.ply``). A file of
+    a :func:`code_snapshot`: ``<commit>:<path in the tree>``. Elsewhere in the temp or home
+    folder: ``$TMPDIR/...`` or ``~/...``. Any other absolute path (``/proc``) stays.
+    """
+    text = os.fspath(path)
+    if not os.path.isabs(text):
+        return Path(text).as_posix()
+    target = Path(os.path.normpath(text))
+    temp = Path(tempfile.gettempdir())
+    for folder in dict.fromkeys([temp, temp.resolve()]):
+        inside = _under(target, folder)
+        match = _SNAPSHOT.fullmatch(inside) if inside else None
+        if match:
+            return match["sha"] + (f":{match['rest']}" if match["rest"] else "")
+    near = REPO.parent if REPO.parent != Path(REPO.anchor) else REPO
+    if _under(target, REPO) is not None or _under(target, near) is not None:
+        return Path(os.path.relpath(target, REPO)).as_posix()
+    for folder, label in ((temp, "$TMPDIR"), (temp.resolve(), "$TMPDIR"), (Path.home(), "~")):
+        inside = _under(target, folder)
+        if inside is not None:
+            return f"{label}/{inside}" if inside else label
+    return text
+
+
+def portable_text(text: str) -> str:
+    """``text`` with every absolute path in it replaced by its :func:`portable_path`."""
+
+    def replace(match: re.Match[str]) -> str:
+        found = match[0]
+        name = portable_path(found)
+        return name + "/" if found.endswith("/") and not name.endswith("/") else name
+
+    return _ABSOLUTE.sub(replace, text)
+
+
 # --------------------------------------------------------------------------- timing
 
 
@@ -195,14 +260,20 @@ def write_report(path: Path | str, title: str, sections: Sequence[tuple[str, str
                  preamble: str = "") -> Path:
     """Write a Markdown report: ``# title``, ``preamble``, then ``## heading`` + body for
     each section. Creates the parent folder; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     parts = [f"# {title}\n"]
     if preamble:
         parts.append(preamble.rstrip() + "\n")
     for heading, body in sections:
         parts.append(f"## {heading}\n\n{body.rstrip()}\n")
-    path.write_text("\n".join(parts), encoding="utf-8")
+    return write_text(path, "\n".join(parts))
+
+
+def write_text(path: Path | str, text: str) -> Path:
+    """Write ``text`` (UTF-8) with its absolute paths made portable (:func:`portable_text`).
+    Creates the parent folder; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(portable_text(text), encoding="utf-8")
     return path
 
 
@@ -214,31 +285,31 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, Path):
-        return str(value)
+        return portable_path(value)
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 def write_json(path: Path | str, data: object) -> Path:
-    """Write ``data`` as indented JSON (numpy scalars/arrays and paths allowed; NaN as null)."""
+    """Write ``data`` as indented JSON (numpy scalars/arrays and paths allowed; NaN as null;
+    absolute paths in strings made portable)."""
 
     def clean(value: Any) -> Any:
         if isinstance(value, float | np.floating) and not math.isfinite(float(value)):
             return None
+        if isinstance(value, str):
+            return portable_text(value)
         if isinstance(value, dict):
-            return {str(k): clean(v) for k, v in value.items()}
+            return {portable_text(str(k)): clean(v) for k, v in value.items()}
         if isinstance(value, list | tuple):
             return [clean(v) for v in value]
         return value
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(clean(data), indent=1, default=_json_default) + "\n",
-                    encoding="utf-8")
-    return path
+    return write_text(path, json.dumps(clean(data), indent=1, default=_json_default) + "\n")
 
 
 def machine_load() -> dict[str, object]:
-    """Load averages (1, 5, 15 min), the CPU count and the ``uptime`` line."""
+    """Load averages (1, 5, 15 min), the CPU count and the ``uptime`` line: how busy the
+    machine was, without naming what ran (reports list no processes)."""
     one, five, fifteen = os.getloadavg()
     try:
         uptime = subprocess.run(["uptime"], capture_output=True, text=True,
@@ -279,12 +350,13 @@ def code_argument(argv: Sequence[str]) -> str | None:
 
 def code_snapshot(rev: str) -> tuple[Path, str]:
     """Extract the ``clbvh`` packages of git revision ``rev`` into a temp folder (removed at
-    exit). Returns (folder to put first on ``sys.path``, full commit sha)."""
+    exit). Returns (folder to put first on ``sys.path``, full commit sha). The folder's name
+    carries the commit, so :func:`portable_path` names its files ``<commit>:<path>``."""
     sha = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", f"{rev}^{{commit}}"],
                          capture_output=True, text=True, check=True).stdout.strip()
     archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", sha,
                               "service", "client", "kernels"], capture_output=True, check=True)
-    root = Path(tempfile.mkdtemp(prefix=f"clbvh-{sha[:8]}-"))
+    root = Path(tempfile.mkdtemp(prefix=f"clbvh-{sha}-"))
     atexit.register(shutil.rmtree, root, ignore_errors=True)
     package = root / "clbvh"
     package.mkdir()
