@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -20,6 +21,9 @@ from clbvh.service.engine.builder import build_on_device
 from clbvh.service.engine.device import default_device
 from clbvh.service.engine.hostbuild import HOST_MAX_TRIANGLES, build_on_host
 from clbvh.service.engine.options import BuildOptions
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_text  # bench/ is on sys.path (above)
 
 SIZES = (1, 2, 4, 8, 12, 16, 24, 32, 48, 64, 128, 256)
 
@@ -62,7 +66,7 @@ def main() -> None:
               for n, dev, host in rows]
     lines += ["", f"Largest size where the host was faster: **{crossover}** triangles; "
               f"`HOST_MAX_TRIANGLES` = {HOST_MAX_TRIANGLES}.", ""]
-    (args.out / "host.md").write_text("\n".join(lines))
+    write_text(args.out / "host.md", "\n".join(lines))
     try:
         import matplotlib
 

@@ -42,7 +42,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import REPO, corpus_dir, load_mesh, markdown_table  # bench/ is on sys.path
+from common import (  # bench/ is on sys.path
+    REPO,
+    corpus_dir,
+    load_mesh,
+    markdown_table,
+    portable_path,
+    write_text,
+)
 
 #: Largest accepted relative difference of a device hit distance from the brute force's.
 T_RTOL = 1e-5
@@ -278,7 +285,7 @@ def stress_scenes(size: str = "test", *, corpus_mesh: str = "bunny.ply") -> list
     else:
         scenes.append(Scene("degenerate_icosphere", degenerate_third(icosphere(5), 7),
                             f"icosphere(5) with a third of its triangles degenerate "
-                            f"({corpus_mesh} not in {corpus_dir()})"))
+                            f"({corpus_mesh} not in {portable_path(corpus_dir())})"))
     return scenes
 
 
@@ -802,8 +809,7 @@ def replace_section(path: Path, name: str, body: str) -> None:
         text = head + block + rest.split(end, 1)[1]
     else:
         text = text.rstrip() + ("\n\n" if text else "") + block + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
+    write_text(path, text)
 
 
 def main(argv: list[str] | None = None) -> int:
