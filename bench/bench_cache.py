@@ -15,6 +15,7 @@ Target (issue "Skip what a scene doesn't need", item 5): for a repeated 1M-trian
 
     python bench/bench_cache.py [--mesh igea_loop1.ply] [--rounds 3] [--hits 5]
                                 [--code REV] [--out bench/results]
+    python bench/bench_cache.py --rerender bench/results/cache.json   # the .md only
 
 ``--code REV`` runs the server from a ``git archive`` of that revision (``PYTHONPATH``), so
 edits in progress in the shared working tree do not change a run.
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import json
 import os
 import socket
 import statistics
@@ -34,6 +36,7 @@ import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -118,11 +121,128 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--hits", type=int, default=5)
     parser.add_argument("--code", metavar="REV")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--rerender", type=Path, metavar="JSON",
+                        help="only rewrite the .md next to this cache.json (no measurement)")
     return parser.parse_args(argv)
+
+
+def measure_round(client: httpx.Client, index: int, body: bytes, raw: bytes, hits: int,
+                  hash_seconds: float, decode: Any) -> dict[str, Any]:
+    """One round under a fresh key: a miss, ``hits`` hits, then a hit by the triangle key."""
+    params = {"format": "ply", "c_trav": repr(0.5 + index * 2.0**-20)}
+    miss = post(client, body, params, "application/octet-stream")
+    stats = decode(miss.pop("content"))[1]
+    hit_records = []
+    for _ in range(hits):
+        hit = post(client, body, params, "application/octet-stream")
+        hit.pop("content")
+        hit_records.append(hit)
+    tri = post(client, raw, {"c_trav": params["c_trav"]}, RAW)
+    tri.pop("content")
+    ok = (miss["cache"] == "miss" and all(h["cache"] == "hit" for h in hit_records)
+          and all(h["sha"] == miss["sha"] for h in hit_records)
+          and tri["cache"] == "hit" and tri["sha"] == miss["sha"])
+    hit_server = statistics.median(h["server_seconds"] for h in hit_records)
+    record = {"params": params, "miss": miss, "hits": hit_records, "triangle_key_hit": tri,
+              "build_seconds": stats["build_seconds"], "consistent": ok,
+              "hit_server_median": hit_server,
+              "speedup": miss["server_seconds"] / hit_server,
+              "speedup_hashed_after": miss["server_seconds"] / (hit_server + hash_seconds)}
+    print(f"round {index}: miss {miss['server_seconds']:.3f} s (build "
+          f"{stats['build_seconds']:.3f} s), hit median {hit_server * 1e3:.2f} ms, "
+          f"x{record['speedup']:.0f}, triangle-key hit "
+          f"{tri['server_seconds'] * 1e3:.1f} ms, consistent={ok}", flush=True)
+    return record
+
+
+def target(meta: dict[str, Any], rounds: list[dict[str, Any]]) -> tuple[bool, str]:
+    """(passed, the PASS / FAIL line): the worst round's speedup against the target."""
+    speedups = [r["speedup"] for r in rounds]
+    worst = min(speedups)
+    consistent = all(r["consistent"] for r in rounds)
+    passed = worst >= TARGET and consistent
+    return passed, (f"{'PASS' if passed else 'FAIL'}  {meta['mesh']} repeated request: server "
+                    f"time >= {TARGET:g}x shorter than the first build's: worst round "
+                    f"x{worst:.0f} (median x{statistics.median(speedups):.0f}); identical "
+                    f"bytes on every hit: {consistent}")
+
+
+def rounds_table(rounds: list[dict[str, Any]]) -> str:
+    """Server (and client) time of the miss and the hits, per round."""
+    rows = []
+    for i, r in enumerate(rounds):
+        hits = r["hits"]
+        rows.append([i, f"{r['miss']['server_seconds']:.3f}", f"{r['build_seconds']:.3f}",
+                     f"{r['hit_server_median'] * 1e3:.2f}",
+                     f"{min(h['server_seconds'] for h in hits) * 1e3:.2f} – "
+                     f"{max(h['server_seconds'] for h in hits) * 1e3:.2f}",
+                     f"**{r['speedup']:.0f}×**",
+                     f"{r['speedup_hashed_after']:.0f}×",
+                     f"{r['triangle_key_hit']['server_seconds'] * 1e3:.1f}",
+                     f"{r['miss']['wall_seconds']:.3f}",
+                     f"{statistics.median(h['wall_seconds'] for h in hits):.3f}"])
+    return markdown_table(
+        ["round", "miss: server s", "of which build_seconds", "hit: server ms (median)",
+         "hit: server ms (range)", "speedup", "speedup if the body were hashed after it "
+         "arrived", "triangle-key hit: server ms",
+         "miss: client wall s", "hit: client wall s (median)"], rows)
+
+
+def preamble(meta: dict[str, Any], rounds: list[dict[str, Any]]) -> str:
+    """The command, the code, the mesh, the method and the load."""
+    load = meta["load_start"], meta["load_end"]
+    code = "the working tree" if meta["code"] == "working tree" else meta["code"]
+    return (
+        f"Generated by `{meta.get('command', 'python bench/bench_cache.py')}`"
+        f" on {meta.get('time', '(time not recorded)')}.\n\n"
+        f"* code: {code} (HEAD {meta['git']['commit'][:12]})\n"
+        f"* mesh: `{meta['mesh']}`, {meta['triangles']:,} triangles; body: the PLY file, "
+        f"{meta['body_bytes']:,} bytes (`?format=ply`); answer: the wire blob, "
+        f"{rounds[0]['miss']['bytes']:,} bytes\n"
+        f"* {meta['rounds']} rounds; in each a fresh cache key (`c_trav` + r·2⁻²⁰), one miss, "
+        f"then {meta['hits']} hits, then the same mesh as raw triangles "
+        f"({meta['raw_bytes']:,} bytes)\n"
+        f"* server time = `X-Clbvh-Server-Seconds`: complete body → response ready "
+        f"(the upload and the download of the blob are outside it; they are in the client "
+        f"wall times)\n"
+        f"* load: start `{load[0]['uptime']}`, end `{load[1]['uptime']}` (2 CPUs, shared)\n")
+
+
+def notes(hash_seconds: float) -> str:
+    return (
+        f"* A hit costs the last chunk's hash update, one dictionary look-up and the response "
+        f"object: the body key is hashed while the body streams in (blake2b of this body "
+        f"takes {hash_seconds * 1e3:.0f} ms on one core here, spread over the upload). The "
+        "column \"if the body were hashed after it arrived\" adds that time to the hit: the "
+        "target holds without the overlap too.\n"
+        "* The triangle-key hit (another encoding of the same mesh) parses and validates the "
+        "raw body and reuses its digest (a raw body's bytes are the triangles), so it costs "
+        "validation, not a build.\n"
+        "* A miss is parse (trimesh PLY) + build + the float64 statistics + encoding the blob "
+        "(encoded even for statistics-only answers while the cache is on, so that a later "
+        "blob request is a hit).\n"
+        "* Every hit returned the miss's bytes (compared by blake2b of the whole blob).\n")
+
+
+def write_outputs(out: Path, meta: dict[str, Any], rounds: list[dict[str, Any]]) -> bool:
+    """Write cache.md from a run's record; True if the target passed."""
+    passed, target_line = target(meta, rounds)
+    print(target_line)
+    write_report(out / "cache.md", "clbvh response cache benchmark",
+                 [("Target", f"```\n{target_line}\n```"),
+                  ("Server time per request", rounds_table(rounds)),
+                  ("Notes", notes(meta["blake2b_body_seconds"])),
+                  ("Cache metrics after the run", "```\n" + "\n".join(meta["metrics"]) +
+                   "\n```")], preamble(meta, rounds))
+    print(f"wrote {out / 'cache.md'}")
+    return passed
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.rerender:
+        saved = json.loads(args.rerender.read_text(encoding="utf-8"))
+        return 0 if write_outputs(args.rerender.parent, saved["meta"], saved["rounds"]) else 1
     code_root, code_sha = code_snapshot(args.code) if args.code else (None, None)
     if code_root is not None:
         sys.path.insert(0, str(code_root))
@@ -138,106 +258,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     meta = {"mesh": path.name, "triangles": mesh.triangle_count, "body_bytes": len(body),
             "raw_bytes": len(raw), "rounds": args.rounds, "hits": args.hits,
             "git": git_state(["service", "kernels", "client"]), "code": code_sha or "working tree",
+            "command": "python bench/bench_cache.py" + (f" --code {args.code}" if args.code
+                                                        else ""),
             "load_start": machine_load(), "blake2b_body_seconds": hash_seconds}
     print(f"bench_cache: {path.name}, {mesh.triangle_count:,} triangles, body {len(body):,} B;"
           f" load {meta['load_start']['uptime']}", flush=True)
 
-    rounds = []
     with tempfile.TemporaryDirectory() as folder, serve(code_root, Path(folder) / "serve.log") \
             as url, httpx.Client(base_url=url, timeout=600) as client:
-        for r in range(args.rounds):
-            params = {"format": "ply", "c_trav": repr(0.5 + r * 2.0**-20)}
-            miss = post(client, body, params, "application/octet-stream")
-            stats = decode(miss.pop("content"))[1]
-            hits = []
-            for _ in range(args.hits):
-                hit = post(client, body, params, "application/octet-stream")
-                hit.pop("content")
-                hits.append(hit)
-            tri = post(client, raw, {"c_trav": params["c_trav"]}, RAW)
-            tri.pop("content")
-            ok = (miss["cache"] == "miss" and all(h["cache"] == "hit" for h in hits)
-                  and all(h["sha"] == miss["sha"] for h in hits)
-                  and tri["cache"] == "hit" and tri["sha"] == miss["sha"])
-            hit_server = statistics.median(h["server_seconds"] for h in hits)
-            record = {"params": params, "miss": miss, "hits": hits, "triangle_key_hit": tri,
-                      "build_seconds": stats["build_seconds"], "consistent": ok,
-                      "hit_server_median": hit_server,
-                      "speedup": miss["server_seconds"] / hit_server,
-                      "speedup_hashed_after": miss["server_seconds"] / (hit_server
-                                                                        + hash_seconds)}
-            rounds.append(record)
-            print(f"round {r}: miss {miss['server_seconds']:.3f} s (build "
-                  f"{stats['build_seconds']:.3f} s), hit median {hit_server * 1e3:.2f} ms, "
-                  f"x{record['speedup']:.0f}, triangle-key hit "
-                  f"{tri['server_seconds'] * 1e3:.1f} ms, consistent={ok}", flush=True)
+        rounds = [measure_round(client, r, body, raw, args.hits, hash_seconds, decode)
+                  for r in range(args.rounds)]
         metrics = client.get("/metrics").text
     meta["load_end"] = machine_load()
+    meta["time"] = time.strftime("%Y-%m-%d %H:%M %Z")
     meta["metrics"] = [line for line in metrics.splitlines()
                        if line.startswith("clbvh_cache") and not line.startswith("#")]
-
-    speedups = [r["speedup"] for r in rounds]
-    worst = min(speedups)
-    consistent = all(r["consistent"] for r in rounds)
-    verdict = "PASS" if worst >= TARGET and consistent else "FAIL"
-    target_line = (f"{verdict}  {path.name} repeated request: server time >= {TARGET:g}x "
-                   f"shorter than the first build's: worst round x{worst:.0f} (median "
-                   f"x{statistics.median(speedups):.0f}); identical bytes on every hit: "
-                   f"{consistent}")
-    print(target_line)
-
-    rows = []
-    for i, r in enumerate(rounds):
-        hits = r["hits"]
-        rows.append([i, f"{r['miss']['server_seconds']:.3f}", f"{r['build_seconds']:.3f}",
-                     f"{r['hit_server_median'] * 1e3:.2f}",
-                     f"{min(h['server_seconds'] for h in hits) * 1e3:.2f} – "
-                     f"{max(h['server_seconds'] for h in hits) * 1e3:.2f}",
-                     f"**{r['speedup']:.0f}×**",
-                     f"{r['speedup_hashed_after']:.0f}×",
-                     f"{r['triangle_key_hit']['server_seconds'] * 1e3:.1f}",
-                     f"{r['miss']['wall_seconds']:.3f}",
-                     f"{statistics.median(h['wall_seconds'] for h in hits):.3f}"])
-    table = markdown_table(
-        ["round", "miss: server s", "of which build_seconds", "hit: server ms (median)",
-         "hit: server ms (range)", "speedup", "speedup if the body were hashed after it "
-         "arrived", "triangle-key hit: server ms",
-         "miss: client wall s", "hit: client wall s (median)"], rows)
-    load = meta["load_start"], meta["load_end"]
-    preamble = (
-        f"Generated by `python bench/bench_cache.py{' --code ' + args.code if args.code else ''}`"
-        f" on {time.strftime('%Y-%m-%d %H:%M %Z')}.\n\n"
-        f"* code: {code_sha or 'the working tree'} (HEAD {meta['git']['commit'][:12]})\n"
-        f"* mesh: `{path.name}`, {mesh.triangle_count:,} triangles; body: the PLY file, "
-        f"{len(body):,} bytes (`?format=ply`); answer: the wire blob, "
-        f"{rounds[0]['miss']['bytes']:,} bytes\n"
-        f"* {args.rounds} rounds; in each a fresh cache key (`c_trav` + r·2⁻²⁰), one miss, then "
-        f"{args.hits} hits, then the same mesh as raw triangles ({len(raw):,} bytes)\n"
-        f"* server time = `X-Clbvh-Server-Seconds`: complete body → response ready "
-        f"(the upload and the download of the blob are outside it; they are in the client "
-        f"wall times)\n"
-        f"* load: start `{load[0]['uptime']}`, end `{load[1]['uptime']}` (2 CPUs, shared)\n")
-    notes = (
-        f"* A hit costs the last chunk's hash update, one dictionary look-up and the response "
-        f"object: the body key is hashed while the body streams in (blake2b of this body "
-        f"takes {hash_seconds * 1e3:.0f} ms on one core here, spread over the upload). The "
-        "column \"if the body were hashed after it arrived\" adds that time to the hit: the "
-        "target holds without the overlap too.\n"
-        "* The triangle-key hit (another encoding of the same mesh) parses and validates the "
-        "raw body and reuses its digest (a raw body's bytes are the triangles), so it costs "
-        "validation, not a build.\n"
-        "* A miss is parse (trimesh PLY) + build + the float64 statistics + encoding the blob "
-        "(encoded even for statistics-only answers while the cache is on, so that a later "
-        "blob request is a hit).\n"
-        "* Every hit returned the miss's bytes (compared by blake2b of the whole blob).\n")
-    write_report(args.out / "cache.md", "clbvh response cache benchmark",
-                 [("Target", f"```\n{target_line}\n```"), ("Server time per request", table),
-                  ("Notes", notes),
-                  ("Cache metrics after the run", "```\n" + "\n".join(meta["metrics"]) +
-                   "\n```")], preamble)
     write_json(args.out / "cache.json", {"meta": meta, "rounds": rounds})
-    print(f"wrote {args.out / 'cache.md'}")
-    return 0 if verdict == "PASS" else 1
+    return 0 if write_outputs(args.out, meta, rounds) else 1
 
 
 if __name__ == "__main__":

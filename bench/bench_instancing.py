@@ -247,10 +247,16 @@ def _mb(value: float) -> str:
     return f"{value / 2**20:,.1f}"
 
 
-def render(data: dict[str, Any]) -> str:
+def _by_mode(data: dict[str, Any]) -> tuple[dict[tuple[str, str], dict[str, Any]], list[str]]:
+    """The runs by (mesh, mode), and the meshes in run order."""
     runs = data["runs"]
-    by = {(r["mesh"], r["mode"]): r for r in runs}
-    meshes = list(dict.fromkeys(r["mesh"] for r in runs))
+    return ({(r["mesh"], r["mode"]): r for r in runs},
+            list(dict.fromkeys(r["mesh"] for r in runs)))
+
+
+def results_table(data: dict[str, Any]) -> str:
+    """Per mesh and mode: sizes, times, memory and SAH cost."""
+    by, meshes = _by_mode(data)
     rows = []
     for name in meshes:
         for mode in ("flattened", "instanced"):
@@ -264,10 +270,15 @@ def render(data: dict[str, Any]) -> str:
                          f"{r['rss_peak_mb']:,.0f}",
                          f"{r['rss_peak_mb'] - r['rss_base_mb']:,.0f}",
                          f"{r['sah_cost']:.2f}"])
-    table = markdown_table(
+    return markdown_table(
         ["mesh", "mode", "triangles (flattened)", "triangles stored", "nodes", "prepare s",
          "build s (device)", "build s (wall)", "blob MiB", "arrays MiB", "peak RSS MiB",
          "RSS over base MiB", "SAH cost"], rows, align="ll" + "r" * 11)
+
+
+def ray_table(data: dict[str, Any]) -> str:
+    """Per mesh and mode: the rays' hits and traversal work, and the agreement of modes."""
+    by, meshes = _by_mode(data)
     ray_rows = []
     for name in meshes:
         for mode in ("flattened", "instanced"):
@@ -279,10 +290,15 @@ def render(data: dict[str, Any]) -> str:
             ray_rows.append([name, mode, f"{r['ray_hits']:,} / {r['rays']:,}",
                              f"{r['node_visits']:.1f}", f"{r['tri_tests']:.1f}",
                              f"{r['ray_seconds']:.2f}", agree])
-    ray_table = markdown_table(
+    return markdown_table(
         ["mesh", "mode", "hits / rays", "node visits per ray", "triangle tests per ray",
          "numpy query s", "vs flattened: hit/miss differences / max t rel. difference"],
         ray_rows, align="ll" + "r" * 5)
+
+
+def ratio_table(data: dict[str, Any]) -> str:
+    """Flattened over instanced, for the meshes built both ways."""
+    by, meshes = _by_mode(data)
     ratios = []
     for name in meshes:
         flat, inst = by.get((name, "flattened")), by.get((name, "instanced"))
@@ -294,10 +310,14 @@ def render(data: dict[str, Any]) -> str:
                            f"{flat['blob_bytes'] / inst['blob_bytes']:.0f}x",
                            f"{rss[0] / max(rss[1], 1.0):.0f}x",
                            f"{inst['sah_cost'] / flat['sah_cost']:.2f}"])
-    ratio_table = markdown_table(
+    return markdown_table(
         ["mesh", "build wall: flat / inst", "prepare + build: flat / inst",
          "blob: flat / inst", "RSS over base: flat / inst", "SAH: inst / flat"],
         ratios) if ratios else "(no mesh ran in both modes)\n"
+
+
+def skipped_notes(data: dict[str, Any]) -> list[str]:
+    """One paragraph per flattened scene too large to build, with the estimate."""
     skipped = []
     for item in data["skipped"]:
         skipped.append(f"* **{item['mesh']} flattened: not built.** {item['instances']:,} "
@@ -309,7 +329,12 @@ def render(data: dict[str, Any]) -> str:
                        f"{item['ns_per_triangle']:.0f} ns per triangle about "
                        f"{item['estimate_seconds']:.0f} s of build. The flattened "
                        "comparison uses the smaller meshes above instead.")
-    notes = f"""* command: `{data['command']}`
+    return skipped
+
+
+def method_notes(data: dict[str, Any]) -> str:
+    """The command, the code, the scene, what each column measures, the load."""
+    return f"""* command: `{data['command']}`
 * clbvh code: {data['code']}
 * device: {data['device']}; default options (`BuildOptions()`) for every build; the TLAS
   with `c_isect` = the mean cost of entering an instance (`instancing.tlas_options`)
@@ -338,9 +363,15 @@ def render(data: dict[str, Any]) -> str:
 * machine load: start `{data['load_start']['uptime']}`, end `{data['load_end']['uptime']}`
   (2 cores shared with other engineers)
 """
+
+
+def render(data: dict[str, Any]) -> str:
+    """The report of a run (the saved JSON), as one Markdown text."""
+    skipped = skipped_notes(data)
     return "\n".join([
-        notes, "## Results\n", table, "## Flattened / instanced\n", ratio_table,
-        "## Rays\n", ray_note(data), ray_table,
+        method_notes(data), "## Results\n", results_table(data),
+        "## Flattened / instanced\n", ratio_table(data),
+        "## Rays\n", ray_note(data), ray_table(data),
         *(["## Not built\n", "\n".join(skipped) + "\n"] if skipped else []),
     ])
 

@@ -445,6 +445,24 @@ def paired_ratio(runs: dict[str, dict[str, Any]], name: str) -> float:
 
 def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
            plot: bool) -> list[str]:
+    """Write multidevice.md, .json (and the plot); returns the target lines."""
+    verdicts = target_verdicts(runs)
+    sections = [
+        ("Targets", "\n".join(f"- {v}" for v in verdicts) + "\n"),
+        ("Results", results_table(runs)),
+        ("Samples", samples_text(runs)),
+        ("Where the time goes", analysis(runs, meta)),
+        ("Method", method_text(meta)),
+    ]
+    write_report(out / "multidevice.md", "Multi-device builds", sections, preamble(meta))
+    write_json(out / "multidevice.json", {"meta": meta, "runs": runs, "verdicts": verdicts})
+    if plot:
+        draw(runs, out / "multidevice.png")
+    return verdicts
+
+
+def target_verdicts(runs: dict[str, dict[str, Any]]) -> list[str]:
+    """PASS / FAIL / INFO lines: throughput, one large build, the noise, identical bytes."""
     one, subs = runs[BASELINE], runs["2 sub-devices"]
     base_tp = one["throughput"]["builds_per_second"]
     service = one["latency"]["unshared"]
@@ -481,7 +499,15 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
                     f"service's ({len(policy)} distinct), the forced shared builds "
                     f"({len(shared)} distinct); identical {THROUGHPUT_MESH} trees in every "
                     f"throughput build ({len(small)} distinct)")
+    return verdicts
 
+
+def results_table(runs: dict[str, dict[str, Any]]) -> str:
+    """One row per configuration, and the 1-device service's build under it."""
+    one = runs[BASELINE]
+    base_tp = one["throughput"]["builds_per_second"]
+    service = one["latency"]["unshared"]
+    base_lat = service["best_seconds"]
     rows = []
     for name, r in runs.items():
         tp, lat, sh = r["throughput"], r["latency"]["policy"], r["latency"]["shared"]
@@ -503,6 +529,12 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
               f"{service['sah_cost']:.6f} (forced shared: "
               f"{one['latency']['shared']['sah_cost']:.6f}, same decisions in another node "
               "order).\n")
+    return table
+
+
+def samples_text(runs: dict[str, dict[str, Any]]) -> str:
+    """Every sample of every configuration, and the load before each round."""
+    service = runs[BASELINE]["latency"]["unshared"]
     samples = markdown_table(
         ["configuration", "throughput rounds (s)", "cores busy per round",
          "igea_loop1 policy (s)", "forced shared (s)"],
@@ -516,25 +548,17 @@ def report(runs: dict[str, dict[str, Any]], meta: dict[str, Any], out: Path,
     uptimes = next(iter(runs.values()))["round_uptimes"]
     samples += "\n`uptime` before each round:\n\n" + "\n".join(
         f"{i + 1}. `{u}`" for i, u in enumerate(uptimes)) + "\n"
+    return samples
 
-    sections = [
-        ("Targets", "\n".join(f"- {v}" for v in verdicts) + "\n"),
-        ("Results", table),
-        ("Samples", samples),
-        ("Where the time goes", analysis(runs, meta)),
-        ("Method", method_text(meta)),
-    ]
+
+def preamble(meta: dict[str, Any]) -> str:
+    """The commit, the time, the machine's load at the start and the end, the note."""
     code = f" (`--code {meta['code']}`)" if meta["code"] else " (working tree)"
     note = f"\n\n{meta['note']}" if meta.get("note") else ""
-    preamble = (f"Commit `{meta['code_sha'][:12]}`{code}, {meta['time']}. Machine: "
-                f"{meta['load_start']['cpus']} CPUs, shared with other engineers.\n\n"
-                f"`uptime` at start: `{meta['load_start']['uptime']}`\n\n"
-                f"`uptime` at end: `{meta['load_end']['uptime']}`{note}\n")
-    write_report(out / "multidevice.md", "Multi-device builds", sections, preamble)
-    write_json(out / "multidevice.json", {"meta": meta, "runs": runs, "verdicts": verdicts})
-    if plot:
-        draw(runs, out / "multidevice.png")
-    return verdicts
+    return (f"Commit `{meta['code_sha'][:12]}`{code}, {meta['time']}. Machine: "
+            f"{meta['load_start']['cpus']} CPUs, shared with other engineers.\n\n"
+            f"`uptime` at start: `{meta['load_start']['uptime']}`\n\n"
+            f"`uptime` at end: `{meta['load_end']['uptime']}`{note}\n")
 
 
 def analysis(runs: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
