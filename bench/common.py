@@ -166,9 +166,11 @@ def portable_path(path: Path | str) -> str:
         if match:
             return match["sha"] + (f":{match['rest']}" if match["rest"] else "")
     near = REPO.parent if REPO.parent != Path(REPO.anchor) else REPO
-    if _under(target, REPO) is not None or _under(target, near) is not None:
+    if _under(target, near) is not None:
         return Path(os.path.relpath(target, REPO)).as_posix()
     for folder, label in ((temp, "$TMPDIR"), (temp.resolve(), "$TMPDIR"), (Path.home(), "~")):
+        if folder == Path(folder.anchor):  # HOME=/ would swallow every path
+            continue
         inside = _under(target, folder)
         if inside is not None:
             return f"{label}/{inside}" if inside else label

@@ -111,3 +111,45 @@ def test_the_patterns_catch_machine_paths_and_process_lists(line: str) -> None:
 ])
 def test_the_patterns_spare_relative_paths(line: str) -> None:
     assert not MACHINE_FOLDER.search(line) and not PROCESS_LIST.search(line)
+
+
+def _bench_common():
+    """``bench/common.py``, loaded by path (bench/ is not a package)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("_clbvh_bench_common",
+                                                  REPO / "bench" / "common.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_bench_writers_name_paths_relative_to_the_repository(tmp_path: Path) -> None:
+    import json
+    import tempfile
+
+    common = _bench_common()
+    sha = "0123456789abcdef0123456789abcdef01234567"
+    corpus = REPO.parent / "shared" / "meshes"
+    snapshot = Path(tempfile.gettempdir()) / f"clbvh-{sha}-x1y2" / "clbvh" / "service" / "a.py"
+    scratch = Path(tempfile.gettempdir()) / "clbvh-bench-inst-q" / "hits.npy"
+    text = (f"* corpus: `{corpus}`\n* mesh: {corpus / 'bunny.ply'}\n* module: {snapshot}\n"
+            f"* python: {REPO / '.venv' / 'bin' / 'python'}\n* scratch: {scratch}\n"
+            "* served at http://127.0.0.1:8000/ready, CPU from /proc/stat\n")
+    report = common.write_report(tmp_path / "r.md", "title", [("Paths", text)])
+    data = json.loads(common.write_json(tmp_path / "r.json", {
+        "corpus": corpus, "lines": text.splitlines(), str(corpus): 1}).read_text())
+    written = report.read_text()
+    assert "* corpus: `../shared/meshes`" in written
+    assert "* mesh: ../shared/meshes/bunny.ply" in written
+    assert f"* module: {sha}:service/a.py" in written
+    assert "* python: .venv/bin/python" in written
+    if REPO.parent != Path(tempfile.gettempdir()):  # else it is near the repository: ../
+        assert "* scratch: $TMPDIR/clbvh-bench-inst-q/hits.npy" in written
+    assert "http://127.0.0.1:8000/ready, CPU from /proc/stat" in written  # not paths here
+    assert data["corpus"] == "../shared/meshes" and "../shared/meshes" in data
+    assert data["lines"][2] == f"* module: {sha}:service/a.py"
+    assert not MACHINE_FOLDER.search(written) and not MACHINE_FOLDER.search(json.dumps(data))
