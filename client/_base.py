@@ -119,9 +119,8 @@ class ArrayBody:
     @classmethod
     def of_file(cls, path: Path) -> ArrayBody:
         """A file's bytes, read into one pooled buffer (``wire.new_array``: pages mapped up
-        front) and sent in slices like triangles. One ``bytes`` of the whole file cost a
-        fresh 20 MB for igea_loop1's PLY, and the HTTP layer copied it again whole: A/B on
-        one server, 12 pairs, 545 vs 611 ms median per build."""
+        front) and sent in slices like triangles, instead of one fresh ``bytes`` of the whole
+        file that the HTTP layer would copy again."""
         with path.open("rb", buffering=0) as file:
             size = os.fstat(file.fileno()).st_size
             buffer = wire.new_array((size,), np.uint8)

@@ -3,8 +3,7 @@
 Why: httpcore reads at most 64 KiB from the socket per call, and h11 turns every read into
 an event; a 60 MB answer (a 1M-triangle tree) is then ~900 rounds through h11's buffer and
 httpcore's event loop, about half the client's CPU for the whole request. Reads of up to
-1 MiB cut a cached 1M-triangle round trip from about 130 to 70 ms of client CPU on the
-development machine (bench/results/service.md is measured with these transports).
+1 MiB take most of that away (bench/results/service.md is measured with these transports).
 
 The read size is a constant of httpcore's HTTP/1.1 connection, not an option, so these
 transports give httpx's connection pool a network backend (httpcore's public extension

@@ -40,8 +40,7 @@ AREA_CHUNK = 1 << 15
 
 
 #: Trees of at least this many nodes have their chunks' area sums computed by two threads
-#: (``threads.run_pieces``; numpy releases the GIL): igea_loop1's 1.6M nodes 23 -> 13 ms
-#: when the other core is free.
+#: (``threads.run_pieces``; numpy releases the GIL).
 PARALLEL_AREA_NODES = 1 << 18
 
 
@@ -56,7 +55,7 @@ def _chunk_area_sums(result: BuildResult, scale: float, unit_areas: bool,
         area = (np.ones(interior.shape[0]) if unit_areas
                 else half_area(lo[part], hi[part], scale))
         # Reductions, not ``@``: a matrix product goes to BLAS, whose spinning threads
-        # compete with the device's (bunny: 47 -> 80 ms of CPU per build).
+        # compete with the device's.
         out[k, 0] = np.sum(area, where=interior)
         out[k, 1] = np.sum(area * result.count[part])  # interior counts 0
 
@@ -104,7 +103,7 @@ def tree_statistics(result: BuildResult, options: BuildOptions,
     leaf_count = int(np.count_nonzero(is_leaf))
     depth = result.depth if result.depth is not None else node_depths(result.left)
     # The leaves' sizes and depths from whole-tree passes, not from copies of the leaves'
-    # entries (11 ms for igea_loop1): interior nodes count 0, and every leaf holds at least
+    # entries: interior nodes count 0, and every leaf holds at least
     # one primitive, so the histogram of all counts with bin 0 cleared is the leaves'. The
     # sums are of integers, exact, so the means are what numpy's mean would give.
     histogram = np.bincount(result.count)

@@ -1,9 +1,8 @@
 """Host work split over the calling thread and one helper thread, piece by piece.
 
 numpy releases the GIL inside large array operations, so two threads run them on two cores.
-Pieces are taken in turn by whichever thread is free rather than split in fixed halves: in
-the server one of two fixed halves of a gather ran 19 ms beside the other's 6 (the thread
-slowed by what else runs), while pieces end together. The helper is shared; a caller that
+Pieces are taken in turn by whichever thread is free rather than split in fixed halves, so
+both threads end together even when one is slowed by what else runs. The helper is shared; a caller that
 finishes every piece before the helper started on its share does not wait for it.
 """
 

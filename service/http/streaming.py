@@ -30,8 +30,7 @@ log = logging.getLogger("clbvh.service")
 
 #: Blob answers of builds of at least this many triangles are sent while they are written
 #: (``wire.BlobWriter``) and while their host statistics are computed: the client receives
-#: the records meanwhile, instead of waiting for the statistics (~20 ms) and the whole blob
-#: (60 MB, ~50 ms) for 1M triangles.
+#: the records meanwhile, instead of waiting for the statistics and the whole blob.
 STREAM_TRIANGLES = 65536
 
 
