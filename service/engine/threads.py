@@ -2,8 +2,9 @@
 
 numpy releases the GIL inside large array operations, so two threads run them on two cores.
 Pieces are taken in turn by whichever thread is free rather than split in fixed halves, so
-both threads end together even when one is slowed by what else runs. The helper is shared; a caller that
-finishes every piece before the helper started on its share does not wait for it.
+both threads end together even when one is slowed by what else runs. The helper is shared;
+a caller that finishes every piece before the helper started on its share does not wait
+for it.
 """
 
 from __future__ import annotations
