@@ -103,8 +103,9 @@ def _parser() -> argparse.ArgumentParser:
                        help="largest leaf (1..255)")
     build.add_argument("--drop-invalid", action="store_true", default=None,
                        help="drop triangles with non-finite/out-of-range coordinates")
-    build.add_argument("--quality", choices=("fast", "balanced", "high"),
-                       help="preset of bins/method (explicit options override it)")
+    build.add_argument("--quality", choices=("fast", "balanced", "high", "max"),
+                       help="preset of bins/method (max: the exact sweep, then the "
+                       "optimiser; explicit options override it)")
     build.add_argument("--max-cost-overhead", type=float, dest="max_cost_overhead",
                        help="accepted SAH cost above the exact sweep (0.02 = 2%%): the "
                        "fastest preset within it")
@@ -113,6 +114,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="the same bin count for every node (default: adaptive)")
     build.add_argument("--subtree-threshold", type=int, dest="subtree_threshold",
                        help="finish nodes this small in one launch (0: level by level)")
+    build.add_argument("--optimize", help="treelet restructuring after the greedy build: "
+                       "0 (off), passes (1..16) or auto")
     build.add_argument("--devices", help="device pool for a local build: all, N or i,j; "
                        "a mesh of at least 262,144 triangles is shared by every device of "
                        "the pool, a smaller one builds on the first")
@@ -144,8 +147,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
     names = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-             "adaptive_bins", "subtree_threshold", "quality", "max_cost_overhead")
-    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+             "adaptive_bins", "subtree_threshold", "quality", "max_cost_overhead", "optimize")
+    from .engine.options import parse_optimize
+
+    options = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+    if "optimize" in options:
+        options["optimize"] = parse_optimize(options["optimize"])
+    return options
 
 
 def _cmd_build(args: argparse.Namespace) -> int:

@@ -44,6 +44,8 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
           devices: list[Device] | None = None, statistics: bool = True) -> BuildResult:
     """Build the SAH BVH of ``triangles`` (see README, "Options").
 
+    ``options.optimize``: the greedy tree is then optimised on the device (``optimize.py``;
+    the first of ``devices``).
     ``device``: one device builds the whole tree (default: the process default device);
     meshes of at most ``hostbuild.HOST_MAX_TRIANGLES`` are built on the host (same bytes).
     ``devices``: a device pool; a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` is
@@ -67,6 +69,11 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
         result = pool_build(array, options, list(devices), cancel)
     else:
         result = build_on_device(array, options, device or default_device(), cancel)
+    if options.optimize:
+        from .optimize import optimize_on_device
+
+        result = optimize_on_device(result, options, (devices or [device or default_device()])[0],
+                                    cancel)
     # Before the host statistics, so that the keys keep one order however they are added.
     result.stats["dropped_triangles"] = int(getattr(triangles, "dropped", 0))
     if statistics:
@@ -85,7 +92,8 @@ BATCH_TOTAL_TRIANGLES = 262_144
 def batchable(n_triangles: int, options: BuildOptions) -> bool:
     """Whether a build of ``n_triangles`` gains from sharing its launches with others: a
     device build (not the host path) of a mesh of at most ``BATCH_MAX_TRIANGLES``."""
-    return not on_host(n_triangles, options) and n_triangles <= BATCH_MAX_TRIANGLES
+    return (not on_host(n_triangles, options) and n_triangles <= BATCH_MAX_TRIANGLES
+            and not options.optimize)  # the optimiser runs tree by tree
 
 
 def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,

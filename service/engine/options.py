@@ -12,6 +12,11 @@ from typing import Literal
 from .errors import OptionError
 
 Method = Literal["binned", "sweep"]
+#: ``optimize``: 0 (off), a number of treelet-restructuring passes, or ``"auto"``.
+Optimize = int | Literal["auto"]
+
+#: Most passes ``optimize`` takes (and ``"auto"`` runs at most; see service/engine/optimize.py).
+MAX_OPTIMIZE_PASSES = 16
 
 #: Hard cap on tree depth (root = depth 0). The builder never exceeds it: nodes at
 #: SAH_DEPTH_LIMIT or deeper are split by index, which ends every branch in time.
@@ -45,6 +50,10 @@ class BuildOptions:
     #: Nodes with at most this many primitives are finished in one launch by one work
     #: item each (0 = level by level down to the leaves).
     subtree_threshold: int = 256
+    #: After the greedy build, restructure treelets on the device to lower the SAH cost
+    #: (service/engine/optimize.py): 0 = off, 1..16 passes, or ``"auto"`` (until a pass
+    #: gains under 0.1 % of the cost).
+    optimize: Optimize = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.bins, int) or not 2 <= self.bins <= 256:
@@ -67,6 +76,11 @@ class BuildOptions:
         if not isinstance(self.subtree_threshold, int) or not 0 <= self.subtree_threshold <= 4096:
             raise OptionError("subtree_threshold must be an integer from 0 to 4096",
                               option="subtree_threshold", value=self.subtree_threshold)
+        if self.optimize != "auto" and (
+                isinstance(self.optimize, bool) or not isinstance(self.optimize, int)
+                or not 0 <= self.optimize <= MAX_OPTIMIZE_PASSES):
+            raise OptionError(f"optimize must be 'auto' or an integer from 0 to "
+                              f"{MAX_OPTIMIZE_PASSES}", option="optimize", value=self.optimize)
 
     def replace(self, **changes: object) -> BuildOptions:
         return dataclasses.replace(self, **changes)
@@ -83,30 +97,48 @@ QUALITY_PRESETS: dict[str, dict[str, object]] = {
     "fast": {"bins": 8, "method": "binned"},
     "balanced": {"bins": 16, "method": "binned"},
     "high": {"method": "sweep"},
+    "max": {"method": "sweep", "optimize": "auto"},
 }
-QUALITY_WORST_OVERHEAD = {"fast": 0.039, "balanced": 0.017, "high": 0.0}
+#: ``max``: the least gain of the optimiser over the sweep on the corpus
+#: (bench/results/optimize.md), so a negative ``max_cost_overhead`` down to it picks ``max``.
+QUALITY_WORST_OVERHEAD = {"fast": 0.039, "balanced": 0.017, "high": 0.0, "max": -0.01}
+
+
+def parse_optimize(value: str | int | None) -> Optimize | None:
+    """``optimize`` from a query string or command line: ``auto`` or a pass count."""
+    if value is None or value == "auto" or isinstance(value, int):
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise OptionError("optimize must be 'auto' or an integer from 0 to "
+                          f"{MAX_OPTIMIZE_PASSES}", option="optimize", value=value) from None
 
 
 def resolve_options(quality: str | None = None, max_cost_overhead: float | None = None,
                     **given: object) -> BuildOptions:
     """Options from a quality knob plus explicit settings (explicit ones win).
 
-    ``quality``: ``fast``, ``balanced`` (the defaults) or ``high`` (exact sweep).
-    ``max_cost_overhead``: the SAH cost above the exact sweep the caller accepts (0.02 = 2%):
-    the fastest preset whose worst measured overhead is within it.
+    ``quality``: ``fast``, ``balanced`` (the defaults), ``high`` (exact sweep) or ``max``
+    (exact sweep, then the optimiser).
+    ``max_cost_overhead``: the SAH cost above the exact sweep the caller accepts (0.02 = 2%;
+    negative: below it): the fastest preset whose worst measured overhead is within it.
     """
     if quality is not None and max_cost_overhead is not None:
         raise OptionError("give quality or max_cost_overhead, not both", option="quality")
     if max_cost_overhead is not None:
-        if not isinstance(max_cost_overhead, int | float) or not max_cost_overhead >= 0:
-            raise OptionError("max_cost_overhead must be a number >= 0",
+        lowest = min(QUALITY_WORST_OVERHEAD.values())
+        if (not isinstance(max_cost_overhead, int | float)
+                or not max_cost_overhead >= lowest):
+            raise OptionError(f"max_cost_overhead must be a number >= {lowest} (the worst "
+                              "gain of quality=max over the exact sweep)",
                               option="max_cost_overhead", value=max_cost_overhead)
-        quality = next(name for name in ("fast", "balanced", "high")
+        quality = next(name for name in QUALITY_PRESETS
                        if QUALITY_WORST_OVERHEAD[name] <= max_cost_overhead)
     preset: dict[str, object] = {}
     if quality is not None:
         if quality not in QUALITY_PRESETS:
-            raise OptionError("quality must be fast, balanced or high", option="quality",
+            raise OptionError("quality must be fast, balanced, high or max", option="quality",
                               value=quality)
         preset = dict(QUALITY_PRESETS[quality])
     preset.update({k: v for k, v in given.items() if v is not None})

@@ -50,7 +50,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..engine.device import Device
 from ..engine.errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
-from ..engine.options import BuildOptions, resolve_options
+from ..engine.options import BuildOptions, parse_optimize, resolve_options
 from ..engine.stats import plain_json
 from ..input.meshio import load_triangles, normalize_format
 from . import cache as response_cache
@@ -96,7 +96,8 @@ INLINE_TRIANGLES = 8192
 STREAM_TRIANGLES = 65536
 
 _OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-                 "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
+                 "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead",
+                 "optimize")
 _KNOWN_QUERY = {*_OPTION_NAMES, "format", "stats_only", "instancing", "dedupe"}
 
 
@@ -337,11 +338,15 @@ def create_app(settings: Settings | None = None, *,
                                               "in one launch (0..4096)"),
         adaptive_bins: bool | None = Query(None, description="Fewer bins for small nodes: "
                                            "min(bins, 4 + n/16)"),
-        quality: Literal["fast", "balanced", "high"] | None = Query(
-            None, description="Preset of bins/method; explicit options override it"),
+        quality: Literal["fast", "balanced", "high", "max"] | None = Query(
+            None, description="Preset of bins/method (max: the exact sweep, then the "
+            "optimiser); explicit options override it"),
         max_cost_overhead: float | None = Query(
-            None, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
-            "fastest preset within it"),
+            None, description="Accepted SAH cost above the exact sweep (0.02 = 2%; "
+            "negative: below it): the fastest preset within it"),
+        optimize: str | None = Query(
+            None, description="Treelet restructuring after the greedy build: 0 (off), "
+            "passes (1..16) or auto"),
         instancing: Literal["auto", "keep", "flatten"] = Query(
             "auto", description="glb/gltf scenes: keep instances as a two-level BVH "
             "(application/x-clbvh-instanced), flatten them, or auto: keep when a mesh is "
@@ -356,7 +361,8 @@ def create_app(settings: Settings | None = None, *,
                               f"{', '.join(sorted(_KNOWN_QUERY))}", option=unknown[0])
         given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
                  "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
-                 "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins}
+                 "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins,
+                 "optimize": parse_optimize(optimize)}
         options = resolve_options(quality, max_cost_overhead, **given)
         fmt = _request_format(request, format)
         accept = request.headers.get("accept", "")

@@ -1,0 +1,116 @@
+"""The optimiser (``service/engine/optimize.py``, ``kernels/optimize.cl``): treelet
+restructuring after the greedy build, against its numpy twin, on the real device."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from clbvh.client.intersect import brute_force_closest_hit, closest_hit
+from clbvh.service.engine import build
+from clbvh.service.engine.errors import OptionError
+from clbvh.service.engine.optimize import optimize_numpy
+from clbvh.service.engine.options import (
+    QUALITY_WORST_OVERHEAD,
+    BuildOptions,
+    parse_optimize,
+    resolve_options,
+)
+from clbvh.service.engine.stats import cost_statistics
+from conftest import load_corpus_triangles, random_soup, sphere_triangles
+from invariants import assert_same_arrays, check_tree
+
+pytest.importorskip("pyopencl")
+
+
+SCENES = {"sphere": sphere_triangles(3), "soup": random_soup(3000, seed=4)}
+
+
+def _optimised(triangles: np.ndarray, options: BuildOptions) -> tuple[object, object]:
+    """(greedy tree without statistics, the optimised build with them)."""
+    greedy = build(triangles, options.replace(optimize=0), statistics=False)
+    return greedy, build(triangles, options)
+
+
+@pytest.mark.parametrize("scene", sorted(SCENES))
+@pytest.mark.parametrize("options", [
+    BuildOptions(method="sweep", optimize="auto"),
+    BuildOptions(optimize=2, max_leaf_size=2, c_trav=1.0),
+    BuildOptions(optimize=1, subtree_threshold=0, max_leaf_size=1),
+], ids=["sweep-auto", "binned-2-leaf2", "binned-1-leaf1"])
+def test_optimised_tree_is_valid_cheaper_and_the_twins(scene: str, options: BuildOptions) -> None:
+    triangles = SCENES[scene]
+    greedy, tree = _optimised(triangles, options)
+    check_tree(tree, triangles, options)
+    stats = tree.stats
+    before = cost_statistics(greedy, options)["sah_cost"]
+    assert stats["sah_cost_before_optimize"] == before
+    assert stats["sah_cost"] < before  # every accepted rewrite lowers the exact cost
+    assert 1 <= stats["optimize_passes"] <= (16 if options.optimize == "auto"
+                                             else options.optimize)
+    assert len(stats["optimize_treelets"]) == stats["optimize_passes"]
+    assert stats["optimize_treelets"][0] > 0
+    assert stats["optimize_seconds"] > 0
+    assert stats["sah_cost_relative_error"] < 1e-5  # the device's sums of the new tree
+    assert_same_arrays(tree, optimize_numpy(greedy, options))
+
+
+def test_the_optimiser_is_deterministic() -> None:
+    triangles = SCENES["soup"]
+    options = BuildOptions(optimize="auto")
+    first = build(triangles, options)
+    for _ in range(2):
+        assert_same_arrays(first, build(triangles, options))
+
+
+def test_corpus_mesh_matches_the_twin(corpus: Path) -> None:
+    triangles = load_corpus_triangles(corpus / "suzanne.ply")
+    options = resolve_options("max")
+    greedy, tree = _optimised(triangles, options)
+    check_tree(tree, triangles, options)
+    assert tree.stats["sah_cost"] < tree.stats["sah_cost_before_optimize"]
+    assert_same_arrays(tree, optimize_numpy(greedy, options))
+
+
+@pytest.mark.parametrize("triangles", [
+    np.repeat(sphere_triangles(1)[:1], 600, axis=0),  # identical: every area equal
+    np.zeros((50, 3, 3), np.float32),  # points: a zero-area root
+    sphere_triangles(0)[:1], sphere_triangles(0)[:2],
+], ids=["identical", "points", "one", "two"])
+def test_degenerate_meshes_stay_valid(triangles: np.ndarray) -> None:
+    options = BuildOptions(optimize="auto")
+    greedy, tree = _optimised(triangles, options)
+    check_tree(tree, triangles, options)
+    assert tree.stats["sah_cost"] <= tree.stats["sah_cost_before_optimize"]
+    assert_same_arrays(tree, optimize_numpy(greedy, options))
+
+
+def test_optimised_tree_finds_the_closest_hits() -> None:
+    triangles = SCENES["sphere"]
+    tree = build(triangles, BuildOptions(optimize="auto"))
+    rng = np.random.default_rng(7)
+    origins = (rng.standard_normal((400, 3)) * 2.0).astype(np.float32)
+    directions = (rng.random((400, 3)) - 0.5 - origins).astype(np.float32)
+    hits = closest_hit(*tree.arrays().values(), triangles, origins, directions)
+    reference = brute_force_closest_hit(triangles, origins, directions)
+    assert np.count_nonzero(np.isfinite(reference["t"])) > 100
+    np.testing.assert_array_equal(hits["t"], reference["t"])
+
+
+def test_optimize_option_validation() -> None:
+    for bad in (-1, 17, True, "x", 1.5):
+        with pytest.raises(OptionError):
+            BuildOptions(optimize=bad)  # type: ignore[arg-type]
+    assert parse_optimize("auto") == "auto" and parse_optimize("3") == 3
+    assert parse_optimize(None) is None
+    with pytest.raises(OptionError):
+        parse_optimize("many")
+
+
+def test_quality_max_and_negative_overheads() -> None:
+    assert resolve_options("max") == BuildOptions(method="sweep", optimize="auto")
+    assert resolve_options(max_cost_overhead=QUALITY_WORST_OVERHEAD["max"]).optimize == "auto"
+    assert resolve_options(max_cost_overhead=0.0).optimize == 0
+    with pytest.raises(OptionError):
+        resolve_options(max_cost_overhead=QUALITY_WORST_OVERHEAD["max"] - 0.01)
