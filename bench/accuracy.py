@@ -1,7 +1,8 @@
 """Run time against error: what binning costs, per corpus mesh, next to the exact sweep.
 
 For every mesh (default: the whole corpus) and every configuration, bins 2, 4, 8, 16, 32,
-64, 128, 256 (``method="binned"``) and ``method="sweep"`` (the exact greedy SAH):
+64, 128, 256 (``method="binned"``), ``method="sweep"`` (the exact greedy SAH) and "max"
+(the sweep, then the optimiser: ``quality=max``, time = build + optimise seconds):
 
 Bins are fixed (``adaptive_bins=False``: every node gets exactly ``bins``); the engine's
 default options (``bins=16`` as a per-node maximum, ``adaptive_bins=True``) are measured as
@@ -105,7 +106,8 @@ def measure(mesh_name: str, tri: np.ndarray, config: str, options: Any, repeats:
     from clbvh.service.engine.raycast import closest_hit_device
 
     timing = best_of(lambda: build(tri, options, device), repeats=repeats, warmup=1,
-                     seconds=lambda r: float(r.stats["build_seconds"]))
+                     seconds=lambda r: float(r.stats["build_seconds"])
+                     + float(r.stats.get("optimize_seconds", 0.0)))
     result = timing.result
     assert result is not None
     hits = closest_hit_device(result, tri, rays[0], rays[1], device=device)
@@ -151,7 +153,7 @@ def plot(per_mesh: dict[str, list[Point]], baseline: str, out_dir: Path, repeats
         plt.get_cmap("tab20")(np.linspace(0, 1, 20))[1::2].tolist()
     fig, ax = plt.subplots(figsize=(10, 6.5))
     for index, (name, points) in enumerate(per_mesh.items()):
-        ordered = sorted((p for p in points if p.config != "default"),
+        ordered = sorted((p for p in points if p.config not in ("default", "max")),
                          key=lambda p: (p.bins is None, p.bins or 0))  # bins, then sweep
         x = [p.build_seconds * 1e3 for p in ordered]
         y = [p.cost_above * 100 for p in ordered]
@@ -166,17 +168,21 @@ def plot(per_mesh: dict[str, list[Point]], baseline: str, out_dir: Path, repeats
                 ax.annotate(str(p.bins), (xi, yi), fontsize=6, xytext=(3, 3),
                             textcoords="offset points", color=line.get_color())
         for p in points:
-            if p.config == "default":
-                ax.plot(p.build_seconds * 1e3, p.cost_above * 100, "*", ms=10,
-                        color=line.get_color(), mfc=line.get_color() if p.pareto else "white")
+            if p.config in ("default", "max"):
+                ax.plot(p.build_seconds * 1e3, p.cost_above * 100,
+                        "*" if p.config == "default" else "D", ms=10 if p.config == "default"
+                        else 6, color=line.get_color(),
+                        mfc=line.get_color() if p.pareto else "white")
     ax.plot([], [], "ko", mfc="k", label="Pareto-optimal (per mesh)")
     ax.plot([], [], "ko", mfc="white", label="dominated")
     ax.plot([], [], "ks", mfc="white", label="exact sweep")
     ax.plot([], [], "k*", ms=10, mfc="white", label="default options (adaptive bins ≤ 16)")
+    ax.plot([], [], "kD", mfc="white", label="quality=max (sweep + optimiser)")
     ax.set_xscale("log")
     ax.set_yscale("symlog", linthresh=0.1)
     top = max(p.cost_above for ps in per_mesh.values() for p in ps) * 100
-    ax.set_ylim(top=max(top, 1.0) * 2)
+    bottom = min(p.cost_above for ps in per_mesh.values() for p in ps) * 100
+    ax.set_ylim(bottom=min(bottom * 1.3, -0.1), top=max(top, 1.0) * 2)
     ax.set_xlabel(f"build time, ms (best of {repeats}, stats['build_seconds'])")
     ax.set_ylabel(f"SAH cost above {baseline}, % (linear below 0.1 %, log above)")
     ax.set_title("clbvh: build time against the cost of binning (lines: fixed bins 2 … 256)")
@@ -247,8 +253,8 @@ def section(per_mesh: dict[str, list[Point]], baseline: str, args: argparse.Name
               markdown_table(["config", f"time / {baseline}", "SAH above", "SAH above (max)",
                               "visits above", "tests above", "work above",
                               "float32 cost error (max)", "Pareto-optimal on"], rows), ""]
-    xs = np.array([p.cost_above for p in all_points if p.config != baseline])
-    ys = np.array([p.work_above for p in all_points if p.config != baseline])
+    xs = np.array([p.cost_above for p in all_points if p.config not in (baseline, "max")])
+    ys = np.array([p.work_above for p in all_points if p.config not in (baseline, "max")])
     if xs.size > 2 and np.std(xs) > 0 and np.std(ys) > 0:
         corr = float(np.corrcoef(xs, ys)[0, 1])
         slope = float(np.polyfit(xs, ys, 1)[0])
@@ -312,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     configs.append(("default", BuildOptions()))
     if sweep:
         configs.append(("sweep", BuildOptions(method="sweep")))
+        # The optimiser after the sweep; its time is build_seconds + optimize_seconds.
+        configs.append(("max", BuildOptions(method="sweep", optimize="auto")))
     elif FALLBACK_BINS not in bins:
         configs.append((baseline, BuildOptions(bins=FALLBACK_BINS, adaptive_bins=False)))
     start = time.perf_counter()

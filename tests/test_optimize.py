@@ -114,3 +114,50 @@ def test_quality_max_and_negative_overheads() -> None:
     assert resolve_options(max_cost_overhead=0.0).optimize == 0
     with pytest.raises(OptionError):
         resolve_options(max_cost_overhead=QUALITY_WORST_OVERHEAD["max"] - 0.01)
+
+
+@pytest.mark.slow
+def test_service_takes_optimize_and_quality_max() -> None:
+    import httpx
+    from clbvh.client import Client
+    from test_service import running_server
+
+    triangles = SCENES["soup"]
+    expected = build(triangles, resolve_options("max"))
+    with running_server(cache_bytes="0") as server, Client(server.url, timeout=120.0) as client:
+        tree = client.build(triangles, quality="max")
+        assert_same_arrays(tree, expected)
+        stats = client.stats(triangles, optimize="2")
+        assert stats["optimize_passes"] <= 2 and stats["options"]["optimize"] == 2
+        assert stats["sah_cost"] < stats["sah_cost_before_optimize"]
+        picked = client.stats(triangles, max_cost_overhead=QUALITY_WORST_OVERHEAD["max"])
+        assert picked["options"]["optimize"] == "auto"
+        for query in ("optimize=many", "optimize=99", "quality=best"):
+            answer = httpx.post(f"{server.url}/v1/bvh?{query}", content=triangles.tobytes(),
+                                headers={"Content-Type": "application/x-clbvh-triangles"},
+                                timeout=60.0)
+            assert answer.status_code in (400, 422), (query, answer.status_code)
+            assert "optimize" in answer.text or "quality" in answer.text
+
+
+def test_the_same_tree_on_one_device_and_a_shared_pool_of_two(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A forced shared build (another node order, the same decisions) optimises to the
+    one-device bytes: the layout is canonical and no decision depends on node indices."""
+    from clbvh.service.engine import multidevice
+    from clbvh.service.engine.device import select_devices
+
+    mesh = np.concatenate([random_soup(3000, seed=9), sphere_triangles(3)])
+    monkeypatch.setattr(multidevice, "SHARED_MIN_TRIANGLES", mesh.shape[0] - 1)
+    monkeypatch.setattr(multidevice, "TASK_DIVISOR", 16)
+    monkeypatch.setattr(multidevice, "SHARE", "always")
+    options = BuildOptions(method="sweep", optimize="auto")
+    one, two = select_devices("1"), select_devices("2")
+    single = build(mesh, options, device=one[0])
+    shared = build(mesh, options, devices=two)
+    assert shared.stats["devices_used"] == 2 and shared.stats["shared_tasks"] > 1
+    plain = build(mesh, options.replace(optimize=0), devices=two)
+    assert plain.left.tobytes() != build(mesh, options.replace(optimize=0),
+                                         device=one[0]).left.tobytes()  # another order
+    assert_same_arrays(shared, single)
+    check_tree(shared, mesh, options)
