@@ -151,7 +151,7 @@ def plot(per_mesh: dict[str, list[Point]], baseline: str, out_dir: Path, repeats
     paths = []
     colours = plt.get_cmap("tab20")(np.linspace(0, 1, 20))[::2].tolist() + \
         plt.get_cmap("tab20")(np.linspace(0, 1, 20))[1::2].tolist()
-    fig, ax = plt.subplots(figsize=(10, 6.5))
+    fig, ax = plt.subplots(figsize=(12, 6.5))
     for index, (name, points) in enumerate(per_mesh.items()):
         ordered = sorted((p for p in points if p.config not in ("default", "max")),
                          key=lambda p: (p.bins is None, p.bins or 0))  # bins, then sweep
@@ -183,11 +183,12 @@ def plot(per_mesh: dict[str, list[Point]], baseline: str, out_dir: Path, repeats
     top = max(p.cost_above for ps in per_mesh.values() for p in ps) * 100
     bottom = min(p.cost_above for ps in per_mesh.values() for p in ps) * 100
     ax.set_ylim(bottom=min(bottom * 1.3, -0.1), top=max(top, 1.0) * 2)
-    ax.set_xlabel(f"build time, ms (best of {repeats}, stats['build_seconds'])")
+    ax.set_xlabel(f"build time, ms (best of {repeats}, stats['build_seconds'], "
+                  "+ optimize_seconds for max)")
     ax.set_ylabel(f"SAH cost above {baseline}, % (linear below 0.1 %, log above)")
     ax.set_title("clbvh: build time against the cost of binning (lines: fixed bins 2 … 256)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # off the points
     fig.tight_layout()
     path = out_dir / "accuracy_pareto.png"
     fig.savefig(path, dpi=110)

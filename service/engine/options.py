@@ -99,9 +99,10 @@ QUALITY_PRESETS: dict[str, dict[str, object]] = {
     "high": {"method": "sweep"},
     "max": {"method": "sweep", "optimize": "auto"},
 }
-#: ``max``: the least gain of the optimiser over the sweep on the corpus
-#: (bench/results/optimize.md), so a negative ``max_cost_overhead`` down to it picks ``max``.
-QUALITY_WORST_OVERHEAD = {"fast": 0.039, "balanced": 0.017, "high": 0.0, "max": -0.01}
+#: ``max``: the least gain of the optimiser over the sweep on the corpus, -0.14 % on igea_loop1
+#: (docs/ACCURACY.md, bench/results/optimize.md), so a negative ``max_cost_overhead`` down to
+#: it picks ``max``.
+QUALITY_WORST_OVERHEAD = {"fast": 0.039, "balanced": 0.017, "high": 0.0, "max": -0.001}
 
 
 def parse_optimize(value: str | int | None) -> Optimize | None:
