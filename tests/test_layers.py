@@ -117,9 +117,15 @@ def test_no_private_names_cross_modules(path: Path) -> None:
     assert not crossing, "\n".join(crossing)
 
 
-def test_the_twin_is_for_tests_only() -> None:
-    users = [str(p.relative_to(REPO)) for p in sources()
-             if any(target == "clbvh.service.engine.twin" for _, target, _ in imports(p))]
+#: The engine's numpy twins of its kernels, the tests' oracles.
+TWINS = {"clbvh.service.engine.twin", "clbvh.service.engine.optimize_twin"}
+
+
+def test_the_twins_are_for_tests_only() -> None:
+    users = [str(p.relative_to(REPO)) for p in sources() if module_name(p) not in TWINS
+             and any(target in TWINS for _, target, _ in imports(p))]
+    assert all((REPO / "service" / "engine" / f"{t.rpartition('.')[2]}.py").exists()
+               for t in TWINS)
     assert not users, users
 
 

@@ -16,7 +16,7 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from ...engine.errors import DeviceError, MeshError, MeshTooLarge, OptionError
-from ...engine.options import BuildOptions, resolve_options
+from ...engine.options import QUALITY_WORST_OVERHEAD, BuildOptions, parse_optimize, resolve_options
 from ...input.meshio import Triangles
 from .. import cache as response_cache
 from ..answers import INLINE_TRIANGLES, answer_entry, keep_result
@@ -37,7 +37,8 @@ router = v1_router()
 
 #: The build options a query may set (``BuildOptions`` fields), and every query name known.
 OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-                "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
+                "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead",
+                "optimize")
 KNOWN_QUERY = frozenset({*OPTION_NAMES, "format", "stats_only", "instancing", "dedupe"})
 #: Options of which a query may give one only (``resolve_options``), and the spec's key
 #: that lists such groups.
@@ -58,12 +59,16 @@ def build_options(
                                           "in one launch (0..4096)"),
     adaptive_bins: bool | None = Query(None, description="Fewer bins for small nodes: "
                                        "min(bins, 4 + n/16)"),
-    quality: Literal["fast", "balanced", "high"] | None = Query(
-        None, description="Preset of bins/method; explicit options override it. Exclusive "
-        "with max_cost_overhead (both: 422)"),
+    quality: Literal["fast", "balanced", "high", "max"] | None = Query(
+        None, description="Preset of bins/method (max: the exact sweep, then the optimiser); "
+        "explicit options override it. Exclusive with max_cost_overhead (both: 422)"),
     max_cost_overhead: float | None = Query(
-        None, ge=0, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
-        "fastest preset within it. Exclusive with quality (both: 422)"),
+        None, ge=min(QUALITY_WORST_OVERHEAD.values()),
+        description="Accepted SAH cost above the exact sweep (0.02 = 2%; negative: below "
+        "it): the fastest preset within it. Exclusive with quality (both: 422)"),
+    optimize: str | None = Query(
+        None, description="Treelet restructuring after the greedy build: 0 (off), passes "
+        "(1..16) or auto"),
 ) -> BuildOptions:
     """The build options of the query (a route dependency); an unknown name is a 422."""
     unknown = sorted(set(request.query_params) - KNOWN_QUERY)
@@ -72,7 +77,8 @@ def build_options(
                           f"{', '.join(sorted(KNOWN_QUERY))}", option=unknown[0])
     given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
              "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
-             "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins}
+             "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins,
+             "optimize": parse_optimize(optimize)}
     return resolve_options(quality, max_cost_overhead, **given)
 
 
