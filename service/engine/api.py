@@ -8,7 +8,7 @@ them. It takes the device as an argument; ``None`` means the process default dev
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
@@ -46,15 +46,19 @@ def on_host(n_triangles: int, options: BuildOptions) -> bool:
 
 def build(triangles: object, options: BuildOptions | None = None, device: Device | None = None,
           cancel: threading.Event | None = None,
-          devices: list[Device] | None = None, statistics: bool = True) -> BuildResult:
+          devices: list[Device] | None = None, statistics: bool = True,
+          exclude: Collection[Device] = ()) -> BuildResult:
     """Build the SAH BVH of ``triangles`` (see README, "Options").
 
+    ``options.optimize``: the greedy tree is then optimised on the device (``optimize.py``;
+    the first of ``devices``).
     ``device``: one device builds the whole tree (default: the process default device);
     meshes of at most ``hostbuild.HOST_MAX_TRIANGLES`` are built on the host (same bytes).
     ``devices``: a device pool; a mesh of at least ``multidevice.SHARED_MIN_TRIANGLES`` is
     built as the pool's policy says (``multidevice.pool_build``: shared by the pool, or on
     its device with the most compute; the output is the same for a pool of any size),
-    smaller ones on the first device.
+    smaller ones on the first device; ``exclude``: devices out of rotation that the pool
+    would otherwise reach (a failed parent of sub-devices).
     ``statistics=False`` leaves out the float64 host statistics (``finish_statistics``
     adds them later, with the same result): the service sends the tree while they run.
     """
@@ -69,9 +73,14 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     elif devices:
         from .multidevice import pool_build  # the pool's policy: shared, or one device
 
-        result = pool_build(array, options, list(devices), cancel)
+        result = pool_build(array, options, list(devices), cancel, exclude=exclude)
     else:
         result = build_on_device(array, options, device or default_device(), cancel)
+    if options.optimize:
+        from .optimize import optimize_on_device
+
+        result = optimize_on_device(result, options, (devices or [device or default_device()])[0],
+                                    cancel)
     # Before the host statistics, so that the keys keep one order however they are added.
     result.stats["dropped_triangles"] = int(getattr(triangles, "dropped", 0))
     if statistics:
@@ -90,7 +99,8 @@ BATCH_TOTAL_TRIANGLES = 262_144
 def batchable(n_triangles: int, options: BuildOptions) -> bool:
     """Whether a build of ``n_triangles`` gains from sharing its launches with others: a
     device build (not the host path) of a mesh of at most ``BATCH_MAX_TRIANGLES``."""
-    return not on_host(n_triangles, options) and n_triangles <= BATCH_MAX_TRIANGLES
+    return (not on_host(n_triangles, options) and n_triangles <= BATCH_MAX_TRIANGLES
+            and not options.optimize)  # the optimiser runs tree by tree
 
 
 def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,

@@ -11,8 +11,8 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from ..engine.options import BuildOptions
-from ..engine.refit import Topology
 from ..engine.stats import plain_json
+from ..engine.topology import Topology
 from .cache import CacheEntry
 from .state import ServiceState
 from .timing import Timing, timed
