@@ -62,7 +62,8 @@ def live_server(settings: Settings, ready: bool = True) -> Iterator[str]:
 def guarded() -> Iterator[str]:
     """API keys and small limits, so that every refusal can be provoked."""
     with live_server(Settings(api_keys=KEY, max_body_bytes=MAX_BODY,
-                              max_triangles=MAX_TRIANGLES, log_level="warning")) as url:
+                              max_triangles=MAX_TRIANGLES, log_level="warning",
+                              body_idle_timeout_seconds=1)) as url:
         yield url
 
 
@@ -157,6 +158,13 @@ def test_the_exclusive_options_are_in_the_schema(spec) -> None:
     assert "quality" in described["max_cost_overhead"]
 
 
+def _stalled(body: bytes) -> Iterator[bytes]:
+    """A chunked body that stops after its first bytes for longer than the idle timeout."""
+    yield body[:36]
+    time.sleep(2.5)
+    yield body[36:]
+
+
 def test_every_answer_of_a_live_server_is_in_its_spec(guarded, deviceless, spec) -> None:
     """Provoke each status the mapping has on real servers; every answer (status, media
     type, body, headers) must be one the spec documents for its route."""
@@ -189,6 +197,7 @@ def test_every_answer_of_a_live_server_is_in_its_spec(guarded, deviceless, spec)
         expect(http, 413, "POST", build, build, content=bytes(MAX_BODY + 36), headers=raw)
         expect(http, 413, "POST", build, build,
                content=_raw(random_soup(MAX_TRIANGLES + 10)), headers=raw)
+        expect(http, 408, "POST", build, build, content=_stalled(soup), headers=raw)
         expect(http, 422, "POST", build, f"{build}?bins=1", content=soup, headers=raw)
         expect(http, 422, "POST", build, f"{build}?quality=fast&max_cost_overhead=0.1",
                content=soup, headers=raw)

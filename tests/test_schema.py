@@ -99,16 +99,10 @@ def _operations() -> list[str]:
             for method in methods]
 
 
-#: Every check but the status code's, which the test makes itself (below).
+#: Every check but the status code's, which the test makes itself (below), naming the
+#: documented ones.
 CHECKS = [not_a_server_error, content_type_conformance, response_headers_conformance,
           response_schema_conformance]
-#: Error statuses the routes answer that the spec of this branch's base does not list yet
-#: (the spec's error answers are another change, ``http: the OpenAPI spec describes every
-#: answer``): such a status makes the test an expected failure that names it; any other
-#: undocumented status fails it.
-PENDING_IN_SPEC = frozenset({400, 401, 404, 406, 413, 503})
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("label", _operations())
 def test_every_answer_is_in_the_spec(live_schema: schemathesis.BaseSchema, label: str) -> None:
@@ -117,7 +111,6 @@ def test_every_answer_is_in_the_spec(live_schema: schemathesis.BaseSchema, label
     method, path = label.split(" ", 1)
     documented = {str(code) for code in
                   live_schema.raw_schema["paths"][path][method.lower()]["responses"]}
-    pending: set[int] = set()
     seen: set[int] = set()
 
     @given(case=operation.as_strategy())
@@ -127,15 +120,10 @@ def test_every_answer_is_in_the_spec(live_schema: schemathesis.BaseSchema, label
         response = case.call_and_validate(timeout=60, checks=CHECKS)
         status = response.status_code
         seen.add(status)
-        if str(status) not in documented and "default" not in documented:
-            assert status in PENDING_IN_SPEC, (
-                f"{label} answered {status}, which its spec does not document "
-                f"({sorted(documented)}): {response.text[:300]}")
-            pending.add(status)
+        assert str(status) in documented or "default" in documented, (
+            f"{label} answered {status}, which its spec does not document "
+            f"({sorted(documented)}): {response.text[:300]}")
 
     call()
     if method == "POST":  # the hook's real meshes were built (or refit)
         assert 200 in seen, f"{label}: no request succeeded; statuses {sorted(seen)}"
-    if pending:
-        pytest.xfail(f"{label} answers {sorted(pending)}, not yet in its spec "
-                     f"({sorted(documented)})")

@@ -43,12 +43,15 @@ DESCRIPTIONS = {
     401: "A valid API key is required (Authorization: Bearer <key>)",
     404: "No stored tree has this id: unknown, expired or evicted",
     406: f"instancing=keep answers {INSTANCED_MEDIA_TYPE}, which Accept excludes",
-    413: "The body is larger than max_body_bytes, or the mesh has more triangles than "
-         "max_triangles",
+    408: "The body stopped arriving (body_idle_timeout_seconds), or arrives slower than "
+         "body_min_bytes_per_second; the connection is closed",
+    413: "The body is larger than max_body_bytes (or than body_budget_bytes), or the mesh "
+         "has more triangles than max_triangles",
     422: "A query option is unknown or out of its domain (the body names the option); "
          "quality and max_cost_overhead together",
     500: "A bug on the server (bad input never gets here)",
-    503: "The queue is full, or no healthy device is left: retry after Retry-After seconds",
+    503: "The queue is full, the bodies in flight hold body_budget_bytes, or no healthy "
+         "device is left: retry after Retry-After seconds",
 }
 
 #: The headers that go with a status.

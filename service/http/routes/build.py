@@ -23,7 +23,7 @@ from ..answers import INLINE_TRIANGLES, answer_entry, keep_result
 from ..body import inline_parse, parse_triangles, read_body
 from ..cache import CacheEntry
 from ..dispatch import schedule_build
-from ..errors import BodyTooLarge, NotAcceptable, Unauthorized
+from ..errors import BodyTimeout, BodyTooLarge, NotAcceptable, Unauthorized
 from ..instanced import instanced_answer
 from ..negotiation import request_format, wants_json
 from ..openapi import BINARY, error_responses, tree_answer
@@ -110,7 +110,8 @@ class BuildRequest:
     responses={200: tree_answer("The wire blob (a kept glb/gltf scene: the instanced "
                                 "container), or the statistics as JSON", instanced=True),
                **error_responses(MeshError, MeshTooLarge, BodyTooLarge, OptionError,
-                                 Unauthorized, NotAcceptable, Busy, DeviceError)},
+                                 Unauthorized, NotAcceptable, BodyTimeout, Busy,
+                                 DeviceError)},
     openapi_extra={
         "requestBody": {"required": True, "content": {
             media_type: BINARY for media_type in (

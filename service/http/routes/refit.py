@@ -15,7 +15,7 @@ from ...engine.stats import plain_json
 from ..answers import encode_result
 from ..body import declared_length, inline_parse, parse_triangles, read_body
 from ..dispatch import schedule_refit
-from ..errors import BodyTooLarge, TreeNotFound, Unauthorized
+from ..errors import BodyTimeout, BodyTooLarge, TreeNotFound, Unauthorized
 from ..negotiation import content_type, wants_json
 from ..openapi import BINARY, error_responses, tree_answer
 from ..scheduler import Busy
@@ -36,8 +36,8 @@ REFIT_CONTENT_TYPES = ("", TRIANGLES_MEDIA_TYPE, "application/octet-stream")
     response_class=Response,
     responses={200: tree_answer("The refit tree's wire blob, or its statistics"),
                **error_responses(
-                   MeshError, TreeNotFound, BodyTooLarge, OptionError, Unauthorized, Busy,
-                   DeviceError, descriptions={
+                   MeshError, TreeNotFound, BodyTooLarge, OptionError, Unauthorized,
+                   BodyTimeout, Busy, DeviceError, descriptions={
                        400: "The body is not the tree's triangles: another count, another "
                             "media type, non-finite or out-of-range coordinates",
                        422: "An unknown query option (a refit knows stats_only)"})},
