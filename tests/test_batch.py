@@ -49,8 +49,8 @@ OPTIONS = [
 
 
 def timeless(stats: dict) -> dict:
-    """Statistics without the timings, which are the batch's (``batch.py``)."""
-    return {k: v for k, v in stats.items() if "seconds" not in k}
+    """Statistics without the timings and peak bytes, which are the batch's (``batch.py``)."""
+    return {k: v for k, v in stats.items() if "seconds" not in k and not k.startswith("peak_")}
 
 
 def assert_same_build(got: BuildResult, want: BuildResult) -> None:

@@ -6,7 +6,13 @@ import numpy as np
 import pyopencl as cl
 import pytest
 from clbvh.service import engine
-from clbvh.service.engine.buffers import MIN_POOLED_BYTES, BufferPool, pool_for, size_class
+from clbvh.service.engine.buffers import (
+    MIN_POOLED_BYTES,
+    RECENT_BUILDS,
+    BufferPool,
+    pool_for,
+    size_class,
+)
 from clbvh.service.engine.builder import DeviceBuild
 from clbvh.service.engine.device import Device, default_device
 from clbvh.service.engine.options import BuildOptions
@@ -40,6 +46,31 @@ def test_the_pool_reuses_and_stays_under_its_cap(device: Device) -> None:
     assert pool.free_bytes == 2 * MIN_POOLED_BYTES  # the second one is over the cap
 
 
+def test_the_pool_is_sized_by_its_recent_builds(device: Device) -> None:
+    """Free buffers stay under the largest footprint of the last RECENT_BUILDS builds: a
+    large build's buffers go once that many smaller builds have come back since."""
+    pool = BufferPool(device.context)
+    big = [pool.take(8 * MIN_POOLED_BYTES) for _ in range(2)]
+    pool.give(big)
+    assert pool.free_bytes == 16 * MIN_POOLED_BYTES
+    pool.give([pool.take(MIN_POOLED_BYTES)])  # the oldest large buffer makes room
+    assert pool.free_bytes == 9 * MIN_POOLED_BYTES
+    for _ in range(RECENT_BUILDS - 1):
+        pool.give([pool.take(MIN_POOLED_BYTES)])
+    assert pool.free_bytes <= MIN_POOLED_BYTES, "only the small builds' footprint is kept"
+    assert pool.take(MIN_POOLED_BYTES).size == MIN_POOLED_BYTES
+
+
+def test_a_build_reports_its_peak_bytes(device: Device) -> None:
+    result = engine.build(MESH, BuildOptions(), device)
+    stats = result.stats
+    arrays = (result.node_min, result.node_max, result.left, result.right, result.first,
+              result.count, result.prim_index)
+    assert stats["peak_host_bytes"] >= sum(a.nbytes for a in arrays)
+    # Every node's box and links, and the primitives' boxes in two position buffers.
+    assert stats["peak_device_bytes"] >= 48 * result.node_count + 64 * MESH.shape[0]
+
+
 @pytest.fixture(scope="module")
 def device() -> Device:
     return default_device()
@@ -47,7 +78,7 @@ def device() -> Device:
 
 def _poison(pool: BufferPool, queue: cl.CommandQueue) -> int:
     """Fill every free buffer of ``pool`` with 0xff bytes (NaN floats, -1 ints)."""
-    buffers = [b for free in pool._free.values() for b in free]
+    buffers = [b for free in pool._free.values() for _, b in free]
     for buffer in buffers:
         cl.enqueue_fill_buffer(queue, buffer, np.uint8(0xFF), 0, buffer.size)
     queue.finish()

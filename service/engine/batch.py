@@ -19,9 +19,10 @@ Every tree is byte for byte the tree its own build gives, statistics included:
   chunked as ``node_sums``/``fold_sums`` chunk a single build, so the float32 sums are the
   same bits.
 * **Per-tree counts.** ``levels`` (the tree's deepest level node + 1) and ``small_subtrees``
-  (its deferred nodes) are what its own level loop would count. Only the timings differ:
-  ``build_seconds`` and ``phase_seconds`` are the batch's, and
-  ``phase_seconds["batched_trees"]`` says how many trees shared them.
+  (its deferred nodes) are what its own level loop would count. Only the timings and the
+  peak bytes differ: ``build_seconds``, ``phase_seconds`` and ``peak_device_bytes``/
+  ``peak_host_bytes`` are the batch's, and ``phase_seconds["batched_trees"]`` says how many
+  trees shared them.
 """
 
 from __future__ import annotations
@@ -104,6 +105,8 @@ def build_batch_on_device(meshes: list[np.ndarray], options: BuildOptions, devic
             "levels": int(trees.levels[k]),
             "small_subtrees": int(trees.small[k]),
             "device": device.name,
+            "peak_device_bytes": whole.stats["peak_device_bytes"],  # the batch's, like timings
+            "peak_host_bytes": whole.stats["peak_host_bytes"],
             "device_sums": {"interior_area_sum": float(sums[k, 0]) / area,
                             "leaf_area_count_sum": float(sums[k, 1]) / area},
         }

@@ -10,8 +10,12 @@ Buffers come in size classes four to a power of two (at most 19% larger than ask
 build of a similar mesh finds the buffers of the one before. A build takes its buffers with
 :meth:`BufferPool.take` and gives them back with :meth:`BufferPool.give` only after its
 queue has finished every command on them (``builder.DeviceBuild.release``); a build that
-fails gives nothing back. The free buffers of a pool stay under ``POOL_MAX_BYTES``; beyond
-that a given-back buffer is dropped (freed with its last reference).
+fails gives nothing back.
+
+The pool is sized by the meshes it builds: its free buffers stay under the footprint of the
+largest of its last ``RECENT_BUILDS`` builds (what the next similar build takes again), and
+under ``POOL_MAX_BYTES`` if that is set; beyond that the oldest free buffers are dropped
+(freed with their last reference).
 """
 
 from __future__ import annotations
@@ -19,24 +23,31 @@ from __future__ import annotations
 import os
 import threading
 import weakref
-from collections import defaultdict
+from collections import defaultdict, deque
 
 import pyopencl as cl
 from clbvh.client.memory import size_class  # the host pool's classes too
 
 #: Buffers at least this large are pooled.
 MIN_POOLED_BYTES = 1 << 20
-#: Most bytes of free buffers one device's pool keeps (``CLBVH_BUFFER_POOL_BYTES``; 0 turns
-#: pooling off). A 1M-triangle build holds about 0.45 GB.
-POOL_MAX_BYTES = int(os.environ.get("CLBVH_BUFFER_POOL_BYTES", 1 << 30))
+#: A cap on the bytes of free buffers one device's pool keeps (``CLBVH_BUFFER_POOL_BYTES``;
+#: 0 turns pooling off; unset: only the recent builds' footprints bound it).
+POOL_MAX_BYTES = int(os.environ.get("CLBVH_BUFFER_POOL_BYTES", 1 << 62))
+#: Builds whose footprints (bytes given back at once) size the pool.
+RECENT_BUILDS = 4
+
+
 class BufferPool:
     """The free buffers of one context, by size class."""
 
     def __init__(self, context: object, max_bytes: int | None = None) -> None:
         self.context = context
         self.max_bytes = POOL_MAX_BYTES if max_bytes is None else max_bytes
-        self._free: dict[int, list[cl.Buffer]] = defaultdict(list)
+        #: Free buffers by size class, each list oldest first, as (give order, buffer).
+        self._free: dict[int, list[tuple[int, cl.Buffer]]] = defaultdict(list)
         self._free_bytes = 0
+        self._given = 0
+        self._recent: deque[int] = deque(maxlen=RECENT_BUILDS)
         self._lock = threading.Lock()
 
     @property
@@ -50,18 +61,24 @@ class BufferPool:
             free = self._free[size]
             if free:
                 self._free_bytes -= size
-                return free.pop()
+                return free.pop()[1]
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size)
 
     def give(self, buffers: list[cl.Buffer]) -> None:
-        """Keep ``buffers`` (taken from this pool, no command pending on them) for reuse."""
+        """Keep ``buffers`` (taken from this pool, no command pending on them) for reuse,
+        dropping the oldest free buffers beyond the pool's size."""
         with self._lock:
+            self._recent.append(sum(int(b.size) for b in buffers))
+            limit = min(self.max_bytes, max(self._recent))
             for buffer in buffers:
                 size = int(buffer.size)
-                if self._free_bytes + size > self.max_bytes:
-                    continue
-                self._free[size].append(buffer)
+                self._given += 1
+                self._free[size].append((self._given, buffer))
                 self._free_bytes += size
+            while self._free_bytes > limit:
+                oldest = min((free[0][0], size) for size, free in self._free.items() if free)
+                self._free[oldest[1]].pop(0)
+                self._free_bytes -= oldest[1]
 
     def clear(self) -> None:
         with self._lock:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyopencl as cl
-from clbvh.client.wire import new_array, row_items
+from clbvh.client.memory import host_array as new_array
 
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
@@ -134,9 +134,13 @@ class DeviceBuild:
         self._pool = pool_for(device)
         self._taken: list[cl.Buffer] = []
         self._uploading: list[np.ndarray] = []
+        #: Bytes of device buffers this build holds, the most it held at once, and the host
+        #: bytes it allocated (``peak_device_bytes``/``peak_host_bytes`` in the statistics).
+        self._held_bytes = self.peak_device_bytes = self.host_bytes = 0
         self.kern = kern = kernels_for(device, options.bins)
         self.queue = queue = device.queue
         order = forest.order if forest is not None else np.arange(len(triangles), dtype=_I32)
+        self.host_bytes = 0 if forest is not None else order.nbytes
         self.n_tri = n_tri = int(order.shape[0])  # positions, each one triangle
         n_roots = 1 if forest is None else int(forest.roots.shape[0])
         capacity = max(2 * n_tri - n_roots, 1)
@@ -144,8 +148,9 @@ class DeviceBuild:
         ints, float4s = self.ints, self.float4s
 
         self.t_start = time.perf_counter()
-        # Upload, and the buffers that live for the whole build.
-        tri_buf = self.upload(np.ascontiguousarray(triangles, dtype=_F32))
+        # The triangles are read once, by primitive_bounds: a CPU device reads them where
+        # they are. Then the buffers that live for the whole build.
+        tri_buf = self.borrow(np.ascontiguousarray(triangles, dtype=_F32))
         # Primitive boxes in position order. The binned method moves them with idx through
         # the partitions; the sweep reads them through its lists.
         self.prim_lo, self.prim_hi = float4s(n_tri), float4s(n_tri)
@@ -158,8 +163,11 @@ class DeviceBuild:
         self.node_clo, self.node_chi = float4s(capacity), float4s(capacity)
         self.node_first, self.node_count = ints(capacity), ints(capacity)
         self.node_left, self.node_mode = ints(capacity), ints(capacity)
-        self.node_axis, self.node_plane = ints(capacity), ints(capacity)
-        self.node_chunk_begin, self.node_chunk_end = ints(capacity), ints(capacity)
+        # Level-only records; the first three are dead once the levels are done and hold
+        # the subtree kernel's scratch then (2 slots per position, see finish).
+        scratch = max(capacity, 2 * n_tri)
+        self.node_axis, self.node_plane = ints(scratch), ints(scratch)
+        self.node_chunk_begin, self.node_chunk_end = ints(scratch), ints(capacity)
         self.node_n_left = ints(capacity)
         #: Depths of the subtree nodes (relocate_subtrees); the level nodes' come from
         #: ``level_ranges`` (a level's nodes are one index range).
@@ -170,6 +178,8 @@ class DeviceBuild:
         self.small_nodes, self.small_depth = ints(n_tri), ints(n_tri)
         self.level_host = np.array([0, 0, 0, 0, n_roots, 0, 0, 0], dtype=_I32)
         self.level = self.upload(self.level_host)
+        #: Where the download packs the boxes (``_download``).
+        self.pack_into = (self.node_clo, self.node_chi)
         queue.finish()
         t_uploaded = time.perf_counter()
         self.phases["upload"] = t_uploaded - self.t_start
@@ -209,10 +219,22 @@ class DeviceBuild:
     def buffer(self, nbytes: int) -> cl.Buffer:
         nbytes = max(int(nbytes), 16)
         if nbytes < MIN_POOLED_BYTES:
-            return cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, nbytes)
-        buffer = self._pool.take(nbytes)
-        self._taken.append(buffer)
+            buffer = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, nbytes)
+        else:
+            buffer = self._pool.take(nbytes)
+            self._taken.append(buffer)
+        self._held_bytes += int(buffer.size)
+        self.peak_device_bytes = max(self.peak_device_bytes, self._held_bytes)
         return buffer
+
+    def borrow(self, array: np.ndarray) -> cl.Buffer:
+        """A read-only buffer over ``array`` itself on a device that computes on the host's
+        memory (no upload copy; the build keeps ``array`` until it ends), else a copy."""
+        if not self.device.host_cores or array.nbytes < MIN_POOLED_BYTES:
+            return self.upload(array)
+        mf = cl.mem_flags
+        self._uploading.append(array)
+        return cl.Buffer(self.device.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=array)
 
     def ints(self, n: int) -> cl.Buffer:
         return self.buffer(4 * n)
@@ -321,9 +343,14 @@ class DeviceBuild:
         n_nodes = n_level_nodes
         if n_small:
             # Small subtrees: all deferred nodes in one launch, appended after the level nodes.
+            # Scratch of 2 slots per position: fresh boxes (kept: the download packs the
+            # boxes into their pages, already resident), and for the ints the level-only
+            # records that no kernel reads any more (sized for it in __init__).
             ints, float4s = self.ints, self.float4s
             t_lo, t_hi = float4s(2 * n_tri), float4s(2 * n_tri)
-            t_first, t_count, t_left = ints(2 * n_tri), ints(2 * n_tri), ints(2 * n_tri)
+            self.pack_into = (t_lo, t_hi)
+            t_first, t_count = self.node_axis, self.node_plane
+            t_left = self.node_chunk_begin
             subtree_size, subtree_offset = ints(n_small), ints(n_small)
             subtree = {"t_lo": t_lo, "t_hi": t_hi, "t_first": t_first, "t_count": t_count,
                        "t_left": t_left}
@@ -370,15 +397,21 @@ class DeviceBuild:
                            node_count=self.node_count, partial=partial)
             kern.fold_sums(queue, 1, n_partials=n_sum_chunks, partial=partial)
 
+        # The boxes packed as (N, 3) into dead scratch: the subtree kernel's (pages it
+        # touched), else the centroid-box records.
+        packed_min, packed_max = self.pack_into
+        kern.pack_boxes(queue, (n_nodes + CHUNK - 1) // CHUNK, n_nodes=n_nodes,
+                        node_lo=self.node_lo, node_hi=self.node_hi, node_min=packed_min,
+                        node_max=packed_max)
         t_down = time.perf_counter()
-        lo4 = new_array((n_nodes, 4), _F32)
-        hi4 = new_array((n_nodes, 4), _F32)
+        node_min = new_array((n_nodes, 3), _F32)
+        node_max = new_array((n_nodes, 3), _F32)
         left = new_array((n_nodes,), _I32)
         first = new_array((n_nodes,), _I32)
         count = new_array((n_nodes,), _I32)
         prim_index = new_array((self.n_tri,), _I32)
         totals = np.zeros(2, dtype=_F32)
-        copies = [(lo4, self.node_lo), (hi4, self.node_hi), (left, self.node_left),
+        copies = [(node_min, packed_min), (node_max, packed_max), (left, self.node_left),
                   (first, self.node_first), (count, self.node_count),
                   (prim_index, self.index_buffer), *extra]
         # One whole tree: its depths for the statistics (forests split their trees first).
@@ -399,7 +432,7 @@ class DeviceBuild:
         right = new_array((n_nodes,), _I32)
         np.add(left, 1, out=right)
         right[left < 0] = -1
-        node_min, node_max = _xyz(lo4), _xyz(hi4)
+        self.host_bytes += sum(host.nbytes for host, _ in copies) + right.nbytes
         if depth is not None:
             for begin, end, level_depth in self.level_ranges:  # the subtrees' are in place
                 depth[begin:end] = level_depth
@@ -412,6 +445,8 @@ class DeviceBuild:
             "levels": len(self.phases["levels"]),
             "small_subtrees": n_small,
             "device": self.device.name,
+            "peak_device_bytes": self.peak_device_bytes,
+            "peak_host_bytes": self.host_bytes,
         }
         if sums:
             result.stats["device_sums"] = {
@@ -419,15 +454,6 @@ class DeviceBuild:
                 "leaf_area_count_sum": float(totals[1]) / root_area,
             }
         return result
-
-
-def _xyz(float4s: np.ndarray) -> np.ndarray:
-    """The (N, 3) float32 x, y, z of (N, 4) float4 corners, copied as whole 12-byte items
-    (``wire.row_items``; igea_loop1: 12 -> 5 ms per array)."""
-    out = new_array((float4s.shape[0], 3), _F32)
-    if out.shape[0]:
-        row_items(out)[:] = row_items(float4s[:, :3])
-    return out
 
 
 @dataclass
