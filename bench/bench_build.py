@@ -25,11 +25,17 @@ Outputs in ``--out``: ``build.md`` (tables and PASS/FAIL lines), ``build.png``, 
 ``--code REV`` benchmarks the clbvh code of a git revision (``git archive`` into a temp
 folder, imported instead of the working tree), so that edits in progress in the shared
 working tree neither change nor break a run; without it the installed (working tree) code runs.
+
+``--base REV`` adds the default options built by the code of git revision REV ("before"),
+in a worker process of its own (``--code REV --serve``, a ``git archive`` snapshot) that the
+run asks for one build at a time inside the same interleaved rounds, so before and after
+share the machine's load; the report then has a before/after table with the phases.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import platform
 import sys
@@ -76,7 +82,7 @@ FALLBACK_BINS = 256
 DEFAULT = BuildOptions()
 
 TIME_TARGET_MESH = "igea_loop1.ply"
-TIME_TARGET = 2.0  # default build_seconds <= 2x Embree's commit
+TIME_TARGET = 1.3  # default build_seconds <= 1.3x Embree's commit (medians of the rounds)
 COST_TARGET = 1.02  # default SAH cost <= 1.02x the exact sweep's ...
 COST_TARGET_BY_MESH = {"sponza_dabrovic.ply": 1.04}  # ... 1.04x on sponza
 TWIN_TOLERANCE = 1e-3  # exact sweep within 0.1% of the float64 twin
@@ -104,6 +110,8 @@ SWEEP = Config("sweep", DEFAULT.replace(method="sweep"))
 FALLBACK = Config(bins_key(FALLBACK_BINS), DEFAULT.replace(bins=FALLBACK_BINS))
 LEVELS_ONLY = Config("subtree_threshold=0", DEFAULT.replace(subtree_threshold=0))
 DEFAULT_KEY = bins_key(DEFAULT.bins)
+#: The default options built by the ``--base`` revision.
+BASE_KEY = "before"
 
 
 def base_configs() -> list[Config]:
@@ -159,7 +167,54 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def bench_mesh(path: Path, repeats: int, twin_max: int) -> dict[str, Any]:
+class BaseWorker:
+    """The "before" code in a worker process: ``bench_build.py --code REV --serve`` builds
+    one mesh with the default options per request (a JSON line: mesh path) and answers a
+    JSON line (build_seconds and the statistics)."""
+
+    def __init__(self, rev: str) -> None:
+        import subprocess
+
+        self.rev = rev
+        self.process = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--code", rev, "--serve"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        hello = self.process.stdout.readline()  # type: ignore[union-attr]
+        self.sha = json.loads(hello)["sha"]
+
+    def build(self, path: Path) -> tuple[float, dict[str, Any]]:
+        self.process.stdin.write(json.dumps({"mesh": str(path)}) + "\n")  # type: ignore[union-attr]
+        answer = json.loads(self.process.stdout.readline())  # type: ignore[union-attr]
+        if "error" in answer:
+            raise RuntimeError(answer["error"])
+        return float(answer["build_seconds"]), answer["stats"]
+
+    def close(self) -> None:
+        self.process.stdin.close()  # type: ignore[union-attr]
+        self.process.wait(timeout=60)
+
+
+def serve() -> int:
+    """The worker side of :class:`BaseWorker` (stdin/stdout JSON lines)."""
+    print(json.dumps({"sha": CODE_SHA}), flush=True)
+    loaded: dict[str, Any] = {}
+    for line in sys.stdin:
+        path = json.loads(line)["mesh"]
+        try:
+            if path not in loaded:
+                loaded.clear()
+                loaded[path] = load_mesh(Path(path)).triangles
+            seconds, stats = run_build(loaded[path], Config(DEFAULT_KEY, DEFAULT))
+            keep = {k: stats[k] for k in ("build_seconds", "phase_seconds", "levels",
+                                          "small_subtrees", "sah_cost") if k in stats}
+            print(json.dumps({"build_seconds": seconds, "stats": keep}), flush=True)
+        except Exception as exc:
+            print(json.dumps({"error": _error_text(exc)}), flush=True)
+    return 0
+
+
+def bench_mesh(path: Path, repeats: int, twin_max: int,
+               base: BaseWorker | None = None) -> dict[str, Any]:
     load_before = machine_load()
     mesh = load_mesh(path)
     triangles = mesh.triangles
@@ -194,6 +249,17 @@ def bench_mesh(path: Path, repeats: int, twin_max: int) -> dict[str, Any]:
     live = [o for o in outcomes.values() if o.error is None]
     items: list[tuple[str, Callable[[], None]]] = [
         ("Embree", lambda: embree.add(embree_once(mesh)))]
+    before = Outcome(Config(BASE_KEY, DEFAULT))
+    if base is not None:
+        try:
+            base.build(path)  # warm-up
+        except Exception as exc:
+            before.error = _error_text(exc)
+
+        def measure_base() -> None:
+            if before.error is None:
+                before.timing.add(*base.build(path))
+        items.append((BASE_KEY, measure_base))
     for outcome in live:
         def measure(outcome: Outcome = outcome) -> None:
             if outcome.error is not None:
@@ -211,7 +277,9 @@ def bench_mesh(path: Path, repeats: int, twin_max: int) -> dict[str, Any]:
             action()
         log(f"  round {r + 1}/{repeats}: Embree {embree.samples[-1] * 1e3:.1f} ms, "
             + ", ".join(f"{o.config.key} {o.timing.samples[-1] * 1e3:.1f}"
-                        for o in live if o.ok) + " ms")
+                        for o in [*live, before] if o.ok) + " ms")
+    if base is not None:
+        outcomes[BASE_KEY] = before
 
     sweep = outcomes[SWEEP.key]
     reference = SWEEP.key if sweep.ok else FALLBACK.key
@@ -273,6 +341,11 @@ def embree_best(mesh: dict[str, Any]) -> float:
     return float(mesh["embree_seconds"]["best"])
 
 
+def median_seconds(mesh: dict[str, Any], key: str) -> float:
+    entry = run(mesh, key)
+    return float(entry["build_seconds"]["median"]) if entry else math.nan
+
+
 def cost_limit(name: str) -> float:
     return COST_TARGET_BY_MESH.get(name, COST_TARGET)
 
@@ -327,10 +400,11 @@ def check_targets(meshes: list[dict[str, Any]]) -> list[Check]:
         checks.append(Check("N/A", target, "mesh not in this run" if mesh is None
                             else "default build failed"))
     else:
-        clbvh_s, embree_s = best_seconds(mesh, DEFAULT_KEY), embree_best(mesh)
+        clbvh_s = median_seconds(mesh, DEFAULT_KEY)
+        embree_s = float(mesh["embree_seconds"]["median"])
         ratio = clbvh_s / embree_s
         checks.append(Check(verdict(ratio <= TIME_TARGET), target,
-                            f"{clbvh_s:.3f} s vs Embree {embree_s:.3f} s = {ratio:.2f}x"))
+                            f"medians {clbvh_s:.3f} s vs Embree {embree_s:.3f} s = {ratio:.2f}x"))
 
     # 2. SAH cost of the default options vs the exact sweep, every mesh.
     for mesh in meshes:
@@ -440,6 +514,31 @@ def phase_table(meshes: list[dict[str, Any]]) -> str:
     return markdown_table(header, rows)
 
 
+def before_after(meta: dict[str, Any], meshes: list[dict[str, Any]]) -> str:
+    """The default options: the ``--base`` revision against the code under test, medians
+    of the same interleaved rounds, and the phases of each one's fastest build."""
+    header = ["mesh", "before ms", "after ms", "after / before", "Embree ms",
+              "before / Embree", "after / Embree",
+              *(f"{p} before → after" for p in [*PHASES, "other"])]
+    rows = []
+    for m in meshes:
+        b, a = median_seconds(m, BASE_KEY), median_seconds(m, DEFAULT_KEY)
+        e = float(m["embree_seconds"]["median"])
+        cells = []
+        if run(m, BASE_KEY) and run(m, DEFAULT_KEY):
+            pb = phase_seconds(run(m, BASE_KEY)["stats"])
+            pa = phase_seconds(run(m, DEFAULT_KEY)["stats"])
+            cells = [f"{fmt_ms(pb[p])} → {fmt_ms(pa[p])}" for p in [*PHASES, "other"]]
+        rows.append([m["name"], fmt_ms(b), fmt_ms(a), fmt(a / b, ".2f") + "×", fmt_ms(e),
+                     fmt(b / e, ".2f") + "×", fmt(a / e, ".2f") + "×", *cells])
+    base = meta["base"]
+    return (f"Default options, before = commit `{base['sha'][:12]}` (`--base {base['rev']}`, a "
+            "git archive snapshot in a worker process asked for one build at a time inside "
+            "the same interleaved rounds), after = the code under test. Times are medians of "
+            "the rounds; phases (ms) are those of each one's fastest build.\n\n"
+            + markdown_table(header, rows))
+
+
 def threshold_table(meshes: list[dict[str, Any]]) -> str:
     header = ["mesh", "default ms", "subtree_threshold=0 ms", "speed-up of default",
               "default SAH cost", "threshold=0 SAH cost", "cost difference"]
@@ -538,6 +637,8 @@ def write_markdown(out: Path, meta: dict[str, Any], meshes: list[dict[str, Any]]
     sections = [
         ("Targets", "```\n" + "\n".join(c.line() for c in checks) + "\n```\n" + status_note),
         ("Machine load", load_summary(meta, meshes)),
+        *([("Before and after", before_after(meta, meshes))]
+          if meta.get("base", {}).get("sha") else []),
         ("Build time", "Best build time in ms, (×) = ratio to Embree's `rtcCommitScene` on the "
          "same mesh in the same run.\n\n" + time_table(meshes)),
         ("SAH cost", f"SAH cost ratio to {ref} (c_trav={DEFAULT.c_trav:g}, "
@@ -685,6 +786,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         "against the float64 twin (default 70000, --quick 20000)")
     parser.add_argument("--code", metavar="REV", help="benchmark the clbvh code of this git "
                         "revision (e.g. HEAD) instead of the working tree")
+    parser.add_argument("--base", metavar="REV", help="also build the default options with "
+                        "the code of this git revision (before/after in one run)")
+    parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--no-plot", action="store_true")
     parser.add_argument("--rerender", type=Path, metavar="BUILD_JSON",
                         help="only rewrite build.md/build.png from an earlier build.json")
@@ -693,6 +797,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.serve:
+        return serve()
     if args.rerender:
         return rerender(args.rerender, args.out, args.no_plot)
     repeats = args.repeats or (1 if args.quick else 3)
@@ -728,7 +834,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     log(f"clbvh build benchmark: {len(paths)} meshes, best of {repeats}, out {out}")
     log(f"load: {meta['load_start']['uptime']}")
 
-    meshes = [bench_mesh(path, repeats, twin_max) for path in paths]
+    base = BaseWorker(args.base) if args.base else None
+    meta["base"] = {"rev": args.base, "sha": base.sha if base else None}
+    try:
+        meshes = [bench_mesh(path, repeats, twin_max, base) for path in paths]
+    finally:
+        if base is not None:
+            base.close()
     meta["load_end"] = machine_load()
     notes = {m["sweep_note"] for m in meshes if m["sweep_note"]}
     meta["sweep_available"] = not notes

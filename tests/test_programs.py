@@ -15,14 +15,34 @@ from clbvh.service.engine.device import default_device
 from clbvh.service.engine.programs import BUILD_SOURCES, kernels_of
 
 
-def test_arguments_by_name_in_parameter_order_with_scalars_converted() -> None:
+def test_arguments_by_name_in_parameter_order() -> None:
     kernel = kernels_for(default_device(), 16).gather_index
     assert kernel.parameters[:2] == ("n_level_nodes", "with_small")
     given = {name: object() for name in kernel.parameters[2:]}
     ordered = kernel.arguments({"with_small": True, "n_level_nodes": 7, **given})
-    assert ordered[0] == 7 and ordered[0].dtype == np.int32
-    assert ordered[1] == 1 and ordered[1].dtype == np.int32
-    assert ordered[2:] == [given[name] for name in kernel.parameters[2:]]
+    assert ordered == [7, True, *(given[name] for name in kernel.parameters[2:])]
+
+
+def test_python_scalars_are_converted_to_the_parameters_types() -> None:
+    """gather_index(n_level_nodes: int, with_small: int, ...) takes a Python int and bool
+    (an untyped pyopencl kernel refuses them) and copies the odd levels' indices."""
+    import pyopencl as cl
+
+    device = default_device()
+    mf = cl.mem_flags
+
+    def buf(values: list[int], dtype: type = np.int32) -> cl.Buffer:
+        return cl.Buffer(device.context, mf.READ_WRITE | mf.COPY_HOST_PTR,
+                         hostbuf=np.array(values, dtype))
+
+    idx_even = buf([0, 0, 0, 0])
+    kernels_for(device, 16).gather_index(
+        device.queue, 1, n_level_nodes=1, with_small=False, node_left=buf([-1]),
+        node_mode=buf([0]), node_odd=buf([1], np.uint8), node_first=buf([1]),
+        node_count=buf([2]), idx_odd=buf([5, 6, 7, 8]), idx_even=idx_even)
+    out = np.empty(4, np.int32)
+    cl.enqueue_copy(device.queue, out, idx_even, is_blocking=True)
+    assert out.tolist() == [0, 6, 7, 0]
 
 
 def test_a_missing_or_unknown_argument_names_itself() -> None:

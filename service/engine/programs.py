@@ -125,25 +125,32 @@ class Kernel:
         types = [probe.get_arg_info(i, info.TYPE_NAME) for i in range(probe.num_args)]
         self._convert = tuple(_SCALARS.get(t) for t in types)
         self._local = threading.local()
-        self._local.kernel = probe
+        self._local.kernel = self._typed(probe)
 
     def _object(self) -> cl.Kernel:
         kernel = getattr(self._local, "kernel", None)
         if kernel is None:
-            kernel = self._local.kernel = cl.Kernel(self.program, self.name)
+            kernel = self._local.kernel = self._typed(cl.Kernel(self.program, self.name))
+        return kernel
+
+    def _typed(self, kernel: cl.Kernel) -> cl.Kernel:
+        # With the scalar types known, pyopencl sets the arguments through a generated
+        # setter: ~7 instead of ~200 us for 22 arguments.
+        kernel.set_scalar_arg_dtypes(list(self._convert))
         return kernel
 
     def arguments(self, given: dict[str, object]) -> list[object]:
-        """``given`` in parameter order, scalars converted; a missing or unknown name is a
-        ``TypeError`` naming it."""
+        """``given`` in parameter order; a missing or unknown name is a ``TypeError``
+        naming it (scalars are converted to their parameter's type when set)."""
+        try:
+            if len(given) == len(self.parameters):
+                return [given[p] for p in self.parameters]
+        except KeyError:
+            pass
         unknown = sorted(set(given) - set(self.parameters))
         missing = [p for p in self.parameters if p not in given]
-        if unknown or missing:
-            raise TypeError(f"{self.name}({', '.join(self.parameters)}): "
-                            f"missing {missing}, unknown {unknown}")
-        return [value if convert is None else convert(value)
-                for value, convert in zip((given[p] for p in self.parameters), self._convert,
-                                          strict=True)]
+        raise TypeError(f"{self.name}({', '.join(self.parameters)}): "
+                        f"missing {missing}, unknown {unknown}")
 
     def __call__(self, queue: cl.CommandQueue, n: int, wait_for: Sequence[cl.Event] | None
                  = None, **arguments: object) -> cl.Event:
