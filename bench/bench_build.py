@@ -88,6 +88,10 @@ COST_TARGET_BY_MESH = {"sponza_dabrovic.ply": 1.04}  # ... 1.04x on sponza
 TWIN_TOLERANCE = 1e-3  # exact sweep within 0.1% of the float64 twin
 THRESHOLD_SPEEDUP = 1.5  # default >= 1.5x faster than subtree_threshold=0 ...
 THRESHOLD_COST_TOLERANCE = 5e-3  # ... at equal cost within 0.5%
+LEVEL_FLOOR_TARGET = 3.0  # each breadth-first level within 3x of its streaming floor
+#: Bytes a level must move per primitive of the nodes it splits: the binning reads the two
+#: float4 corners (32), the partition reads index and corners and writes them (2 x 36).
+LEVEL_BYTES_PER_PRIMITIVE = 32 + 2 * 36
 
 PHASES = ("upload", "bounds", "levels", "subtrees", "download")
 QUICK_MAX_TRIANGLES = 100_000
@@ -281,6 +285,7 @@ def bench_mesh(path: Path, repeats: int, twin_max: int,
     if base is not None:
         outcomes[BASE_KEY] = before
 
+    floors = level_floors(triangles) if mesh.name == TIME_TARGET_MESH else None
     sweep = outcomes[SWEEP.key]
     reference = SWEEP.key if sweep.ok else FALLBACK.key
     twin: dict[str, Any] | None = None
@@ -293,7 +298,49 @@ def bench_mesh(path: Path, repeats: int, twin_max: int,
         "sweep_note": sweep_note, "embree_seconds": embree.to_dict(),
         "runs": {key: o.to_dict() for key, o in outcomes.items()},
         "twin": twin, "load_before": load_before, "load_after": load_after,
+        "level_floors": floors,
     }
+
+
+def memory_bandwidth(nbytes: int = 256 << 20, threads: int = 2) -> float:
+    """Bytes per second a copy moves (read + write) on ``threads`` threads, best of 3."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    src = np.ones(nbytes // 8, np.float64)
+    dst = np.empty_like(src)
+    parts = np.array_split(np.arange(src.size), threads)
+    spans = [(int(p[0]), int(p[-1]) + 1) for p in parts]
+    best = math.inf
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in range(4):
+            start = time.perf_counter()
+            list(pool.map(lambda span: np.copyto(dst[span[0]:span[1]], src[span[0]:span[1]]),
+                          spans))
+            best = min(best, time.perf_counter() - start)
+    return 2 * src.nbytes / best
+
+
+def level_floors(triangles: Any) -> dict[str, Any]:
+    """Per depth of the level loop, the primitives of the nodes it splits there (interior
+    nodes above the subtree threshold) and the streaming floor of moving them once."""
+    import numpy as np
+
+    result = build(triangles, DEFAULT)
+    depth, left = result.depth, result.left
+    # An interior node's count is 0 in the output: its primitives are its leaves', summed
+    # up from the deepest level.
+    sizes = np.where(left < 0, result.count, 0).astype(np.int64)
+    for d in range(int(depth.max()), -1, -1):
+        inner = np.flatnonzero((depth == d) & (left >= 0))
+        sizes[inner] = sizes[left[inner]] + sizes[left[inner] + 1]
+    split = (left >= 0) & (sizes > DEFAULT.subtree_threshold)
+    per_depth = np.bincount(depth[split], weights=sizes[split]).astype(np.int64)
+    bandwidth = memory_bandwidth()
+    return {"primitives": per_depth.tolist(), "bandwidth": bandwidth,
+            "floor_seconds": [int(p) * LEVEL_BYTES_PER_PRIMITIVE / bandwidth
+                              for p in per_depth]}
 
 
 def twin_check(triangles: Any, sweep: Outcome) -> dict[str, Any]:
@@ -434,6 +481,18 @@ def check_targets(meshes: list[dict[str, Any]]) -> list[Check]:
             checks.append(Check(verdict(rel <= TWIN_TOLERANCE), target,
                                 f"relative difference {rel:.2e}"))
 
+    # Each breadth-first level against its streaming floor, on igea_loop1.
+    target = (f"{TIME_TARGET_MESH} every breadth-first level <= {LEVEL_FLOOR_TARGET:g}x its "
+              "streaming floor")
+    rows = level_floor_rows(by_name[TIME_TARGET_MESH]) if TIME_TARGET_MESH in by_name else []
+    if rows:
+        worst = max(rows, key=lambda r: r[3] / r[2])
+        checks.append(Check(verdict(all(t / f <= LEVEL_FLOOR_TARGET for _, _, f, t in rows)),
+                            target, f"worst depth {worst[0]}: {worst[3] / worst[2]:.1f}x "
+                            f"({fmt_ms(worst[3])} vs {fmt_ms(worst[2])} ms)"))
+    else:
+        checks.append(Check("N/A", target, "mesh not in this run"))
+
     # 4. Small-subtree kernel vs level by level, on igea_loop1.
     target = (f"{TIME_TARGET_MESH} default >= {THRESHOLD_SPEEDUP:g}x faster than "
               f"subtree_threshold=0 at SAH cost within {THRESHOLD_COST_TOLERANCE:.1%}")
@@ -537,6 +596,39 @@ def before_after(meta: dict[str, Any], meshes: list[dict[str, Any]]) -> str:
             "the same interleaved rounds), after = the code under test. Times are medians of "
             "the rounds; phases (ms) are those of each one's fastest build.\n\n"
             + markdown_table(header, rows))
+
+
+def level_floor_rows(mesh: dict[str, Any]) -> list[tuple[int, int, float, float]]:
+    """(depth, primitives split, floor s, measured s) per level of the fastest default
+    build; a level's kernels are timed in the next level's clock (see the notes)."""
+    floors, entry = mesh.get("level_floors"), run(mesh, DEFAULT_KEY)
+    if not floors or entry is None:
+        return []
+    times = entry["stats"].get("phase_seconds", {}).get("levels", [])
+    rows = []
+    for d, (prims, floor) in enumerate(zip(floors["primitives"], floors["floor_seconds"],
+                                           strict=True)):
+        if prims and d + 1 < len(times):
+            rows.append((d, prims, floor, float(times[d + 1])))
+    return rows
+
+
+def level_floor_table(meshes: list[dict[str, Any]]) -> str:
+    mesh = next((m for m in meshes if m["name"] == TIME_TARGET_MESH), None)
+    rows = level_floor_rows(mesh) if mesh else []
+    if not rows:
+        return f"{TIME_TARGET_MESH} not in this run.\n"
+    bandwidth = mesh["level_floors"]["bandwidth"]
+    return (f"{TIME_TARGET_MESH}, default options: each level's streaming floor is the "
+            f"primitives of the nodes it splits × {LEVEL_BYTES_PER_PRIMITIVE} bytes (binning "
+            "reads the two float4 corners, the partition reads and writes index and corners) "
+            f"at {bandwidth / 1e9:.1f} GB/s (a two-thread numpy copy, read + write, best of "
+            "4, measured in this run); measured = the level's kernels in the fastest default "
+            "build (timed in the next level's clock).\n\n"
+            + markdown_table(["depth", "primitives split", "floor ms", "measured ms",
+                              "measured / floor"],
+                             [[d, f"{p:,}", fmt_ms(f), fmt_ms(t), f"{t / f:.1f}×"]
+                              for d, p, f, t in rows]))
 
 
 def threshold_table(meshes: list[dict[str, Any]]) -> str:
@@ -662,6 +754,7 @@ def write_markdown(out: Path, meta: dict[str, Any], meshes: list[dict[str, Any]]
          "* for the sweep, the host presort of the three centroid lists (and their upload) "
          "runs between `bounds` and `levels`, in `not in a phase`.\n\n"
          + level_lines(meshes)),
+        ("Breadth-first levels against their streaming floor", level_floor_table(meshes)),
         ("Small-subtree kernel vs level by level",
          "Default options (subtree_threshold=256) against `subtree_threshold=0` (every node "
          "built level by level down to the leaves). The target applies to "
