@@ -24,17 +24,13 @@ edits in progress in the shared working tree do not change a run.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import hashlib
 import json
-import os
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +46,7 @@ from common import (
     machine_load,
     markdown_table,
     resolve_meshes,
+    serve,
     write_json,
     write_report,
 )
@@ -57,46 +54,6 @@ from common import (
 TARGET = 20.0
 RAW = "application/x-clbvh-triangles"
 BVH = "application/x-clbvh-bvh"
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-@contextlib.contextmanager
-def serve(code_root: Path | None, log_path: Path) -> Iterator[str]:
-    """``clbvh serve`` on a free loopback port, ready on return; stopped on exit."""
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CLBVH_")}
-    env["CLBVH_LOG_LEVEL"] = "warning"
-    if code_root is not None:
-        env["PYTHONPATH"] = os.pathsep.join([str(code_root), env.get("PYTHONPATH", "")])
-    with open(log_path, "wb") as log_file:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "clbvh.service.cli", "serve", "--host", "127.0.0.1",
-             "--port", str(port)], env=env, stdout=log_file, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, cwd=tempfile.gettempdir())
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 180
-            while True:
-                if process.poll() is not None:
-                    raise RuntimeError(f"clbvh serve exited:\n{log_path.read_text()}")
-                with contextlib.suppress(httpx.TransportError):
-                    if httpx.get(f"{url}/ready", timeout=2).status_code == 200:
-                        break
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"clbvh serve not ready:\n{log_path.read_text()}")
-                time.sleep(0.2)
-            yield url
-        finally:
-            process.terminate()
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
 
 
 def post(client: httpx.Client, body: bytes, params: dict[str, str],
@@ -264,8 +221,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"bench_cache: {path.name}, {mesh.triangle_count:,} triangles, body {len(body):,} B;"
           f" load {meta['load_start']['uptime']}", flush=True)
 
-    with tempfile.TemporaryDirectory() as folder, serve(code_root, Path(folder) / "serve.log") \
-            as url, httpx.Client(base_url=url, timeout=600) as client:
+    quiet = {"CLBVH_LOG_LEVEL": "warning"}
+    with tempfile.TemporaryDirectory() as folder, \
+            serve(Path(folder) / "serve.log", quiet, code_root) as (url, _), \
+            httpx.Client(base_url=url, timeout=600) as client:
         rounds = [measure_round(client, r, body, raw, args.hits, hash_seconds, decode)
                   for r in range(args.rounds)]
         metrics = client.get("/metrics").text

@@ -27,6 +27,7 @@ import this module as ``from common import ...`` (``bench/`` is on ``sys.path`` 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import hashlib
 import io
 import json
@@ -34,11 +35,13 @@ import math
 import os
 import re
 import shutil
+import socket
 import subprocess
+import sys
 import tarfile
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
@@ -366,3 +369,52 @@ def code_snapshot(rev: str) -> tuple[Path, str]:
         tar.extractall(package, filter="data")
     (package / "__init__.py").write_text(f'"""clbvh at {sha} (bench snapshot)."""\n')
     return root, sha
+
+
+# --------------------------------------------------------------------------- a served clbvh
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextlib.contextmanager
+def serve(log_path: Path, env: dict[str, str] | None = None, code_root: Path | None = None,
+          startup_timeout: float = 180.0) -> Iterator[tuple[str, subprocess.Popen]]:
+    """``clbvh serve`` on a free loopback port with the ``CLBVH_*`` settings of ``env``
+    (the caller's own ``CLBVH_*`` dropped), the code of ``code_root`` first on the path if
+    given; ready on return (``/ready``), stopped on exit. Yields (url, process)."""
+    import httpx
+
+    port = free_port()
+    environment = {k: v for k, v in os.environ.items() if not k.startswith("CLBVH_")}
+    environment.update(env or {})
+    if code_root is not None:  # the snapshot first, before the editable install
+        environment["PYTHONPATH"] = os.pathsep.join(
+            [str(code_root), *filter(None, [environment.get("PYTHONPATH")])])
+    with open(log_path, "wb") as log_file:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "clbvh.service.cli", "serve", "--host", "127.0.0.1",
+             "--port", str(port)], env=environment, stdout=log_file,
+            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + startup_timeout
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"clbvh serve exited:\n{log_path.read_text()}")
+            with contextlib.suppress(httpx.TransportError):
+                if httpx.get(f"{url}/ready", timeout=2).status_code == 200:
+                    break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"clbvh serve not ready:\n{log_path.read_text()}")
+            time.sleep(0.2)
+        yield url, process
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            process.kill()

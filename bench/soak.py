@@ -26,23 +26,20 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import os
 import random
 import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
-from common import git_state, machine_load, markdown_table, write_json, write_report
+from common import git_state, machine_load, markdown_table, serve, write_json, write_report
 
 MiB = 1 << 20
 #: The server's memory limits for the run (env ``CLBVH_*``): their sum, over the RSS at
@@ -115,43 +112,6 @@ def references() -> list[Reference]:
         np.save(buffer, tri)
         out.append(Reference(tri, arrays, moved, lo, hi, buffer.getvalue()))
     return out
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-@contextlib.contextmanager
-def serve(log_path: Path) -> Iterator[tuple[str, subprocess.Popen]]:
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CLBVH_")}
-    env.update({k: str(v) for k, v in {**LIMITS, **SETTINGS}.items()})
-    with open(log_path, "wb") as log_file:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "clbvh.service.cli", "serve", "--host", "127.0.0.1",
-             "--port", str(port)], env=env, stdout=log_file, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, cwd=tempfile.gettempdir())
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 180
-            while True:
-                if process.poll() is not None:
-                    raise RuntimeError(f"clbvh serve exited:\n{log_path.read_text()}")
-                with contextlib.suppress(httpx.TransportError):
-                    if httpx.get(f"{url}/ready", timeout=2).status_code == 200:
-                        break
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"clbvh serve not ready:\n{log_path.read_text()}")
-                time.sleep(0.2)
-            yield url, process
-        finally:
-            process.terminate()
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
 
 
 def rss_bytes(pid: int) -> int:
@@ -398,7 +358,8 @@ def main() -> int:
     run = Run()
     with tempfile.TemporaryDirectory(prefix="clbvh-soak-") as folder:
         log_path = Path(folder) / "serve.log"
-        with serve(log_path) as (url, process):
+        with serve(log_path, {k: str(v) for k, v in {**LIMITS, **SETTINGS}.items()}) \
+                as (url, process):
             baseline = rss_bytes(process.pid)
             print(f"server ready, RSS {baseline / MiB:.0f} MiB; {args.clients} clients for "
                   f"{args.minutes:g} min", flush=True)
