@@ -44,8 +44,8 @@ them, so the output stays byte-identical. Only when no device of the pool is lef
 build fail. Which devices are in rotation is the caller's (the scheduler's): it passes the
 devices a pool may use, and ``exclude`` for those a pool would otherwise reach (a failed
 parent of sub-devices).
-Each device builds its groups one after another (one thread per device): pyopencl kernel
-objects are shared per device and are not safe to launch from two threads at once.
+Each device builds its groups one after another (one thread per device), so a device's
+queue holds one build's commands at a time.
 """
 
 from __future__ import annotations

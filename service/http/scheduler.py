@@ -24,8 +24,8 @@ Flow of one job::
   (``multidevice.pool_plan``) builds it shared by the pool, or unshared on the device with
   the most compute (on a host of CPU devices, which share its cores). Its device's worker
   waits until the other devices are idle (and warmed up), and no other job starts until it
-  is done, so no device runs two builds at a time (pyopencl kernel objects are shared per
-  device and not thread-safe) and the build has every core; every device of the pool counts
+  is done, so no device runs two builds at a time and the build has every core; every device
+  of the pool counts
   it in ``in_flight``. Devices out of rotation that a pool would reach through a
   sub-device (its parent) are passed as ``exclude``. A scheduler of one device takes the
   same path with a pool of one, so the output never depends on how many devices are
