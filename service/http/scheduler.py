@@ -25,9 +25,8 @@ Flow of one job::
   the most compute (on a host of CPU devices, which share its cores). Its device's worker
   waits until the other devices are idle (and warmed up), and no other job starts until it
   is done, so no device runs two builds at a time and the build has every core; every device
-  of the pool counts
-  it in ``in_flight``. Devices out of rotation that a pool would reach through a
-  sub-device (its parent) are passed as ``exclude``. A scheduler of one device takes the
+  of the pool counts it in ``in_flight``. Devices out of rotation that a pool would reach
+  through a sub-device (its parent) are passed as ``exclude``. A scheduler of one device takes the
   same path with a pool of one, so the output never depends on how many devices are
   configured or still up. Smaller meshes build on one device.
 * **Batches**: when a worker starts a small job, it also takes the jobs queued behind it
