@@ -38,6 +38,7 @@ if TYPE_CHECKING:  # pragma: no cover - what the lazy names resolve to
     )
     from .instanced import InstancedBVH
     from .sync import Client
+    from .wide import WideBVH
     from .wire import decode, encode
 
 #: Public name -> the submodule that defines it.
@@ -59,6 +60,7 @@ _EXPORTS = {
     "TransportError": "errors",
     "TreeNotFound": "errors",
     "Unauthorized": "errors",
+    "WideBVH": "wide",
     "decode": "wire",
     "encode": "wire",
 }
@@ -81,6 +83,7 @@ __all__ = [
     "TransportError",
     "TreeNotFound",
     "Unauthorized",
+    "WideBVH",
     "decode",
     "encode",
 ]

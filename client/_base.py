@@ -492,6 +492,10 @@ class ClientCore:
             raise FormatError(
                 f"expected {wire.BVH_MEDIA_TYPE} from the service, got {media_type!r}"
             )
+        if wire.peek_layout(data) in wire.WIDE_LAYOUTS:
+            from .wide import WideBVH
+
+            return WideBVH.from_bytes(data)  # type: ignore[return-value]
         bvh = BVH.from_bytes(data, check_tree=self.check_tree,
                              checksum=sink.crc if sink is not None else None,
                              links=sink.links if sink is not None else None)

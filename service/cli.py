@@ -27,7 +27,8 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 #: Summary lines of ``clbvh build`` without ``--json`` (when the engine reports them).
 _SUMMARY_KEYS = ("triangles", "dropped_triangles", "node_count", "leaf_count", "max_depth",
-                 "sah_cost", "build_seconds", "device", "devices_used")
+                 "sah_cost", "layout", "wide_node_count", "wide_sah_cost", "build_seconds",
+                 "device", "devices_used")
 
 
 class UserError(Exception):
@@ -93,7 +94,8 @@ def _parser() -> argparse.ArgumentParser:
                                 "GLB/glTF, .npy (T,3,3) or .raw float32 triangles).")
     build.add_argument("mesh", metavar="MESH", help="the mesh file")
     build.add_argument("-o", "--output", metavar="OUT.npz",
-                       help="write the seven node arrays and the statistics to an .npz")
+                       help="write the node arrays and the statistics to an .npz (the seven "
+                       "arrays of a bvh2 tree; a wide tree's six, children (N, W))")
     build.add_argument("--format", help="the mesh format (default: from the suffix/content)")
     build.add_argument("--bins", type=int, help="centroid bins per axis (2..256)")
     build.add_argument("--method", choices=("binned", "sweep"), help="split search")
@@ -116,6 +118,9 @@ def _parser() -> argparse.ArgumentParser:
                        help="finish nodes this small in one launch (0: level by level)")
     build.add_argument("--optimize", help="treelet restructuring after the greedy build: "
                        "0 (off), passes (1..16) or auto")
+    build.add_argument("--layout", choices=("bvh2", "bvh4", "bvh8"),
+                       help="bvh2 (binary, default) or the tree collapsed by SAH into a 4- or "
+                       "8-wide tree")
     build.add_argument("--devices", help="device pool for a local build: all, N or i,j; "
                        "a mesh of at least 262,144 triangles is shared by every device of "
                        "the pool, a smaller one builds on the first")
@@ -147,7 +152,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
     names = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-             "adaptive_bins", "subtree_threshold", "quality", "max_cost_overhead", "optimize")
+             "adaptive_bins", "subtree_threshold", "quality", "max_cost_overhead", "optimize",
+             "layout")
     from .engine.options import parse_optimize
 
     options = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
@@ -192,7 +198,8 @@ def _build_local(args: argparse.Namespace, path: Path, options: dict[str, Any],
         devices = select_devices(args.devices)
     progress.update(f"building {triangles.count:,} triangles")
     result = build(triangles, build_options, devices=devices)
-    return result.arrays(), dict(result.stats)
+    arrays = result.wide.arrays() if result.wide is not None else result.arrays()
+    return arrays, dict(result.stats)
 
 
 def _build_remote(args: argparse.Namespace, path: Path, options: dict[str, Any],
@@ -207,9 +214,7 @@ def _build_remote(args: argparse.Namespace, path: Path, options: dict[str, Any],
     key = args.api_key or os.environ.get("CLBVH_API_KEY") or None
     with Client(args.server, api_key=key) as client:
         bvh = client.build(path, **options)
-    arrays = {name: np.asarray(getattr(bvh, name)) for name in
-              ("node_min", "node_max", "left", "right", "first", "count", "prim_index")}
-    return arrays, dict(bvh.stats)
+    return {name: np.asarray(array) for name, array in bvh.arrays().items()}, dict(bvh.stats)
 
 
 def _print_summary(path: Path, stats: dict[str, Any], output: str | None) -> None:

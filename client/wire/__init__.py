@@ -17,6 +17,7 @@ module                  concern
 ``links``               ``LinkDecoder``: a tree's links derived while its blob arrives
 ``reader``              ``decode``
 ``container``           two-level containers (layout "inst"): ``encode_instanced`` …
+``wide``                wide trees (layouts "bvh4", "bvh8"): ``encode_wide``, ``decode_wide``
 ``raw``                 raw triangles (request bodies)
 ======================  ===================================================================
 
@@ -57,29 +58,43 @@ from .layout import (
     FORMAT_VERSION,
     HEADER_SIZE,
     LAYOUT_BVH2,
+    LAYOUT_BVH4,
+    LAYOUT_BVH8,
     LAYOUT_INSTANCED,
     MAGIC,
     NODE_DTYPE,
     READ_VERSIONS,
     TRAILER_SIZE,
+    WIDE_LAYOUTS,
     Header,
     SectionLayout,
     section_layout,
 )
 from .links import LinkDecoder
 from .raw import triangles_from_bytes, triangles_to_bytes
-from .reader import decode
+from .reader import decode, decode_any
 from .statistics import encode_stats
+from .wide import (
+    WIDE_ARRAY_NAMES,
+    DecodedWide,
+    check_wide,
+    decode_wide,
+    encode_wide,
+    wide_layout,
+    wide_node_dtype,
+)
 from .writer import BlobWriter, encode, encode_buffer
 
 __all__ = [
     "ALIGNMENT", "ARRAY_NAMES", "BVH_MEDIA_TYPE", "BYTE_ORDER_MARK", "CHECKSUM_SIZE",
     "FORMAT_VERSION", "HEADER_SIZE", "INSTANCED_MEDIA_TYPE", "INSTANCE_DTYPE", "LAYOUT_BVH2",
-    "LAYOUT_INSTANCED", "MAGIC", "NODE_DTYPE", "RAW_TRIANGLE_BYTES", "READ_VERSIONS",
-    "TRAILER_SIZE", "TRIANGLES_MEDIA_TYPE", "BlobWriter", "DecodedInstanced", "DecodedTree",
-    "Header", "InstancedLayout", "LinkDecoder", "SectionLayout", "check_arrays", "decode",
-    "decode_instanced", "decode_triangle_count", "encode", "encode_buffer",
-    "encode_instanced", "encode_stats", "expected_length", "instanced_layout", "new_array",
-    "new_buffer", "peek_layout", "read_header", "row_items", "section_layout",
-    "triangles_from_bytes", "triangles_to_bytes",
+    "LAYOUT_BVH4", "LAYOUT_BVH8", "LAYOUT_INSTANCED", "MAGIC", "NODE_DTYPE",
+    "RAW_TRIANGLE_BYTES", "READ_VERSIONS", "TRAILER_SIZE", "TRIANGLES_MEDIA_TYPE",
+    "WIDE_ARRAY_NAMES", "WIDE_LAYOUTS", "BlobWriter", "DecodedInstanced", "DecodedTree",
+    "DecodedWide", "Header", "InstancedLayout", "LinkDecoder", "SectionLayout", "check_arrays",
+    "check_wide", "decode", "decode_any", "decode_instanced", "decode_triangle_count",
+    "decode_wide", "encode", "encode_buffer", "encode_instanced", "encode_stats", "encode_wide",
+    "expected_length", "instanced_layout", "new_array", "new_buffer", "peek_layout",
+    "read_header", "row_items", "section_layout", "triangles_from_bytes", "triangles_to_bytes",
+    "wide_layout", "wide_node_dtype",
 ]

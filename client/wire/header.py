@@ -19,6 +19,7 @@ from .layout import (
     STATS_ROOM,
     TRAILER_SIZE,
     TRAILER_STRUCT,
+    WIDE_LAYOUTS,
     Header,
     section_layout,
 )
@@ -64,6 +65,10 @@ def read_header(data: bytes | bytearray | memoryview) -> Header:
     if layout == LAYOUT_INSTANCED:
         raise FormatError("this is a two-level instanced blob (layout 'inst'), not a bvh2 "
                           "tree: decode it with decode_instanced (InstancedBVH.from_bytes)")
+    if layout in WIDE_LAYOUTS:
+        raise FormatError(f"this is a {WIDE_LAYOUTS[layout]}-wide tree (layout "
+                          f"{layout.rstrip(bytes(1)).decode()!r}), not a bvh2 tree: decode it "
+                          "with decode_wide or decode_any (WideBVH.from_bytes)")
     if layout != LAYOUT_BVH2:
         raise FormatError(f"unknown node layout {layout!r}, expected {LAYOUT_BVH2!r}")
     if reserved0 or reserved1 or (version == 2 and (stats_length or total_length)):
@@ -122,10 +127,11 @@ def decode_triangle_count(data: bytes | bytearray | memoryview) -> int:
 
 
 def peek_layout(data: bytes | bytearray | memoryview) -> bytes:
-    """The layout tag of a blob (``LAYOUT_BVH2`` or ``LAYOUT_INSTANCED``), after checking
-    its magic, byte order and version; the rest is not looked at."""
+    """The layout tag of a blob (``LAYOUT_BVH2``, ``LAYOUT_INSTANCED`` or one of
+    ``WIDE_LAYOUTS``), after checking its magic, byte order and version; the rest is not
+    looked at."""
     layout = check_preamble(byte_view(data))
-    if layout not in (LAYOUT_BVH2, LAYOUT_INSTANCED):
-        raise FormatError(f"unknown layout {layout!r}, expected {LAYOUT_BVH2!r} or "
-                          f"{LAYOUT_INSTANCED!r}")
+    if layout not in (LAYOUT_BVH2, LAYOUT_INSTANCED, *WIDE_LAYOUTS):
+        raise FormatError(f"unknown layout {layout!r}, expected {LAYOUT_BVH2!r}, "
+                          f"{LAYOUT_INSTANCED!r} or a wide layout")
     return layout

@@ -22,6 +22,10 @@ BYTE_ORDER_MARK = b"\xff\xfe"
 LAYOUT_BVH2 = b"bvh2\0\0\0\0"
 #: The layout tag of a two-level container (``encode_instanced``; docs/FORMAT.md).
 LAYOUT_INSTANCED = b"inst\0\0\0\0"
+#: The layout tags of wide trees (``wire/wide.py``; docs/FORMAT.md) and their widths.
+LAYOUT_BVH4 = b"bvh4\0\0\0\0"
+LAYOUT_BVH8 = b"bvh8\0\0\0\0"
+WIDE_LAYOUTS = {LAYOUT_BVH4: 4, LAYOUT_BVH8: 8}
 
 ALIGNMENT = 16
 CHECKSUM_SIZE = 4

@@ -7,8 +7,8 @@ import numpy as np
 from ..errors import FormatError
 from ..memory import host_array
 from .checks import byte_view, check_checksum, check_padding, check_structure
-from .header import read_header
-from .layout import NODE_DTYPE, Header, SectionLayout, section_layout
+from .header import peek_layout, read_header
+from .layout import NODE_DTYPE, WIDE_LAYOUTS, Header, SectionLayout, section_layout
 from .links import LinkDecoder, children_into
 from .statistics import decode_stats
 
@@ -135,3 +135,18 @@ def _derive_links(records: np.ndarray, interior_first: np.ndarray, prim_index: n
     first = link  # the leaves' firsts are already in place
     first[interior_nodes] = interior_first
     return left, right, first
+
+
+def decode_any(data: bytes | bytearray | memoryview, *, verify_checksum: bool = True,
+               check_tree: bool = True) -> tuple[str, dict[str, np.ndarray], dict[str, object]]:
+    """``(layout, arrays, stats)`` of a tree blob of any layout: ``"bvh2"`` and the seven
+    arrays of :func:`decode`, or ``"bvh4"``/``"bvh8"`` and the six of ``decode_wide``
+    (``children`` instead of ``left``/``right``). A two-level container is refused (its
+    reader is ``decode_instanced``)."""
+    if peek_layout(data) in WIDE_LAYOUTS:
+        from .wide import decode_wide  # the wide reader builds on this package's checks
+
+        wide = decode_wide(data, verify_checksum=verify_checksum, check_tree=check_tree)
+        return f"bvh{wide.width}", wide.arrays, wide.stats
+    arrays, stats = decode(data, verify_checksum=verify_checksum, check_tree=check_tree)
+    return "bvh2", arrays, stats

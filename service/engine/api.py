@@ -81,6 +81,10 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
 
         result = optimize_on_device(result, options, (devices or [device or default_device()])[0],
                                     cancel)
+    if options.layout != "bvh2":
+        from .collapse import collapse_result
+
+        collapse_result(result, options)
     # Before the host statistics, so that the keys keep one order however they are added.
     result.stats["dropped_triangles"] = int(getattr(triangles, "dropped", 0))
     if statistics:
@@ -100,7 +104,8 @@ def batchable(n_triangles: int, options: BuildOptions) -> bool:
     """Whether a build of ``n_triangles`` gains from sharing its launches with others: a
     device build (not the host path) of a mesh of at most ``BATCH_MAX_TRIANGLES``."""
     return (not on_host(n_triangles, options) and n_triangles <= BATCH_MAX_TRIANGLES
-            and not options.optimize)  # the optimiser runs tree by tree
+            and not options.optimize  # the optimiser runs tree by tree
+            and options.layout == "bvh2")  # and so does the collapse
 
 
 def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,

@@ -12,6 +12,8 @@ from typing import Literal
 from .errors import OptionError
 
 Method = Literal["binned", "sweep"]
+#: ``layout``: the binary tree, or it collapsed into a 4- or 8-wide tree.
+Layout = Literal["bvh2", "bvh4", "bvh8"]
 #: ``optimize``: 0 (off), a number of treelet-restructuring passes, or ``"auto"``.
 Optimize = int | Literal["auto"]
 
@@ -54,6 +56,10 @@ class BuildOptions:
     #: (service/engine/optimize.py): 0 = off, 1..16 passes, or ``"auto"`` (until a pass
     #: gains under 0.1 % of the cost).
     optimize: Optimize = 0
+    #: ``"bvh2"``: the binary tree; ``"bvh4"``/``"bvh8"``: the finished binary tree collapsed
+    #: into a 4- or 8-wide tree by SAH (service/engine/collapse.py, the optimal collapse of
+    #: Ylitie et al. 2017); the answer is then a wide blob (docs/FORMAT.md, "Wide trees").
+    layout: Layout = "bvh2"
 
     def __post_init__(self) -> None:
         if not isinstance(self.bins, int) or not 2 <= self.bins <= 256:
@@ -81,6 +87,10 @@ class BuildOptions:
                 or not 0 <= self.optimize <= MAX_OPTIMIZE_PASSES):
             raise OptionError(f"optimize must be 'auto' or an integer from 0 to "
                               f"{MAX_OPTIMIZE_PASSES}", option="optimize", value=self.optimize)
+
+        if self.layout not in ("bvh2", "bvh4", "bvh8"):
+            raise OptionError("layout must be 'bvh2', 'bvh4' or 'bvh8'", option="layout",
+                              value=self.layout)
 
     def replace(self, **changes: object) -> BuildOptions:
         return dataclasses.replace(self, **changes)

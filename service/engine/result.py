@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from clbvh.client.protocol import ARRAY_NAMES
@@ -45,6 +46,9 @@ class BuildResult:
     #: a device, or a tree split from a batch's forest); else None, and the statistics walk
     #: the tree (``stats.node_depths``). Not part of the wire format.
     depth: np.ndarray | None = None
+    #: The wide tree (a ``collapse.WideTree``) of a ``layout="bvh4"``/``"bvh8"`` build, else
+    #: None; the seven arrays above stay the binary tree it was collapsed from.
+    wide: Any = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in ARRAY_NAMES}

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from clbvh.client.wire import BVH_MEDIA_TYPE, decode, encode_buffer
+from clbvh.client.wire import BVH_MEDIA_TYPE, decode, encode_buffer, encode_wide
 from fastapi import Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
@@ -26,6 +26,9 @@ def encode_result(result: Any, triangle_count: int) -> memoryview:
     """The wire blob of a result, in one buffer (``wire.encode_buffer``: not copied into a
     ``bytes``; the response sends the buffer as it is)."""
     # The engine's own output: skip the encoder's whole-tree walk (clients check on decode).
+    if result.wide is not None:
+        return memoryview(encode_wide(result.wide.arrays(), plain_json(result.stats),
+                                      triangle_count=triangle_count, check_tree=False))
     return encode_buffer(result.arrays(), plain_json(result.stats),
                          triangle_count=triangle_count, check_tree=False)
 

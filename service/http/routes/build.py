@@ -38,7 +38,7 @@ router = v1_router()
 #: The build options a query may set (``BuildOptions`` fields), and every query name known.
 OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
                 "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead",
-                "optimize")
+                "optimize", "layout")
 KNOWN_QUERY = frozenset({*OPTION_NAMES, "format", "stats_only", "instancing", "dedupe"})
 #: Options of which a query may give one only (``resolve_options``), and the spec's key
 #: that lists such groups.
@@ -69,6 +69,9 @@ def build_options(
     optimize: str | None = Query(
         None, description="Treelet restructuring after the greedy build: 0 (off), passes "
         "(1..16) or auto"),
+    layout: Literal["bvh2", "bvh4", "bvh8"] | None = Query(
+        None, description="bvh2 (the binary tree), or the tree collapsed by SAH into a 4- or "
+        "8-wide tree (docs/FORMAT.md, \"Wide trees\"; answered whole, never streamed)"),
 ) -> BuildOptions:
     """The build options of the query (a route dependency); an unknown name is a 422."""
     unknown = sorted(set(request.query_params) - KNOWN_QUERY)
@@ -78,7 +81,7 @@ def build_options(
     given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
              "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
              "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins,
-             "optimize": parse_optimize(optimize)}
+             "optimize": parse_optimize(optimize), "layout": layout}
     return resolve_options(quality, max_cost_overhead, **given)
 
 
@@ -215,7 +218,9 @@ async def build_and_answer(job: BuildRequest, triangles: Triangles) -> Response:
     """Build on the scheduler, count it, and answer: streamed while the host statistics
     are computed for a large tree, else from a cache entry."""
     state, timing = job.state, job.timing
-    stream = not job.as_json and triangles.count >= STREAM_TRIANGLES
+    # Wide trees are collapsed from the finished binary tree: answered whole.
+    stream = (not job.as_json and triangles.count >= STREAM_TRIANGLES
+              and job.options.layout == "bvh2")
     result = await schedule_build(job.request, state, triangles, job.options,
                                   statistics=not stream)
     timing.lap("build", "queue wait + build" + ("" if stream else " + host statistics"))
