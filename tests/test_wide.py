@@ -385,3 +385,63 @@ def test_a_server_answers_wide_layouts_to_the_client() -> None:
                           origins, directions)
         with pytest.raises(OptionRejected, match="layout"):
             client.build(small, layout="bvh16")
+
+
+# ------------------------------------------------------------------------------ the document
+
+
+def _doc_tables() -> dict[str, list[dict[str, str]]]:
+    """The tables of docs/FORMAT.md's "Wide trees" section, by the heading above each."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "FORMAT.md").read_text("utf-8")
+    section = doc[doc.index("## Wide trees"): doc.index("## Versioning")]
+    tables: dict[str, list[dict[str, str]]] = {}
+    heading, rows = "", []
+    for line in [*section.splitlines(), ""]:
+        if line.startswith("#"):
+            heading = line.lstrip("# ").split(" (")[0]
+        elif line.startswith("|"):
+            rows.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+        elif rows:
+            tables[heading] = [dict(zip(rows[0], row, strict=True)) for row in rows[2:]]
+            rows = []
+    return tables
+
+
+def test_the_document_is_enough_to_decode_a_wide_blob(wide_blob) -> None:
+    """A decoder from the tables of docs/FORMAT.md alone (struct, zlib, numpy), without
+    clbvh.client.wire, gives the reference decoder's arrays."""
+    import json
+    import struct
+    import zlib
+
+    blob, _ = wide_blob
+    tables = _doc_tables()
+    codes = {"u16": "H", "u32": "I", "u64": "Q", "bytes": "s"}
+    header = {}
+    for row in tables["Header"]:
+        offset, size, kind = int(row["offset"]), int(row["size"]), row["type"]
+        code = f"{size}s" if kind == "bytes" else codes[kind]
+        header[row["field"].strip("`")] = struct.unpack_from("<" + code, blob, offset)[0]
+    assert header["magic"] == b"\x89BVH\r\n\x1a\n" and header["layout"] == b"bvh4\0\0\0\0"
+    width = 4
+    assert header["total_length"] == len(blob)
+    assert zlib.crc32(blob[:-4]) == int.from_bytes(blob[-4:], "little")
+    fields = []
+    for row in tables["Wide node record"]:
+        kind = row["type"]
+        shape = (3,) if kind == "3×f32" else (width,) if kind == "W×i32" else ()
+        fields.append((row["field"].strip("`"), "<f4" if "f32" in kind else "<i4", shape))
+    record = np.dtype(fields)
+    assert record.itemsize == 32 + 4 * width
+    stats_length, n, m = header["stats_length"], header["node_count"], header["prim_count"]
+    nodes_at = (64 + stats_length + 15) // 16 * 16
+    records = np.frombuffer(blob, record, n, nodes_at)
+    prim_index = np.frombuffer(blob, "<i4", m, nodes_at + record.itemsize * n)
+    assert nodes_at + record.itemsize * n + 4 * m == len(blob) - 4
+    stats = json.loads(blob[64: 64 + stats_length])
+    reference = wire.decode_wide(blob)
+    assert stats == reference.stats
+    for ours, theirs in (("min", "node_min"), ("max", "node_max"), ("first", "first"),
+                         ("count", "count"), ("children", "children")):
+        assert np.array_equal(records[ours], reference.arrays[theirs])
+    assert np.array_equal(prim_index, reference.arrays["prim_index"])

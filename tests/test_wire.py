@@ -358,6 +358,9 @@ def test_big_endian_and_unknown_byte_order_marks_are_refused(blob):
 
 def test_unknown_layout_tag_is_refused(blob):
     with pytest.raises(FormatError, match="unknown node layout"):
+        wire.decode(patched(blob, 16, "8s", b"bvh3\0\0\0\0"))
+    # A wide tag is known: the bvh2 reader names the wide one.
+    with pytest.raises(FormatError, match="decode_wide"):
         wire.decode(patched(blob, 16, "8s", b"bvh4\0\0\0\0"))
 
 
