@@ -66,7 +66,8 @@ async def build_two_levels(request: Request, state: ServiceState, instances: Any
     async def schedule(triangles: Any, build_options: BuildOptions) -> Any:
         return await schedule_build(request, state, triangles, build_options)
 
-    result = await build_instanced_async(instances, options, schedule)
+    # A two-level container holds bvh2 trees (docs/FORMAT.md): no wide collapse.
+    result = await build_instanced_async(instances, options.replace(layout="bvh2"), schedule)
     result.stats["instancing"] = mode
     state.metrics.builds.labels("ok").inc()
     state.metrics.triangles.observe(instances.triangles_stored)
