@@ -94,8 +94,9 @@ class WideBVH:
     def intersect(self, origins: np.ndarray, directions: np.ndarray, triangles: object, *,
                   t_max: float | np.ndarray = np.inf) -> dict[str, np.ndarray]:
         """Closest hits in float64, as ``BVH.intersect`` (the same ray and triangle tests):
-        ``t`` (inf for a miss), ``prim`` (-1), ``node_visits`` (boxes tested) and
-        ``tri_tests`` per ray."""
+        ``t`` (inf for a miss), ``prim`` (-1), ``node_visits`` (boxes tested),
+        ``interior_steps`` (interior nodes entered: what ``wide_sah_cost`` counts with
+        ``c_trav``) and ``tri_tests`` per ray."""
         from .intersect import prepare_rays
 
         triangle_array = mesh_triangles(triangles)
@@ -141,6 +142,7 @@ class _WideTraversal:
         self.best_t = np.broadcast_to(np.asarray(t_max, np.float64), (n,)).copy()
         self.best_prim = np.full(n, -1, np.int32)
         self.visits = np.zeros(n, np.int64)
+        self.steps = np.zeros(n, np.int64)
         self.tests = np.zeros(n, np.int64)
         self.node = np.full(n, -1, np.int64)
         # A ray holds at most W - 1 entries per level it has descended.
@@ -170,7 +172,8 @@ class _WideTraversal:
             self.pop(live[self.node[live] < 0])
             live = live[self.node[live] >= 0]
         return {"t": np.where(self.best_prim >= 0, self.best_t, np.inf),
-                "prim": self.best_prim, "node_visits": self.visits, "tri_tests": self.tests}
+                "prim": self.best_prim, "node_visits": self.visits,
+                "interior_steps": self.steps, "tri_tests": self.tests}
 
     def descend(self, ray: np.ndarray, at: np.ndarray) -> None:
         if not ray.size:
@@ -179,6 +182,7 @@ class _WideTraversal:
         present = kids >= 0
         k_ray, k_col = np.nonzero(present)
         self.visits[ray] += present.sum(axis=1)
+        self.steps[ray] += 1
         hit, t_near = self.boxes(ray[k_ray], kids[k_ray, k_col])
         entry = np.full(kids.shape, np.inf)
         entry[k_ray[hit], k_col[hit]] = t_near[hit]
