@@ -3,13 +3,21 @@
 # Build from the repository root (the package's source tree is the build context):
 #   docker build -f docker/Dockerfile -t clbvh .
 # PoCL comes from the pocl-binary-distribution wheel (a dependency of the "service"
-# extra), so no system OpenCL, LLVM or compiler packages are needed.
-FROM python:3.11-slim
+# extra), so no system OpenCL or LLVM is needed; but PoCL links every kernel with the
+# system linker against libgcc_s and libc, which a slim image lacks (service/engine/
+# preflight.py checks for them). tests/test_image.py builds this image's file system
+# without Docker: it reads the base image's Debian release and the apt packages from here.
+FROM python:3.11-slim-bookworm
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# ld (binutils), libgcc_s.so + crtbeginS.o (libgcc-12-dev), libc.so + crti.o (libc6-dev).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends binutils libgcc-12-dev libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /src
 COPY pyproject.toml README.md ./

@@ -175,6 +175,7 @@ def _build_local(args: argparse.Namespace, path: Path, options: dict[str, Any],
     from .input.meshio import load_triangles
 
     build_options = resolve_options(**options)  # bad options fail before the mesh is read
+    _preflight()
     progress.update(f"reading {path.name}")
     triangles = load_triangles(path, args.format, drop_invalid=build_options.drop_invalid)
     devices = None
@@ -245,12 +246,20 @@ class _Progress:
             self._status.stop()
 
 
+def _preflight() -> None:
+    """Fail with the packages to install, before PoCL's first kernel link aborts."""
+    from .engine.preflight import check_toolchain
+
+    check_toolchain()
+
+
 # ------------------------------------------------------------------------------ devices
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
     from .engine.device import select_devices
 
+    _preflight()
     devices = [d.describe() for d in select_devices(args.devices)]
     rows = [{k: d[k] for k in ("index", "name", "compute_units", "sub_device")}
             for d in devices]
@@ -285,6 +294,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise UserError(f"bad setting {where}: {first.get('msg')}") from None
     # Open the devices before binding the port: a bad spec or a machine without OpenCL
     # is a one-line error and a non-zero exit, not a server that never becomes ready.
+    _preflight()
     devices = select_devices(settings.devices)
     app = create_app(settings, devices=devices)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
