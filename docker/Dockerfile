@@ -14,7 +14,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-# ld (binutils), libgcc_s.so + crtbeginS.o (libgcc-12-dev), libc.so + crti.o (libc6-dev).
+# ld (binutils); libgcc_s.so and crtbegin.o, by which clang finds it (libgcc-12-dev);
+# libc.so (libc6-dev). Without any one of them the first kernel link aborts.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends binutils libgcc-12-dev libc6-dev \
     && rm -rf /var/lib/apt/lists/*

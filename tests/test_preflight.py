@@ -33,7 +33,7 @@ def fake_root(tmp_path: Path, *, gcc: bool, libc: bool, codename: str = "bookwor
         host_gcc = Toolchain().gcc_dirs()[0]
         gccdir = root / "usr/lib/gcc" / TRIPLE / host_gcc.name
         gccdir.mkdir(parents=True)
-        for name in ("crtbeginS.o", "libgcc_s.so", "libgcc.a"):
+        for name in ("crtbegin.o", "libgcc_s.so", "libgcc.a"):
             shutil.copy(host_gcc / name, gccdir / name)
         # libgcc_s.so.1 itself comes with libgcc-s1 (essential): libgcc_s.so names it.
         runtime = next(d / "libgcc_s.so.1" for d in Toolchain().library_dirs()

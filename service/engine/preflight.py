@@ -53,7 +53,10 @@ class Toolchain:
         base = self.root / "usr/lib/gcc" / self.triple
         if not base.is_dir():
             return []
-        dirs = [d for d in base.iterdir() if d.is_dir() and (d / "crtbeginS.o").exists()]
+        # clang's driver knows a GCC installation by crtbegin.o; PoCL's link needs no crt
+        # file, only libgcc_s.so (which ld is asked for).
+        dirs = [d for d in base.iterdir() if d.is_dir() and re.fullmatch(r"[\d.]+", d.name)
+                and (d / "crtbegin.o").exists()]
         return sorted(dirs, key=lambda d: _version_key(d.name), reverse=True)
 
     def library_dirs(self) -> list[Path]:
