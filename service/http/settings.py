@@ -55,6 +55,20 @@ class Settings(BaseSettings):
     #: A stored tree not built, served or refit for this long expires (refit: 404).
     tree_ttl_seconds: float = Field(3600.0, gt=0)
 
+    # -- shared state and processes (docker/README.md: "Shared state in Redis") --------
+    #: ``redis://host:6379/0``: the response cache and the tree store live in this Redis,
+    #: shared by every replica and worker (``service/http/redis_cache.py``,
+    #: ``redis_store.py``). Empty: both stay in this process's memory.
+    redis_url: str = ""
+    #: Socket and connect timeout of every Redis call: a slow or dead Redis costs a build
+    #: at most this (it goes on without the cache).
+    redis_timeout_seconds: float = Field(0.5, gt=0, le=30)
+    #: After a Redis failure, calls fail at once for this long, then one tries again.
+    redis_retry_seconds: float = Field(1.0, ge=0, le=300)
+    #: uvicorn worker processes (``clbvh serve --workers``); more than 1 needs
+    #: ``redis_url``, since each worker's own cache and trees would not be shared.
+    workers: int = Field(1, ge=1, le=64)
+
     @field_validator("log_level")
     @classmethod
     def _known_level(cls, value: str) -> str:

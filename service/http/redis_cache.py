@@ -1,0 +1,129 @@
+"""The response cache in Redis (``CLBVH_REDIS_URL``): every replica and worker sees every
+answer. The same keys and :class:`~.cache.CacheEntry` as the in-process
+:class:`~.cache.ResponseCache`, the same methods, so the app does not tell them apart.
+
+Layout: ``clbvh:cache:k:<key>`` names an entry id; ``clbvh:cache:e:<id>`` is a hash of the
+answer (``meta``: JSON statistics, triangle count, tree id; ``blob``: the wire blob). An
+entry and its keys are written in one ``MULTI``/``EXEC`` transaction, so no reader ever
+sees a key without its whole entry (a half-written answer is never served). Nothing
+expires: a build's answer never goes stale; Redis's ``maxmemory`` with
+``maxmemory-policy allkeys-lru`` evicts (docker/README.md), and a key whose entry was
+evicted is a miss. ``CLBVH_CACHE_BYTES`` still bounds one answer (larger ones are not
+kept) and ``0`` still turns the cache off.
+
+Redis failing is a miss (counted as ``bypassed``), never an error of the build.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from .cache import CacheEntry, digest, hasher
+from .redis_link import PREFIX, RedisLink, StoreUnavailable
+
+_KEY = PREFIX + "cache:k:"
+_ENTRY = PREFIX + "cache:e:"
+
+
+class RedisResponseCache:
+    """Answers by request key in Redis; the interface of :class:`~.cache.ResponseCache`."""
+
+    hasher = staticmethod(hasher)
+    digest = staticmethod(digest)
+
+    def __init__(self, link: RedisLink, max_bytes: int) -> None:
+        self.link = link
+        self.max_bytes = int(max_bytes)
+        self.hits: dict[str, int] = {"body": 0, "triangles": 0}
+        self.misses = 0
+        #: Never held by this process: Redis evicts (its own INFO counts them).
+        self.evictions = 0
+        self.too_large = 0
+        #: Lookups and writes skipped because Redis failed (the build went on without).
+        self.bypassed = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.max_bytes > 0
+
+    @property
+    def bytes(self) -> int:
+        return 0  # held by Redis: see its INFO memory
+
+    def __len__(self) -> int:
+        return 0
+
+    def get(self, key: str | None, kind: str) -> CacheEntry | None:
+        if key is None or not self.enabled:
+            return None
+
+        def read(client: Any) -> list[Any] | None:
+            entry_id = client.get(_KEY + key)
+            if entry_id is None:
+                return None
+            return client.hmget(_ENTRY + entry_id.decode(), ["meta", "blob"])
+
+        try:
+            found = self._call("cache_get", read)
+        except StoreUnavailable:
+            return None
+        if found is None or found[0] is None or found[1] is None:  # absent, or evicted
+            return None
+        meta, blob = found
+        fields = json.loads(meta)
+        self.hits[kind] = self.hits.get(kind, 0) + 1
+        return CacheEntry(blob, fields["stats"], int(fields["triangle_count"]),
+                          fields.get("tree_id"), keys={key})
+
+    def miss(self) -> None:
+        self.misses += 1
+
+    def put(self, keys: list[str | None], entry: CacheEntry) -> bool:
+        if not self.enabled:
+            return False
+        named = [key for key in keys if key is not None]
+        if not named:
+            return False
+        if entry.nbytes > self.max_bytes:
+            self.too_large += 1
+            return False
+        entry_id = named[-1]  # the triangles key when there is one: any encoding finds it
+        meta = json.dumps({"stats": entry.stats, "triangle_count": entry.triangle_count,
+                           "tree_id": entry.tree_id})
+
+        def write(client: Any) -> None:
+            with client.pipeline(transaction=True) as pipe:
+                pipe.hset(_ENTRY + entry_id, mapping={"meta": meta, "blob": bytes(entry.blob)})
+                for key in named:
+                    pipe.set(_KEY + key, entry_id)
+                pipe.execute()
+
+        try:
+            self._call("cache_put", write)
+        except StoreUnavailable:
+            return False
+        entry.keys.update(named)
+        return True
+
+    def alias(self, key: str | None, entry: CacheEntry) -> None:
+        if key is None or not self.enabled or not entry.keys:
+            return
+        source = next(iter(entry.keys))
+
+        def link_key(client: Any) -> None:
+            entry_id = client.get(_KEY + source)
+            if entry_id is not None:
+                client.set(_KEY + key, entry_id, nx=True)
+
+        try:
+            self._call("cache_alias", link_key)
+        except StoreUnavailable:
+            return
+
+    def _call(self, operation: str, function: Any) -> Any:
+        try:
+            return self.link.call(operation, function)
+        except StoreUnavailable:
+            self.bypassed += 1
+            raise
