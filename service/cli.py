@@ -135,6 +135,13 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, help="TCP port (default $CLBVH_PORT or 8000)")
     serve.add_argument("--devices", help="device spec: all, N or i,j (default $CLBVH_DEVICES)")
     serve.add_argument("--log-level", dest="log_level", help="debug, info, warning, …")
+    serve.add_argument("--redis-url", dest="redis_url", metavar="URL",
+                       help="keep the response cache and the tree store in this Redis "
+                       "(redis://host:6379/0), shared by replicas and workers "
+                       "(default $CLBVH_REDIS_URL; none: in this process)")
+    serve.add_argument("--workers", type=int,
+                       help="uvicorn worker processes (default $CLBVH_WORKERS or 1); more "
+                       "than one needs --redis-url")
     serve.set_defaults(run=_cmd_serve)
     return parser
 
@@ -284,21 +291,34 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from .http.app import create_app
     from .http.settings import Settings
 
-    overrides = {k: getattr(args, k) for k in ("host", "port", "devices", "log_level")
-                 if getattr(args, k) is not None}
+    names = ("host", "port", "devices", "log_level", "redis_url", "workers")
+    overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "settings"
         raise UserError(f"bad setting {where}: {first.get('msg')}") from None
+    if settings.workers > 1 and not settings.redis_url:
+        raise UserError(f"--workers {settings.workers} needs --redis-url (or "
+                        "CLBVH_REDIS_URL): each worker process would have a cache and a "
+                        "tree store of its own, so a refit would miss the tree of a build "
+                        "another worker answered")
     # Open the devices before binding the port: a bad spec or a machine without OpenCL
     # is a one-line error and a non-zero exit, not a server that never becomes ready.
     _preflight()
     devices = select_devices(settings.devices)
-    app = create_app(settings, devices=devices)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, lifespan="on")
+    run = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
+           "access_log": False, "lifespan": "on"}
+    if settings.workers == 1:
+        uvicorn.run(create_app(settings, devices=devices), **run)
+        return EXIT_OK
+    # Each worker builds its own app (and opens its own devices) from the environment.
+    del devices
+    for name, value in overrides.items():
+        os.environ[f"CLBVH_{name.upper()}"] = str(value)
+    uvicorn.run("clbvh.service.http.app:create_app", factory=True,
+                workers=settings.workers, **run)
     return EXIT_OK
 
 

@@ -12,11 +12,10 @@ from fastapi import Depends, Request
 from ..engine.device import Device
 from ..engine.errors import ClbvhError, DeviceError
 from ..engine.options import BuildOptions
-from .cache import ResponseCache, ReuseCollector
 from .metrics import Metrics
+from .reuse import reuse_for
 from .scheduler import Scheduler
 from .settings import Settings
-from .store import TreeStore
 
 log = logging.getLogger("clbvh.service")
 
@@ -31,10 +30,11 @@ class ServiceState:
         self.scheduler: Scheduler | None = None
         #: Why the service cannot build (device discovery failed), if it cannot.
         self.startup_error: ClbvhError | None = None
-        #: Answers by content (cache.py) and trees by id for refits (store.py).
-        self.cache = ResponseCache(settings.cache_bytes)
-        self.trees = TreeStore(settings.tree_store_bytes, settings.tree_ttl_seconds)
-        self.metrics.registry.register(ReuseCollector(self.cache, self.trees))
+        #: Answers by content (cache.py) and trees by id for refits (store.py), in this
+        #: process or in the shared Redis (reuse.py).
+        self.reuse = reuse_for(settings)
+        self.cache, self.trees = self.reuse.cache, self.reuse.trees
+        self.reuse.register(self.metrics.registry)
         self.refits_running = 0
 
     def start(self) -> None:
@@ -57,6 +57,7 @@ class ServiceState:
     def stop(self) -> None:
         if self.scheduler is not None:
             self.scheduler.close()
+        self.reuse.close()
 
     def running_scheduler(self) -> Scheduler:
         """The scheduler, or the reason there is none (a ``DeviceError``, 503)."""

@@ -33,7 +33,8 @@ async def ready(state: State) -> JSONResponse:
     scheduler = state.scheduler
     if scheduler is not None and scheduler.ready:
         healthy = len(scheduler.healthy_devices())
-        return JSONResponse({"ready": True, "devices": healthy})
+        # A degraded store still builds (without the cache): ready, but said so.
+        return JSONResponse({"ready": True, "devices": healthy, **state.reuse.status()})
     return JSONResponse({"ready": False, "reason": not_ready_reason(state)},
                         status_code=503,
                         headers={"Retry-After": str(state.settings.retry_after_seconds)})
