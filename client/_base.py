@@ -30,6 +30,7 @@ from .errors import (
     MeshRejected,
     OptionRejected,
     PayloadTooLarge,
+    ProxyError,
     RequestTimeout,
     ServiceBusy,
     ServiceError,
@@ -44,8 +45,14 @@ DEFAULT_BASE_URL = "http://127.0.0.1:8000"
 DEFAULT_TIMEOUT = httpx.Timeout(300.0, connect=10.0)
 #: ``Content-Type`` of a mesh file (its format travels as ``?format=<suffix>``).
 FILE_MEDIA_TYPE = "application/octet-stream"
-#: Status codes worth retrying: the service says "busy, come back later".
-RETRY_STATUSES = frozenset({503})
+#: Status codes worth retrying: the service says "busy, come back later" (503), or a proxy
+#: in front of it lost the replica (502) or timed out on it (504). Builds and refits are
+#: idempotent by content, so sending one again is safe.
+RETRY_STATUSES = frozenset({502, 503, 504})
+#: Transport failures worth retrying: the connection failed or broke (a replica died), not
+#: a read timeout (a build that takes longer than ``timeout`` would only take longer again).
+RETRY_TRANSPORT_ERRORS = (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolError,
+                          httpx.ReadError, httpx.WriteError)
 #: Response header naming the stored tree of a build (the id a refit takes).
 TREE_ID_HEADER = "X-Clbvh-Tree-Id"
 
@@ -62,7 +69,9 @@ def _user_agent() -> str:
 
 @dataclass(frozen=True)
 class RetryPolicy:
-    """How long to keep asking a busy (503) service before raising ``ServiceBusy``.
+    """How long to keep re-sending a request that failed in a way that passes: the service
+    busy (503), a proxy that lost or timed out on a replica (502, 504), a connection that
+    failed or broke. The body is sent again from its start each time.
 
     The wait before retry *k* (0-based) is the service's ``Retry-After`` when given,
     otherwise ``backoff · 2^k`` capped at ``max_backoff``; plus up to ``jitter`` of it at
@@ -277,7 +286,11 @@ def error_from_response(response: httpx.Response) -> ServiceError:
         message, about_query = _validation_message(parsed["detail"])
     else:
         body, kind = response.text, "unknown"
-        message = response.text.strip()[:300] or response.reason_phrase
+        message = _page_title(response.text) or response.reason_phrase
+        if status not in (401, 413):  # nginx's own 413 is still "too large" to the caller
+            if not message.startswith(str(status)):
+                message = f"{status} {message}"
+            return ProxyError(status, response.headers.get("Server"), message, body)
 
     if status == 401 or kind == "unauthorized":
         return Unauthorized(status, kind, message, body)
@@ -298,6 +311,15 @@ def error_from_response(response: httpx.Response) -> ServiceError:
         if kind in MESH_ERROR_KINDS:
             return MeshRejected(status, kind, message, body)
     return ServiceError(status, kind, message, body)
+
+
+def _page_title(text: str) -> str:
+    """The title of an HTML error page (nginx: ``<title>502 Bad Gateway</title>``), else
+    the start of the text."""
+    import re
+
+    match = re.search(r"<title>([^<]{1,200})</title>", text, re.IGNORECASE)
+    return match.group(1).strip() if match else text.strip()[:300]
 
 
 def _media_type(response: httpx.Response) -> str:
@@ -460,6 +482,14 @@ class ClientCore:
         # A health probe reports the state now: no retrying a 503.
         return RequestSpec("GET", "/health", headers={"Accept": "application/json"},
                            retry=False)
+
+    def retry_delay_after_error(self, spec: RequestSpec, exc: httpx.RequestError, attempt: int,
+                                elapsed: float) -> float | None:
+        """Seconds to wait before re-sending ``spec`` after a transport failure, or None to
+        raise it (not retryable, or the policy's budget is spent)."""
+        if not spec.retry or not isinstance(exc, RETRY_TRANSPORT_ERRORS):
+            return None
+        return self.retry_policy.delay(attempt, None, elapsed)
 
     def describe(self, spec: RequestSpec) -> str:
         return f"{spec.method} {self.base_url}{spec.path}"

@@ -108,10 +108,17 @@ class AsyncClient:
                 finally:
                     await response.aclose()
             except httpx.RequestError as exc:
-                raise transport_error(self._core.describe(spec), exc) from exc
-            delay = self._core.retry_delay(spec, response, attempt, self._clock() - started)
-            if delay is None:
-                return self._core.check(response), sink
+                # A broken connection (a replica died) is retried with the body sent again
+                # from its start; the policy bounds how often and for how long.
+                delay = self._core.retry_delay_after_error(spec, exc, attempt,
+                                                           self._clock() - started)
+                if delay is None:
+                    raise transport_error(self._core.describe(spec), exc) from exc
+            else:
+                delay = self._core.retry_delay(spec, response, attempt,
+                                               self._clock() - started)
+                if delay is None:
+                    return self._core.check(response), sink
             await self._sleep(delay)
             attempt += 1
 

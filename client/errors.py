@@ -22,6 +22,8 @@ exception              raised when
 ``ServiceBusy``        503, after the retries ran out; ``retry_after`` in seconds or None
 ``TreeNotFound``       404 ``tree_not_found``: a refit of a tree the service no longer
                        keeps (unknown id, expired, evicted): build it again
+``ProxyError``         an error page that is not the service's JSON (a proxy's 502/504
+                       when a replica died, after the retries ran out): ``proxy`` names it
 =====================  =============================================================
 """
 
@@ -130,3 +132,16 @@ class ServiceBusy(ServiceError):
     ) -> None:
         super().__init__(status, kind, message, body)
         self.retry_after = retry_after
+
+
+class ProxyError(ServiceError):
+    """An error answer that is not the service's JSON: a proxy or load balancer in front
+    of it answered (nginx's 502 when a replica died, 504 on its timeout), after the retries
+    ran out. ``proxy`` is the answer's ``Server`` header (e.g. ``nginx/1.22.1``) or None."""
+
+    def __init__(self, status: int, proxy: str | None, message: str,
+                 body: Mapping[str, object] | str | None = None) -> None:
+        super().__init__(status, "proxy_error",
+                         f"{'a proxy (' + proxy + ')' if proxy else 'a proxy'} answered "
+                         f"instead of the service: {message}", body)
+        self.proxy = proxy

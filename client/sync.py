@@ -29,7 +29,8 @@ class Client:
     >>> with Client("http://127.0.0.1:8000") as client:  # doctest: +SKIP
     ...     bvh = client.build("bunny.ply", max_leaf_size=4)
 
-    ``retries`` is a retry count or a :class:`RetryPolicy` (503 only: other errors are not
+    ``retries`` is a retry count or a :class:`RetryPolicy` (503, a proxy's 502/504 and
+    broken connections: builds and refits are idempotent by content; other errors are not
     transient). ``transport`` is any ``httpx.BaseTransport``, e.g. ``httpx.MockTransport``
     in tests. Not thread-safe to reconfigure, safe to share for requests (like httpx).
     ``check_tree=True`` checks the structure of every tree on decode (a walk over the whole
@@ -123,10 +124,17 @@ class Client:
                 finally:
                     response.close()
             except httpx.RequestError as exc:
-                raise transport_error(self._core.describe(spec), exc) from exc
-            delay = self._core.retry_delay(spec, response, attempt, self._clock() - started)
-            if delay is None:
-                return self._core.check(response), sink
+                # A broken connection (a replica died) is retried with the body sent again
+                # from its start; the policy bounds how often and for how long.
+                delay = self._core.retry_delay_after_error(spec, exc, attempt,
+                                                           self._clock() - started)
+                if delay is None:
+                    raise transport_error(self._core.describe(spec), exc) from exc
+            else:
+                delay = self._core.retry_delay(spec, response, attempt,
+                                               self._clock() - started)
+                if delay is None:
+                    return self._core.check(response), sink
             self._sleep(delay)
             attempt += 1
 

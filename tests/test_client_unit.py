@@ -28,6 +28,7 @@ from clbvh.client import (
     MeshRejected,
     OptionRejected,
     PayloadTooLarge,
+    ProxyError,
     RequestTimeout,
     RetryPolicy,
     ServiceBusy,
@@ -318,7 +319,6 @@ MESH_KINDS = ["unreadable_mesh", "unsupported_format", "empty_mesh", "non_finite
     (error_response(404, "not_found"), ServiceError, "not_found"),
     (httpx.Response(422, json={"detail": [{"loc": ["query", "bins"], "msg": "not an int"}]}),
      OptionRejected, "request_validation"),
-    (httpx.Response(502, text="<html>Bad Gateway</html>"), ServiceError, "unknown"),
 ])
 def test_errors_map_to_typed_exceptions(flavour, response, exception, kind):
     service = Service(response)
@@ -329,8 +329,7 @@ def test_errors_map_to_typed_exceptions(flavour, response, exception, kind):
     assert isinstance(error, ServiceError) and isinstance(error, ClbvhClientError)
     assert error.status == response.status_code
     assert error.kind == kind
-    expected_message = {"request_validation": "bins: not an int",
-                        "unknown": "<html>Bad Gateway</html>"}.get(kind, "nope")
+    expected_message = {"request_validation": "bins: not an int"}.get(kind, "nope")
     assert error.message == expected_message
     assert expected_message in str(error)
 
@@ -396,6 +395,82 @@ def test_other_errors_and_health_probes_are_not_retried(flavour):
     assert len(service.requests) == 1
     service = Service(error_response(503, "busy", headers={"Retry-After": "1"}))
     with pytest.raises(ServiceBusy):
+        run(flavour, service, "health")
+    assert len(service.requests) == 1
+
+
+NGINX_502 = httpx.Response(502, headers={"Server": "nginx/1.22.1", "Content-Type": "text/html"},
+                          text="<html><head><title>502 Bad Gateway</title></head><body>"
+                          "<center><h1>502 Bad Gateway</h1></center><hr><center>nginx"
+                          "</center></body></html>")
+
+
+@FLAVOURS
+def test_a_proxy_error_page_is_a_proxy_error_naming_status_and_proxy(flavour):
+    with pytest.raises(ProxyError) as caught:
+        run(flavour, Service(NGINX_502), "build", TRIANGLES, client_options={"retries": 0})
+    error = caught.value
+    assert error.status == 502 and error.kind == "proxy_error"
+    assert error.proxy == "nginx/1.22.1"
+    assert str(error) == ("502 proxy_error: a proxy (nginx/1.22.1) answered instead of the "
+                          "service: 502 Bad Gateway")
+    plain = httpx.Response(504, text="upstream timed out")
+    with pytest.raises(ProxyError, match=r"a proxy answered .*504 upstream timed out"):
+        run(flavour, Service(plain), "build", TRIANGLES, client_options={"retries": 0})
+    too_large = httpx.Response(413, text="<title>413 Request Entity Too Large</title>")
+    with pytest.raises(PayloadTooLarge):  # still what the caller must fix
+        run(flavour, Service(too_large), "build", TRIANGLES)
+
+
+@FLAVOURS
+@pytest.mark.parametrize("endpoint", ["build", "refit"])
+def test_bad_gateways_are_retried_with_the_whole_body_again(flavour, endpoint):
+    gateway_timeout = httpx.Response(504, json={"error": "gateway", "message": "slow"},
+                                     headers={"Retry-After": "3"})
+    service = Service(NGINX_502, gateway_timeout, bvh_response)
+    sleeps: list[float] = []
+    args = ("tree-1", TRIANGLES) if endpoint == "refit" else (TRIANGLES,)
+    assert_same_tree(run(flavour, service, endpoint, *args, sleeps=sleeps))
+    assert sleeps == [0.5, 3.0]  # backoff, then the proxy's Retry-After
+    assert len(service.requests) == 3
+    assert {request.content for request in service.requests} == {TRIANGLES.tobytes()}
+
+
+def broken_connections(*errors: type[httpx.RequestError]):
+    """Answers that fail with ``errors`` in turn, then a tree."""
+    pending = list(errors)
+
+    def answer(request: httpx.Request) -> httpx.Response:
+        if pending:
+            raise pending.pop(0)("connection lost", request=request)
+        return bvh_response(request)
+
+    return answer
+
+
+@FLAVOURS
+def test_broken_connections_are_retried_within_the_budget(flavour):
+    service = Service(broken_connections(httpx.ConnectError, httpx.RemoteProtocolError,
+                                         httpx.ReadError))
+    sleeps: list[float] = []
+    assert_same_tree(run(flavour, service, "build", TRIANGLES, sleeps=sleeps))
+    assert sleeps == [0.5, 1.0, 2.0] and len(service.requests) == 4
+    assert {request.content for request in service.requests} == {TRIANGLES.tobytes()}
+    service = Service(broken_connections(*[httpx.ConnectError] * 5))
+    with pytest.raises(TransportError, match="ConnectError"):
+        run(flavour, service, "build", TRIANGLES,
+            client_options={"retries": RetryPolicy(retries=2, jitter=0.0)})
+    assert len(service.requests) == 3
+
+
+@FLAVOURS
+def test_read_timeouts_and_health_probes_are_not_resent(flavour):
+    service = Service(broken_connections(httpx.ReadTimeout))
+    with pytest.raises(RequestTimeout):
+        run(flavour, service, "build", TRIANGLES)
+    assert len(service.requests) == 1
+    service = Service(broken_connections(httpx.ConnectError))
+    with pytest.raises(TransportError):
         run(flavour, service, "health")
     assert len(service.requests) == 1
 
