@@ -130,3 +130,28 @@ def test_workers_without_redis_are_refused() -> None:
                           stdin=subprocess.DEVNULL)
     assert done.returncode == 2
     assert "--workers 2 needs --redis-url" in done.stderr
+
+
+def test_large_values_go_in_chunks_and_a_lost_chunk_is_a_miss() -> None:
+    from clbvh.service.http.redis_chunks import CHUNK_BYTES
+
+    with running_redis() as redis:
+        reuse = _stores(redis.url)
+        client = reuse.redis.client
+        blob = np.random.default_rng(1).bytes(2 * CHUNK_BYTES + 5)
+        assert reuse.cache.put(["k-big"], CacheEntry(blob, {}, 3))
+        entry_id = client.get("clbvh:cache:k:k-big").decode()
+        chunks = sorted(client.keys(f"clbvh:cache:e:{entry_id}:c:*"))
+        assert len(chunks) == 3 and max(len(client.get(c)) for c in chunks) == CHUNK_BYTES
+        assert not client.keys("clbvh:stage:*")  # every staged chunk was published
+        assert all(client.pttl(c) == -1 for c in chunks)  # answers never expire
+        assert bytes(reuse.cache.get("k-big", "body").blob) == blob
+        client.delete(chunks[1])  # as allkeys-lru may do
+        assert reuse.cache.get("k-big", "body") is None
+
+        tree_id = reuse.trees.put(_topology(), BuildOptions(), {})
+        tree_chunks = client.keys(f"clbvh:tree:{tree_id}:c:*")
+        assert tree_chunks and all(0 < client.pttl(c) <= 3600_000 for c in tree_chunks)
+        assert reuse.trees.touch(tree_id)
+        client.delete(*tree_chunks)
+        assert reuse.trees.get(tree_id) is None and not reuse.trees.touch(tree_id)

@@ -14,6 +14,7 @@ from ..engine.options import BuildOptions
 from ..engine.refit import Topology
 from ..engine.stats import plain_json
 from .cache import CacheEntry
+from .reuse import offload
 from .state import ServiceState
 from .timing import Timing, timed
 
@@ -55,7 +56,8 @@ async def answer_entry(request: Request, state: ServiceState, entry: CacheEntry,
     if cache == "hit":
         request.state.triangles = entry.triangle_count  # for the access log
         state.metrics.builds.labels("ok").inc()
-    if cache == "hit" and entry.tree_id is not None and not state.trees.touch(entry.tree_id):
+    if cache == "hit" and entry.tree_id is not None and not await offload(
+            state.trees.touch, entry.tree_id):
         # The answer outlived its tree in the store (TTL, memory): keep the tree again.
         entry.tree_id = await run_in_threadpool(restore_tree, state, entry)
     if as_json:

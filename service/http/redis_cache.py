@@ -2,10 +2,11 @@
 answer. The same keys and :class:`~.cache.CacheEntry` as the in-process
 :class:`~.cache.ResponseCache`, the same methods, so the app does not tell them apart.
 
-Layout: ``clbvh:cache:k:<key>`` names an entry id; ``clbvh:cache:e:<id>`` is a hash of the
-answer (``meta``: JSON statistics, triangle count, tree id; ``blob``: the wire blob). An
-entry and its keys are written in one ``MULTI``/``EXEC`` transaction, so no reader ever
-sees a key without its whole entry (a half-written answer is never served). Nothing
+Layout: ``clbvh:cache:k:<key>`` names an entry id; ``clbvh:cache:e:<id>`` is the answer's
+JSON (statistics, triangle count, tree id, chunk count) and ``clbvh:cache:e:<id>:c:<i>``
+its wire blob in chunks (``redis_chunks.py``: staged first, then renamed into place in
+the ``MULTI``/``EXEC`` transaction that also writes the entry and its keys), so no reader
+ever sees a key without its whole entry (a half-written answer is never served). Nothing
 expires: a build's answer never goes stale; Redis's ``maxmemory`` with
 ``maxmemory-policy allkeys-lru`` evicts (docker/README.md), and a key whose entry was
 evicted is a miss. ``CLBVH_CACHE_BYTES`` still bounds one answer (larger ones are not
@@ -19,6 +20,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from . import redis_chunks
 from .cache import CacheEntry, digest, hasher
 from .redis_link import PREFIX, RedisLink, StoreUnavailable
 
@@ -58,20 +60,22 @@ class RedisResponseCache:
         if key is None or not self.enabled:
             return None
 
-        def read(client: Any) -> list[Any] | None:
+        def read(client: Any) -> tuple[dict[str, Any], bytes] | None:
             entry_id = client.get(_KEY + key)
-            if entry_id is None:
+            meta = client.get(_ENTRY + entry_id.decode()) if entry_id is not None else None
+            if meta is None:  # absent, or the entry was evicted before its key
                 return None
-            return client.hmget(_ENTRY + entry_id.decode(), ["meta", "blob"])
+            fields = json.loads(meta)
+            blob = redis_chunks.fetch(client, _ENTRY + entry_id.decode(), fields["chunks"])
+            return None if blob is None else (fields, blob)
 
         try:
             found = self._call("cache_get", read)
         except StoreUnavailable:
             return None
-        if found is None or found[0] is None or found[1] is None:  # absent, or evicted
+        if found is None:
             return None
-        meta, blob = found
-        fields = json.loads(meta)
+        fields, blob = found
         self.hits[kind] = self.hits.get(kind, 0) + 1
         return CacheEntry(blob, fields["stats"], int(fields["triangle_count"]),
                           fields.get("tree_id"), keys={key})
@@ -89,12 +93,14 @@ class RedisResponseCache:
             self.too_large += 1
             return False
         entry_id = named[-1]  # the triangles key when there is one: any encoding finds it
-        meta = json.dumps({"stats": entry.stats, "triangle_count": entry.triangle_count,
-                           "tree_id": entry.tree_id})
 
         def write(client: Any) -> None:
+            staged = redis_chunks.stage(client, entry.blob)
+            meta = json.dumps({"stats": entry.stats, "triangle_count": entry.triangle_count,
+                               "tree_id": entry.tree_id, "chunks": len(staged)})
             with client.pipeline(transaction=True) as pipe:
-                pipe.hset(_ENTRY + entry_id, mapping={"meta": meta, "blob": bytes(entry.blob)})
+                redis_chunks.publish(pipe, staged, _ENTRY + entry_id, None)
+                pipe.set(_ENTRY + entry_id, meta)
                 for key in named:
                     pipe.set(_KEY + key, entry_id)
                 pipe.execute()

@@ -2,11 +2,13 @@
 refits on any other, and on a replica started after the first one died. The interface of
 the in-process :class:`~.store.TreeStore`.
 
-A tree is one hash, ``clbvh:tree:<id>``: ``meta`` (JSON: triangle count, options, build
-statistics, refit count) and the topology's four int32 arrays, written with its expiry in
-one ``MULTI``/``EXEC`` transaction. Its TTL is ``CLBVH_TREE_TTL_SECONDS``, restarted on
-every use (``GETEX``-like: ``EXPIRE`` in the read's transaction), so Redis expires idle
-trees itself; under memory pressure ``allkeys-lru`` evicts them (docker/README.md).
+A tree is a hash, ``clbvh:tree:<id>`` (``meta``: JSON of the triangle count, options,
+build statistics, array lengths and chunk count; ``refits``: a counter), and the
+topology's four int32 arrays, one after the other, in chunks ``clbvh:tree:<id>:c:<i>``
+(``redis_chunks.py``: staged, then renamed into place in the ``MULTI``/``EXEC`` that
+writes the hash and every expiry). Its TTL is ``CLBVH_TREE_TTL_SECONDS``, restarted on
+every use, so Redis expires idle trees itself; under memory pressure ``allkeys-lru``
+evicts them (docker/README.md); a tree missing a chunk reads as gone.
 ``CLBVH_TREE_STORE_BYTES`` still bounds one tree and ``0`` still turns the store off.
 
 Redis failing: a build's answer carries no tree id (the build succeeds), a refit raises
@@ -25,6 +27,7 @@ import numpy as np
 
 from ..engine.options import BuildOptions
 from ..engine.refit import Topology
+from . import redis_chunks
 from .redis_link import PREFIX, RedisLink, StoreUnavailable
 from .store import StoredTree, new_tree_id
 
@@ -67,16 +70,18 @@ class RedisTreeStore:
         tree_id = tree_id or new_tree_id()
         keep = {key: build_stats[key] for key in build_stats
                 if key not in ("phase_seconds", "levels")}
-        meta = json.dumps({"triangle_count": topology.triangle_count,
-                           "options": options.to_dict(), "build_stats": keep,
-                           "created": time.time()}, default=str)
-        mapping: dict[str, bytes | str] = {"meta": meta}
-        for name in _ARRAYS:
-            mapping[name] = np.ascontiguousarray(getattr(topology, name), np.int32).tobytes()
+        arrays = [np.ascontiguousarray(getattr(topology, name), np.int32) for name in _ARRAYS]
+        packed = np.concatenate(arrays)
 
         def write(client: Any) -> None:
+            staged = redis_chunks.stage(client, packed)
+            meta = json.dumps({"triangle_count": topology.triangle_count,
+                               "options": options.to_dict(), "build_stats": keep,
+                               "created": time.time(), "chunks": len(staged),
+                               "lengths": [int(a.shape[0]) for a in arrays]}, default=str)
             with client.pipeline(transaction=True) as pipe:
-                pipe.hset(_TREE + tree_id, mapping=mapping)
+                redis_chunks.publish(pipe, staged, _TREE + tree_id, self._ttl_ms())
+                pipe.hset(_TREE + tree_id, mapping={"meta": meta, "refits": 0})
                 pipe.pexpire(_TREE + tree_id, self._ttl_ms())
                 pipe.execute()
 
@@ -91,30 +96,51 @@ class RedisTreeStore:
         :class:`StoreUnavailable` when Redis does not answer."""
         key = _TREE + tree_id
 
-        def read(client: Any) -> list[Any]:
-            with client.pipeline(transaction=True) as pipe:
-                pipe.hmget(key, ["meta", "refits", *_ARRAYS])
-                pipe.pexpire(key, self._ttl_ms())
-                return pipe.execute()
+        def read(client: Any) -> tuple[dict[str, Any], int, bytes] | None:
+            meta, refits = client.hmget(key, ["meta", "refits"])
+            if meta is None:
+                return None
+            fields = json.loads(meta)
+            packed = redis_chunks.fetch(client, key, fields["chunks"])
+            if packed is None:  # a chunk was evicted: the tree is gone
+                return None
+            self._expire_later(client, key, fields["chunks"])
+            return fields, int(refits or 0), packed
 
-        (meta, refits, *arrays), _ = self.link.call("tree_get", read)
-        if meta is None or any(array is None for array in arrays):
+        found = self.link.call("tree_get", read)
+        if found is None:
             return None
-        fields = json.loads(meta)
-        left, first, count, prim_index = (np.frombuffer(a, dtype=np.int32) for a in arrays)
+        fields, refits, packed = found
+        ends = np.cumsum(fields["lengths"])[:-1]
+        left, first, count, prim_index = np.split(np.frombuffer(packed, np.int32), ends)
         topology = Topology(left=left, first=first, count=count, prim_index=prim_index,
                             triangle_count=int(fields["triangle_count"]))
         options = BuildOptions(**fields["options"])
         return StoredTree(tree_id, topology, options, fields["build_stats"],
-                          topology.nbytes, time.monotonic(), int(refits or 0),
+                          topology.nbytes, time.monotonic(), refits,
                           float(fields["created"]))
+
+    def _expire_later(self, client: Any, key: str, chunks: int) -> int:
+        """Restart the TTL of the tree's hash and chunks; how many of them exist."""
+        with client.pipeline(transaction=False) as pipe:
+            for name in [key, *redis_chunks.chunk_keys(key, chunks)]:
+                pipe.pexpire(name, self._ttl_ms())
+            return sum(bool(done) for done in pipe.execute())
 
     def touch(self, tree_id: str | None) -> bool:
         if tree_id is None:
             return False
+        key = _TREE + tree_id
+
+        def touch(client: Any) -> bool:
+            meta = client.hget(key, "meta")
+            if meta is None:
+                return False
+            chunks = json.loads(meta)["chunks"]
+            return self._expire_later(client, key, chunks) == chunks + 1
+
         try:
-            return bool(self.link.call(
-                "tree_touch", lambda client: client.pexpire(_TREE + tree_id, self._ttl_ms())))
+            return bool(self.link.call("tree_touch", touch))
         except StoreUnavailable:
             return True  # unknown: do not rebuild the tree into a store that is down
 

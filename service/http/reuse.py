@@ -6,12 +6,30 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
+
+from starlette.concurrency import run_in_threadpool
 
 from .cache import ResponseCache, ReuseCollector
 from .settings import Settings
 from .store import TreeStore
+
+T = TypeVar("T")
+
+
+def is_remote(store: Any) -> bool:
+    """Whether ``store``'s calls go over the network (Redis) rather than to memory."""
+    return getattr(store, "link", None) is not None
+
+
+async def offload(method: Callable[..., T], *args: Any) -> T:
+    """``method(*args)`` of a cache or store: in a worker thread when it talks to Redis (a
+    slow Redis must not stall the event loop, i.e. every other request), else inline."""
+    if is_remote(getattr(method, "__self__", None)):
+        return await run_in_threadpool(method, *args)
+    return method(*args)
 
 
 @dataclass

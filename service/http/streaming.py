@@ -22,6 +22,7 @@ from ..engine.options import BuildOptions
 from ..engine.refit import Topology
 from ..engine.stats import plain_json
 from .cache import CacheEntry
+from .reuse import offload
 from .state import ServiceState
 from .store import new_tree_id
 from .timing import Timing, timed
@@ -132,8 +133,8 @@ class BlobStream:
         if self.tree_id is not None:
             await run_in_threadpool(self.state.trees.put, self.topology, self.options, done,
                                     self.tree_id)
-        self.state.cache.put(self.keys, CacheEntry(blob, done, self.triangle_count,
-                                                   self.tree_id))
+        await offload(self.state.cache.put, self.keys,
+                      CacheEntry(blob, done, self.triangle_count, self.tree_id))
 
 
 async def streamed_answer(state: ServiceState, result: Any, triangle_count: int,

@@ -25,6 +25,7 @@ from ..cache import CacheEntry
 from ..dispatch import schedule_build
 from ..instanced import instanced_answer
 from ..negotiation import JSON_MEDIA_TYPE, request_format, wants_json
+from ..reuse import is_remote, offload
 from ..state import ServiceState, State
 from ..streaming import STREAM_TRIANGLES, streamed_answer
 from ..timing import Timing
@@ -125,7 +126,7 @@ async def build_bvh(
                                            dedupe, job.as_json, job.timing)
     if answer is not None:  # a scene kept as two levels (never cached)
         return answer
-    cached = lookup_body(job, body_hash)
+    cached = await lookup_body(job, body_hash)
     if cached is not None:
         return await job.cached(cached)
     triangles = await parse_mesh(job, body if scene is None else scene, scene is None)
@@ -136,12 +137,12 @@ async def build_bvh(
     return await build_and_answer(job, triangles)
 
 
-def lookup_body(job: BuildRequest, body_hash: Any) -> CacheEntry | None:
+async def lookup_body(job: BuildRequest, body_hash: Any) -> CacheEntry | None:
     """The cached answer of the same body with the same options, if any."""
     job.body_digest = body_hash.digest() if body_hash is not None else None
     if job.body_digest:
         job.body_key = response_cache.body_key(job.body_digest, job.fmt, job.options)
-    cached = job.state.cache.get(job.body_key, "body")
+    cached = await offload(job.state.cache.get, job.body_key, "body")
     if cached is not None:
         job.timing.lap("cache", "cache lookup")
     return cached
@@ -169,10 +170,10 @@ async def lookup_triangles(job: BuildRequest, triangles: Triangles) -> CacheEntr
     else:
         job.triangles_key = await run_in_threadpool(triangles_key, triangles, job.fmt,
                                                     job.body_digest, job.options)
-    cached = cache.get(job.triangles_key, "triangles")
+    cached = await offload(cache.get, job.triangles_key, "triangles")
     job.timing.lap("cache", "cache keys + lookup")
     if cached is not None:
-        cache.alias(job.body_key, cached)
+        await offload(cache.alias, job.body_key, cached)
         return cached
     cache.miss()
     return None
@@ -208,10 +209,10 @@ async def build_and_answer(job: BuildRequest, triangles: Triangles) -> Response:
         return await streamed_answer(state, result, triangles.count, job.options, keys,
                                      timing)
     encode = state.cache.enabled or not job.as_json
-    if triangles.count <= INLINE_TRIANGLES:
+    if triangles.count <= INLINE_TRIANGLES and not is_remote(state.trees):
         entry = keep_result(state, result, triangles.count, job.options, encode, timing)
     else:
         entry = await run_in_threadpool(keep_result, state, result, triangles.count,
                                         job.options, encode, timing)
-    state.cache.put(keys, entry)
+    await offload(state.cache.put, keys, entry)
     return await answer_entry(job.request, state, entry, job.as_json, "miss", timing)

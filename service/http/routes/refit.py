@@ -17,6 +17,7 @@ from ..answers import encode_result
 from ..body import declared_length, inline_parse, parse_triangles, read_body
 from ..errors import TreeNotFound
 from ..negotiation import JSON_MEDIA_TYPE, content_type, wants_json
+from ..reuse import offload
 from ..scheduler import Busy
 from ..state import ServiceState, State
 from ..store import StoredTree
@@ -50,7 +51,7 @@ async def refit_bvh(
     device. The statistics carry the refit tree's ``sah_cost``, the build's
     (``build_sah_cost``) and their ratio (``sah_cost_ratio``)."""
     check_refit_request(request)
-    tree = find_tree(state, tree_id)
+    tree = await find_tree(state, tree_id)
     expected = RAW_TRIANGLE_BYTES * tree.topology.triangle_count
     declared = declared_length(request)
     if declared is not None and declared >= 0 and declared != expected:
@@ -81,9 +82,9 @@ def check_refit_request(request: Request) -> None:
                                 f" not {media_type!r}", content_type=media_type)
 
 
-def find_tree(state: ServiceState, tree_id: str) -> StoredTree:
+async def find_tree(state: ServiceState, tree_id: str) -> StoredTree:
     """The stored tree of ``tree_id``, or a 404 that says why it may be gone."""
-    tree = state.trees.get(tree_id)
+    tree = await offload(state.trees.get, tree_id)
     if tree is None:
         raise TreeNotFound(f"no tree with id {tree_id!r}: unknown, expired (idle for "
                            f"{state.settings.tree_ttl_seconds:g} s) or evicted; build it again",
@@ -113,7 +114,7 @@ async def refit_and_answer(request: Request, state: ServiceState, tree: StoredTr
     finally:
         state.refits_running -= 1
     timing.lap("refit", "refit on the device")
-    state.trees.record_refit(tree)
+    await offload(state.trees.record_refit, tree)
     stats, blob = await run_in_threadpool(refit_answer, tree, output, not as_json)
     timing.lap("encode", "statistics + wire encode")
     if as_json:
