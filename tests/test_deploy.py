@@ -142,6 +142,11 @@ def test_replicas_share_answers_and_trees_across_a_sigkill(redis) -> None:
             assert one.stats(soup)["cache"] == "miss"
             assert two.stats(soup)["cache"] == "hit"  # built once, for both
             assert_same_tree(two.build(soup), local_build(soup))
+            # An answer of several Redis chunks (~7 MB) streams to the client as they come.
+            big = random_soup(100_000, seed=13)
+            built = one.build(big)
+            assert two.stats(big)["cache"] == "hit"
+            assert_same_tree(two.build(big), built)
             bvh = one.build(random_soup(300, seed=12))
             assert bvh.tree_id
             moved = random_soup(300, seed=12) + np.float32(0.25)

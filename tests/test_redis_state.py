@@ -5,6 +5,7 @@ that is down (fast failures, counted, degraded, then back), and ``clbvh serve`` 
 
 from __future__ import annotations
 
+import asyncio
 import subprocess
 import sys
 import threading
@@ -29,6 +30,11 @@ def _topology(nodes: int = 7) -> Topology:
     count = np.where(left < 0, 1, 0).astype(np.int32)
     return Topology(left=left, first=first, count=count,
                     prim_index=np.arange(4, dtype=np.int32)[::-1].copy(), triangle_count=4)
+
+
+def blob_of(entry: CacheEntry) -> bytes:
+    """An entry's whole blob: held, or read from its Redis chunks."""
+    return bytes(entry.blob) if entry.source is None else entry.source.read()
 
 
 def _stores(url: str, **settings: object):
@@ -109,7 +115,7 @@ def test_a_reader_never_sees_a_key_without_its_whole_entry() -> None:
                 for index in range(len(blobs)):
                     got = reader.cache.get(f"tri-{index}", "triangles")
                     if got is not None:
-                        seen.append(bytes(got.blob) == blobs[index])
+                        seen.append(got.source is not None and blob_of(got) == blobs[index])
 
         thread = threading.Thread(target=poll)
         thread.start()
@@ -145,9 +151,18 @@ def test_large_values_go_in_chunks_and_a_lost_chunk_is_a_miss() -> None:
         assert len(chunks) == 3 and max(len(client.get(c)) for c in chunks) == CHUNK_BYTES
         assert not client.keys("clbvh:stage:*")  # every staged chunk was published
         assert all(client.pttl(c) == -1 for c in chunks)  # answers never expire
-        assert bytes(reuse.cache.get("k-big", "body").blob) == blob
+        streamed = reuse.cache.get("k-big", "body")
+        assert streamed.source is not None and streamed.source.length == len(blob)
+        assert blob_of(streamed) == blob
+
+        async def received() -> bytes:
+            return b"".join([piece async for piece in streamed.source.stream()])
+
+        assert asyncio.run(received()) == blob
         client.delete(chunks[1])  # as allkeys-lru may do
-        assert reuse.cache.get("k-big", "body") is None
+        with pytest.raises(StoreUnavailable):  # mid-answer: the answer is cut
+            asyncio.run(received())
+        assert reuse.cache.get("k-big", "body") is None  # and the entry dropped
 
         tree_id = reuse.trees.put(_topology(), BuildOptions(), {})
         tree_chunks = client.keys(f"clbvh:tree:{tree_id}:c:*")

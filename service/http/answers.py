@@ -7,7 +7,7 @@ from typing import Any
 
 from clbvh.client.wire import BVH_MEDIA_TYPE, decode, encode_buffer
 from fastapi import Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from ..engine.options import BuildOptions
@@ -45,7 +45,8 @@ def keep_result(state: ServiceState, result: Any, triangle_count: int,
 
 def restore_tree(state: ServiceState, entry: CacheEntry) -> str | None:
     """Put a cached answer's tree back into the store (it expired or was evicted)."""
-    arrays, stats = decode(entry.blob, verify_checksum=False)
+    blob = entry.blob if entry.source is None else entry.source.read()
+    arrays, stats = decode(blob, verify_checksum=False)
     options = BuildOptions(**stats["options"])  # type: ignore[arg-type]
     return state.trees.put(Topology.of(arrays, entry.triangle_count), options, stats)
 
@@ -63,6 +64,9 @@ async def answer_entry(request: Request, state: ServiceState, entry: CacheEntry,
     if as_json:
         extra = {"cache": cache, **({"tree_id": entry.tree_id} if entry.tree_id else {})}
         response: Response = JSONResponse({**entry.stats, **extra})
+    elif entry.source is not None:  # a large answer in Redis: sent as its chunks arrive
+        response = StreamingResponse(entry.source.stream(), media_type=BVH_MEDIA_TYPE,
+                                     headers={"Content-Length": str(entry.source.length)})
     else:
         response = Response(entry.blob, media_type=BVH_MEDIA_TYPE)
     return timed(response, timing, entry.tree_id, cache)

@@ -86,6 +86,9 @@ class CacheEntry:
     #: The tree in the tree store (None: store off, or the tree was evicted).
     tree_id: str | None = None
     keys: set[str] = field(default_factory=set)
+    #: Where a blob not held in ``blob`` is read from, chunk by chunk (a large answer in
+    #: Redis: ``redis_cache.ChunkSource``); None: ``blob`` is the answer.
+    source: Any = None
 
     @property
     def nbytes(self) -> int:

@@ -12,13 +12,24 @@ expires: a build's answer never goes stale; Redis's ``maxmemory`` with
 evicted is a miss. ``CLBVH_CACHE_BYTES`` still bounds one answer (larger ones are not
 kept) and ``0`` still turns the cache off.
 
+A hit on an answer of several chunks is not read whole first: the entry carries a
+:class:`ChunkSource` and the answer streams chunk by chunk as Redis returns them (its
+length is known, so the answer has a ``Content-Length``). A chunk gone mid-answer (evicted
+since the lookup checked them all, or Redis failing) cuts the answer, which the client
+sees as a broken connection and retries, and drops the entry so the retry builds.
+
 Redis failing is a miss (counted as ``bypassed``), never an error of the build.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
 from typing import Any
+
+from starlette.concurrency import run_in_threadpool
 
 from . import redis_chunks
 from .cache import CacheEntry, digest, hasher
@@ -26,6 +37,47 @@ from .redis_link import PREFIX, RedisLink, StoreUnavailable
 
 _KEY = PREFIX + "cache:k:"
 _ENTRY = PREFIX + "cache:e:"
+
+
+@dataclass
+class ChunkSource:
+    """The chunks of one cached answer in Redis."""
+
+    link: RedisLink
+    entry_id: str
+    chunks: int
+    length: int
+
+    @property
+    def prefix(self) -> str:
+        return _ENTRY + self.entry_id
+
+    def read(self) -> bytes:
+        """The whole blob (:class:`StoreUnavailable` if a chunk is gone)."""
+        blob = self.link.call("cache_read", lambda client: redis_chunks.fetch(
+            client, self.prefix, self.chunks))
+        if blob is None:
+            self._drop()
+            raise StoreUnavailable("a cached answer lost a chunk while it was read")
+        return blob
+
+    async def stream(self) -> AsyncIterator[bytes]:
+        for name in redis_chunks.chunk_keys(self.prefix, self.chunks):
+            piece = await run_in_threadpool(self._chunk, name)
+            if piece is None:  # cut the answer: the client retries, and the retry builds
+                await run_in_threadpool(self._drop)
+                raise StoreUnavailable("a cached answer lost a chunk while it was sent")
+            yield piece
+
+    def _chunk(self, name: str) -> bytes | None:
+        try:
+            return self.link.call("cache_stream", lambda client: client.get(name))
+        except StoreUnavailable:
+            return None
+
+    def _drop(self) -> None:
+        with contextlib.suppress(StoreUnavailable):
+            self.link.call("cache_drop", lambda client: client.delete(self.prefix))
 
 
 class RedisResponseCache:
@@ -60,14 +112,23 @@ class RedisResponseCache:
         if key is None or not self.enabled:
             return None
 
-        def read(client: Any) -> tuple[dict[str, Any], bytes] | None:
+        def read(client: Any) -> tuple[dict[str, Any], bytes | ChunkSource] | None:
             entry_id = client.get(_KEY + key)
-            meta = client.get(_ENTRY + entry_id.decode()) if entry_id is not None else None
-            if meta is None:  # absent, or the entry was evicted before its key
+            if entry_id is None:
+                return None
+            prefix = _ENTRY + entry_id.decode()
+            meta = client.get(prefix)
+            if meta is None:  # the entry was evicted before its key
                 return None
             fields = json.loads(meta)
-            blob = redis_chunks.fetch(client, _ENTRY + entry_id.decode(), fields["chunks"])
-            return None if blob is None else (fields, blob)
+            count = int(fields["chunks"])
+            if count == 1:
+                blob = redis_chunks.fetch(client, prefix, 1)
+                return None if blob is None else (fields, blob)
+            if client.exists(*redis_chunks.chunk_keys(prefix, count)) != count:
+                return None  # a chunk was evicted: a miss
+            return fields, ChunkSource(self.link, entry_id.decode(), count,
+                                       int(fields["length"]))
 
         try:
             found = self._call("cache_get", read)
@@ -77,6 +138,9 @@ class RedisResponseCache:
             return None
         fields, blob = found
         self.hits[kind] = self.hits.get(kind, 0) + 1
+        if isinstance(blob, ChunkSource):
+            return CacheEntry(b"", fields["stats"], int(fields["triangle_count"]),
+                              fields.get("tree_id"), keys={key}, source=blob)
         return CacheEntry(blob, fields["stats"], int(fields["triangle_count"]),
                           fields.get("tree_id"), keys={key})
 
@@ -97,7 +161,8 @@ class RedisResponseCache:
         def write(client: Any) -> None:
             staged = redis_chunks.stage(client, entry.blob)
             meta = json.dumps({"stats": entry.stats, "triangle_count": entry.triangle_count,
-                               "tree_id": entry.tree_id, "chunks": len(staged)})
+                               "tree_id": entry.tree_id, "chunks": len(staged),
+                               "length": len(memoryview(entry.blob).cast("B"))})
             with client.pipeline(transaction=True) as pipe:
                 redis_chunks.publish(pipe, staged, _ENTRY + entry_id, None)
                 pipe.set(_ENTRY + entry_id, meta)
