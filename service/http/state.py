@@ -35,7 +35,6 @@ class ServiceState:
         self.reuse = reuse_for(settings)
         self.cache, self.trees = self.reuse.cache, self.reuse.trees
         self.reuse.register(self.metrics.registry)
-        self.refits_running = 0
 
     def start(self) -> None:
         """Open the devices and start the scheduler (its workers warm up in the background:

@@ -19,8 +19,8 @@ from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
 from ..engine.options import BuildOptions
-from ..engine.refit import Topology
 from ..engine.stats import plain_json
+from ..engine.topology import Topology
 from .cache import CacheEntry
 from .reuse import offload
 from .state import ServiceState
@@ -31,8 +31,7 @@ log = logging.getLogger("clbvh.service")
 
 #: Blob answers of builds of at least this many triangles are sent while they are written
 #: (``wire.BlobWriter``) and while their host statistics are computed: the client receives
-#: the records meanwhile, instead of waiting for the statistics (~20 ms) and the whole blob
-#: (60 MB, ~50 ms) for 1M triangles.
+#: the records meanwhile, instead of waiting for the statistics and the whole blob.
 STREAM_TRIANGLES = 65536
 
 

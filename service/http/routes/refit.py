@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from clbvh.client.protocol import RAW_TRIANGLE_BYTES
 from clbvh.client.wire import BVH_MEDIA_TYPE, TRIANGLES_MEDIA_TYPE
@@ -11,13 +9,15 @@ from fastapi import Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from ...engine.errors import DeviceError, OptionError, UnsupportedFormat
-from ...engine.refit import TopologyMismatch
+from ...engine.errors import DeviceError, MeshError, OptionError, UnsupportedFormat
+from ...engine.refit import RefitOutput, TopologyMismatch, refit_statistics
 from ...engine.stats import plain_json
 from ..answers import encode_result
 from ..body import declared_length, inline_parse, parse_triangles, read_body
-from ..errors import TreeNotFound
-from ..negotiation import JSON_MEDIA_TYPE, content_type, wants_json
+from ..dispatch import schedule_refit
+from ..errors import BodyTooLarge, TreeNotFound, Unauthorized
+from ..negotiation import content_type, wants_json
+from ..openapi import BINARY, error_responses, tree_answer
 from ..reuse import offload
 from ..scheduler import Busy
 from ..state import ServiceState, State
@@ -35,11 +35,15 @@ REFIT_CONTENT_TYPES = ("", TRIANGLES_MEDIA_TYPE, "application/octet-stream")
     "/bvh/{tree_id}/refit",
     summary="Refit a built tree to moved vertices (same triangles, same order)",
     response_class=Response,
-    responses={200: {"content": {BVH_MEDIA_TYPE: {}, JSON_MEDIA_TYPE: {}},
-                     "description": "The refit tree's wire blob, or its statistics"},
-               404: {"description": "No tree with this id (unknown, expired, evicted)"}},
+    responses={200: tree_answer("The refit tree's wire blob, or its statistics"),
+               **error_responses(
+                   MeshError, TreeNotFound, BodyTooLarge, OptionError, Unauthorized, Busy,
+                   DeviceError, descriptions={
+                       400: "The body is not the tree's triangles: another count, another "
+                            "media type, non-finite or out-of-range coordinates",
+                       422: "An unknown query option (a refit knows stats_only)"})},
     openapi_extra={"requestBody": {"required": True, "content": {
-        TRIANGLES_MEDIA_TYPE: {}}}},
+        media_type: BINARY for media_type in REFIT_CONTENT_TYPES if media_type}}},
 )
 async def refit_bvh(
     request: Request, tree_id: str,
@@ -56,12 +60,12 @@ async def refit_bvh(
     expected = RAW_TRIANGLE_BYTES * tree.topology.triangle_count
     declared = declared_length(request)
     if declared is not None and declared >= 0 and declared != expected:
-        raise TopologyMismatch.of(tree, declared)
+        raise TopologyMismatch.of(tree_id, tree.topology.triangle_count, declared)
     timing = Timing()
     body = await read_body(request, state.settings.max_body_bytes)
     timing.body_complete("read", "read body")
     if len(body) != expected:
-        raise TopologyMismatch.of(tree, len(body))
+        raise TopologyMismatch.of(tree_id, tree.topology.triangle_count, len(body))
     triangles = await parse_triangles(body, "raw", max_triangles=state.settings.max_triangles,
                                       inline=inline_parse(body, "raw"))
     del body
@@ -95,26 +99,9 @@ async def find_tree(state: ServiceState, tree_id: str) -> StoredTree:
 
 async def refit_and_answer(request: Request, state: ServiceState, tree: StoredTree,
                            triangles: np.ndarray, as_json: bool, timing: Timing) -> Response:
-    """Refit ``tree`` on the least busy healthy device, answer the blob or statistics."""
-    from ...engine.refit import refit_on_device
-
-    scheduler = state.running_scheduler()
-    devices = scheduler.healthy_devices()
-    if not devices:
-        raise DeviceError("no healthy OpenCL device is left to refit on",
-                          retry_after=state.settings.retry_after_seconds)
-    capacity = state.settings.queue_size * len(devices)
-    if state.refits_running >= capacity:
-        raise Busy(f"all {capacity} refit slots are taken; retry in "
-                   f"{state.settings.retry_after_seconds:g} s",
-                   retry_after=state.settings.retry_after_seconds, queue_size=capacity)
-    device = min(devices, key=lambda d: (d.in_flight, d.index))
-    state.refits_running += 1
-    try:
-        output = await run_in_threadpool(refit_on_device, tree.topology, triangles, device)
-    finally:
-        state.refits_running -= 1
-    timing.lap("refit", "refit on the device")
+    """Refit ``tree`` through the scheduler, answer the blob or the statistics."""
+    output = await schedule_refit(request, state, tree.topology, triangles)
+    timing.lap("refit", "queue wait + refit on the device")
     await offload(state.trees.record_refit, tree)
     stats, blob = await run_in_threadpool(refit_answer, tree, output, not as_json)
     timing.lap("encode", "statistics + wire encode")
@@ -123,11 +110,9 @@ async def refit_and_answer(request: Request, state: ServiceState, tree: StoredTr
     return timed(Response(blob, media_type=BVH_MEDIA_TYPE), timing, tree.tree_id, None)
 
 
-def refit_answer(tree: StoredTree, output: Any, encode: bool
+def refit_answer(tree: StoredTree, output: RefitOutput, encode: bool
                  ) -> tuple[dict, bytes | memoryview]:
     """The refit tree's statistics and (if ``encode``) its wire blob."""
-    from ...engine.refit import refit_statistics
-
     result = tree.topology.result(output.node_min, output.node_max)
     result.stats = refit_statistics(result, tree.options, tree.build_stats, output)
     result.stats["tree_id"] = tree.tree_id
