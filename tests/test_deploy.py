@@ -129,6 +129,17 @@ def metric(url: str, name: str) -> float:
                for sample in family.samples if sample.name in (name, name + "_total"))
 
 
+@contextlib.contextmanager
+def redis_client(server: object) -> Iterator[object]:
+    import redis as redis_py
+
+    client = redis_py.Redis.from_url(server.url, socket_timeout=5.0)
+    try:
+        yield client
+    finally:
+        client.close()
+
+
 @pytest.fixture(scope="module")
 def redis() -> Iterator[object]:
     with running_redis() as server:
@@ -142,10 +153,15 @@ def test_replicas_share_answers_and_trees_across_a_sigkill(redis) -> None:
             assert one.stats(soup)["cache"] == "miss"
             assert two.stats(soup)["cache"] == "hit"  # built once, for both
             assert_same_tree(two.build(soup), local_build(soup))
-            # An answer of several Redis chunks (~7 MB) streams to the client as they come.
-            big = random_soup(100_000, seed=13)
+            # An answer of two Redis chunks (~4.4 MB) streams to the client as they come.
+            # (Below STREAM_TRIANGLES: a fresh build that large is cached only after its
+            # streamed answer's last byte, which the next request may overtake.)
+            big = random_soup(62_000, seed=13)
             built = one.build(big)
+            assert len(built.prim_index) == 62_000
             assert two.stats(big)["cache"] == "hit"
+            with redis_client(redis) as client:
+                assert client.keys("clbvh:cache:e:*:c:1")  # a second chunk exists
             assert_same_tree(two.build(big), built)
             bvh = one.build(random_soup(300, seed=12))
             assert bvh.tree_id
