@@ -265,7 +265,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("Throughput through nginx (medians over rounds)", throughput),
         ("A cache hit: in-process against Redis (medians, whole blob)", hit_table),
     ], preamble)
-    write_json(out / "replicas.json", {"rounds": rounds, "hits": hits, "args": vars(args),
+    recorded = {**vars(args), "out": os.path.relpath(out, REPO)}
+    write_json(out / "replicas.json", {"rounds": rounds, "hits": hits, "args": recorded,
                                        "machine": [load_before, load_after],
                                        "git": git_state(["service", "client", "bench"])})
     print(throughput)

@@ -290,8 +290,17 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _user_env(image: Image) -> dict[str, str]:
-    return {**image.env, "PATH": IMAGE_PATH, "HOME": f"/home/{image.user}"}
+def home_of(root: Path, user: str) -> str:
+    """The user's home folder inside ``root``, as its ``useradd`` made it (etc/passwd)."""
+    for line in (root / "etc" / "passwd").read_text().splitlines():
+        fields = line.split(":")
+        if fields[0] == user:
+            return fields[5]
+    raise AssertionError(f"no user {user} in the image")
+
+
+def _user_env(image: Image, root: Path) -> dict[str, str]:
+    return {**image.env, "PATH": IMAGE_PATH, "HOME": home_of(root, image.user)}
 
 
 @contextlib.contextmanager
@@ -304,8 +313,9 @@ def serving(image: Image, root: Path) -> Iterator[str]:
     log = root / "tmp/serve.log"
     with open(log, "wb") as out:
         process = subprocess.Popen(
-            chroot_script(root, f"cd /home/{image.user} && exec {shlex.join(command)}",
-                          userspec=f"{image.uid}:{image.uid}", env=_user_env(image)),
+            chroot_script(root, f"cd {home_of(root, image.user)} && exec "
+                          f"{shlex.join(command)}", userspec=f"{image.uid}:{image.uid}",
+                          env=_user_env(image, root)),
             stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -355,8 +365,9 @@ def test_the_image_serves_as_its_user(image: Image, rootfs: Rootfs) -> None:
         assert health != image.healthcheck  # the probe names the port it checks
         done = subprocess.run(
             chroot_script(root, shlex.join(health), userspec=f"{image.uid}:{image.uid}",
-                          env=_user_env(image)),
+                          env=_user_env(image, root)),
             capture_output=True, text=True, timeout=image.healthcheck_timeout + 10)
         assert done.returncode == 0, done.stderr
         # The kernels were linked (PoCL's .so files) and cached in the user's own home.
-        assert any((root / f"home/{image.user}/.cache").rglob("*.so"))
+        home = root / home_of(root, image.user).lstrip("/")
+        assert any((home / ".cache").rglob("*.so"))
