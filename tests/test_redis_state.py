@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 from clbvh.service.engine.options import BuildOptions
-from clbvh.service.engine.refit import Topology
+from clbvh.service.engine.topology import Topology
 from clbvh.service.http.cache import CacheEntry
 from clbvh.service.http.redis_link import StoreUnavailable
 from clbvh.service.http.reuse import reuse_for

@@ -12,9 +12,12 @@ error                              status  why
 ``TreeNotFound``, no such route    404     unknown, expired or evicted tree; unknown path
 ``MethodNotAllowed``               405     with ``Allow`` (RFC 9110)
 ``NotAcceptable``                  406     ``Accept`` excludes the only type the answer has
+``BodyTimeout``                    408     the body stopped arriving, or came too slowly
 ``Busy``                           503     queue full; ``Retry-After`` says when to retry
+``BodyBudgetExhausted``            503     the bodies in flight hold the memory budget
 ``DeviceError``                    503     no healthy device left; ``Retry-After`` too
 ``Cancelled``                      499     the client went away (nobody reads the answer)
+``ClientDisconnected``             499     the client dropped its upload (logged, no trace)
 ``InternalError``                  500     anything unexpected; bad input must never get here
 =================================  ======  =================================================
 
@@ -82,6 +85,27 @@ class NotAcceptable(HTTPError):
     kind = "not_acceptable"
 
 
+class BodyTimeout(HTTPError):
+    """A request body that stopped arriving, or arrives too slowly (408;
+    ``uploads.UploadGuard``)."""
+
+    kind = "body_timeout"
+
+
+class BodyBudgetExhausted(Busy):
+    """The request bodies in flight hold the whole ``body_budget_bytes`` (503 with
+    ``Retry-After``; ``uploads.UploadGuard``)."""
+
+    kind = "body_budget_exhausted"
+
+
+class ClientDisconnected(HTTPError):
+    """The client closed the connection before its upload was complete (499): its own
+    doing, so no traceback, only the access line and the metrics."""
+
+    kind = "client_disconnected"
+
+
 class HTTPProblem(HTTPError):
     """Any other protocol-level refusal from the router, with its own status."""
 
@@ -109,6 +133,8 @@ STATUSES: dict[type[Exception], int] = {
     NotFound: 404,
     MethodNotAllowed: 405,
     NotAcceptable: 406,
+    BodyTimeout: 408,
+    ClientDisconnected: 499,
     Busy: 503,
     DeviceError: 503,
     Cancelled: 499,  # nginx's "client closed request": nobody is there to read it

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..engine.options import BuildOptions
-from ..engine.refit import Topology
+from ..engine.topology import Topology
 from . import redis_chunks
 from .redis_link import PREFIX, RedisLink, StoreUnavailable
 from .store import StoredTree, new_tree_id

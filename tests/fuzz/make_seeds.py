@@ -3,7 +3,8 @@
     python -m tests.fuzz.make_seeds      # from the repository root; rewrites tests/fuzz/seeds/
 
 Made here from tiny generated meshes (never corpus meshes), so every seed is a few hundred
-bytes to a few kilobytes and the same on every run.
+bytes to a few kilobytes and the same on every run (but for the build timings in the
+instanced container's statistics).
 """
 
 from __future__ import annotations

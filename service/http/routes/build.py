@@ -16,14 +16,14 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from ...engine.errors import DeviceError, MeshError, MeshTooLarge, OptionError
-from ...engine.options import BuildOptions, resolve_options
+from ...engine.options import QUALITY_WORST_OVERHEAD, BuildOptions, parse_optimize, resolve_options
 from ...input.meshio import Triangles
 from .. import cache as response_cache
 from ..answers import INLINE_TRIANGLES, answer_entry, keep_result
 from ..body import inline_parse, parse_triangles, read_body
 from ..cache import CacheEntry
 from ..dispatch import schedule_build
-from ..errors import BodyTooLarge, NotAcceptable, Unauthorized
+from ..errors import BodyTimeout, BodyTooLarge, NotAcceptable, Unauthorized
 from ..instanced import instanced_answer
 from ..negotiation import request_format, wants_json
 from ..openapi import BINARY, error_responses, tree_answer
@@ -38,7 +38,8 @@ router = v1_router()
 
 #: The build options a query may set (``BuildOptions`` fields), and every query name known.
 OPTION_NAMES = ("bins", "method", "c_trav", "c_isect", "max_leaf_size", "drop_invalid",
-                "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead")
+                "subtree_threshold", "adaptive_bins", "quality", "max_cost_overhead",
+                "optimize")
 KNOWN_QUERY = frozenset({*OPTION_NAMES, "format", "stats_only", "instancing", "dedupe"})
 #: Options of which a query may give one only (``resolve_options``), and the spec's key
 #: that lists such groups.
@@ -59,12 +60,16 @@ def build_options(
                                           "in one launch (0..4096)"),
     adaptive_bins: bool | None = Query(None, description="Fewer bins for small nodes: "
                                        "min(bins, 4 + n/16)"),
-    quality: Literal["fast", "balanced", "high"] | None = Query(
-        None, description="Preset of bins/method; explicit options override it. Exclusive "
-        "with max_cost_overhead (both: 422)"),
+    quality: Literal["fast", "balanced", "high", "max"] | None = Query(
+        None, description="Preset of bins/method (max: the exact sweep, then the optimiser); "
+        "explicit options override it. Exclusive with max_cost_overhead (both: 422)"),
     max_cost_overhead: float | None = Query(
-        None, ge=0, description="Accepted SAH cost above the exact sweep (0.02 = 2%): the "
-        "fastest preset within it. Exclusive with quality (both: 422)"),
+        None, ge=min(QUALITY_WORST_OVERHEAD.values()),
+        description="Accepted SAH cost above the exact sweep (0.02 = 2%; negative: below "
+        "it): the fastest preset within it. Exclusive with quality (both: 422)"),
+    optimize: str | None = Query(
+        None, description="Treelet restructuring after the greedy build: 0 (off), passes "
+        "(1..16) or auto"),
 ) -> BuildOptions:
     """The build options of the query (a route dependency); an unknown name is a 422."""
     unknown = sorted(set(request.query_params) - KNOWN_QUERY)
@@ -73,7 +78,8 @@ def build_options(
                           f"{', '.join(sorted(KNOWN_QUERY))}", option=unknown[0])
     given = {"bins": bins, "method": method, "c_trav": c_trav, "c_isect": c_isect,
              "max_leaf_size": max_leaf_size, "drop_invalid": drop_invalid,
-             "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins}
+             "subtree_threshold": subtree_threshold, "adaptive_bins": adaptive_bins,
+             "optimize": parse_optimize(optimize)}
     return resolve_options(quality, max_cost_overhead, **given)
 
 
@@ -105,7 +111,8 @@ class BuildRequest:
     responses={200: tree_answer("The wire blob (a kept glb/gltf scene: the instanced "
                                 "container), or the statistics as JSON", instanced=True),
                **error_responses(MeshError, MeshTooLarge, BodyTooLarge, OptionError,
-                                 Unauthorized, NotAcceptable, Busy, DeviceError)},
+                                 Unauthorized, NotAcceptable, BodyTimeout, Busy,
+                                 DeviceError)},
     openapi_extra={
         "requestBody": {"required": True, "content": {
             media_type: BINARY for media_type in (
