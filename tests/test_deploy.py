@@ -250,3 +250,23 @@ def test_builds_go_on_while_redis_is_down_and_the_cache_returns(redis) -> None:
         assert_same_tree(client.build(again), local_build(again))
         assert httpx.get(f"{replica.url}/ready").json()["store"] == "redis"
         assert metric(replica.url, "clbvh_redis_degraded") == 0
+
+
+def test_workers_share_the_redis_state(redis) -> None:
+    replica = start_replica(redis.url, workers="2")
+    try:
+        wait_ready(replica)
+        meshes = [random_soup(400 + index, seed=300 + index) for index in range(4)]
+        trees = []
+        for mesh in meshes:  # a fresh connection each: uvicorn's workers share the socket
+            with Client(replica.url) as client:
+                trees.append(client.build(mesh))
+        for mesh, tree in zip(meshes, trees, strict=True):
+            with Client(replica.url) as client:
+                refit = client.refit(tree.tree_id, mesh)
+                assert np.asarray(refit.prim_index).tobytes() == \
+                    np.asarray(tree.prim_index).tobytes()
+                assert client.stats(mesh)["cache"] == "hit"
+    finally:
+        stop(replica)
+
