@@ -70,7 +70,9 @@ class BufferPool:
 
 
 _pools: dict[int, tuple[weakref.ref, BufferPool]] = {}
-_pools_lock = threading.Lock()
+#: Reentrant: a device's finalizer (``_drop``) can run from a garbage collection that
+#: ``pool_for`` itself triggers while holding it (seen: the suite hung there).
+_pools_lock = threading.RLock()
 
 
 def pool_for(device: object) -> BufferPool:
