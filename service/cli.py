@@ -143,6 +143,13 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, help="TCP port (default $CLBVH_PORT or 8000)")
     serve.add_argument("--devices", help="device spec: all, N or i,j (default $CLBVH_DEVICES)")
     serve.add_argument("--log-level", dest="log_level", help="debug, info, warning, …")
+    serve.add_argument("--redis-url", dest="redis_url", metavar="URL",
+                       help="keep the response cache and the tree store in this Redis "
+                       "(redis://host:6379/0), shared by replicas and workers "
+                       "(default $CLBVH_REDIS_URL; none: in this process)")
+    serve.add_argument("--workers", type=int,
+                       help="uvicorn worker processes (default $CLBVH_WORKERS or 1); more "
+                       "than one needs --redis-url")
     serve.set_defaults(run=_cmd_serve)
     return parser
 
@@ -189,6 +196,7 @@ def _build_local(args: argparse.Namespace, path: Path, options: dict[str, Any],
     from .input.meshio import load_triangles
 
     build_options = resolve_options(**options)  # bad options fail before the mesh is read
+    _preflight()
     progress.update(f"reading {path.name}")
     triangles = load_triangles(path, args.format, drop_invalid=build_options.drop_invalid)
     devices = None
@@ -258,12 +266,20 @@ class _Progress:
             self._status.stop()
 
 
+def _preflight() -> None:
+    """Fail with the packages to install, before PoCL's first kernel link aborts."""
+    from .engine.preflight import check_toolchain
+
+    check_toolchain()
+
+
 # ------------------------------------------------------------------------------ devices
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
     from .engine.device import select_devices
 
+    _preflight()
     devices = [d.describe() for d in select_devices(args.devices)]
     rows = [{k: d[k] for k in ("index", "name", "compute_units", "sub_device")}
             for d in devices]
@@ -289,24 +305,40 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from .http.connections import guarded_protocol
     from .http.settings import Settings
 
-    overrides = {k: getattr(args, k) for k in ("host", "port", "devices", "log_level")
-                 if getattr(args, k) is not None}
+    names = ("host", "port", "devices", "log_level", "redis_url", "workers")
+    overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "settings"
         raise UserError(f"bad setting {where}: {first.get('msg')}") from None
+    if settings.workers > 1 and not settings.redis_url:
+        raise UserError(f"--workers {settings.workers} needs --redis-url (or "
+                        "CLBVH_REDIS_URL): each worker process would have a cache and a "
+                        "tree store of its own, so a refit would miss the tree of a build "
+                        "another worker answered")
     # Open the devices before binding the port: a bad spec or a machine without OpenCL
     # is a one-line error and a non-zero exit, not a server that never becomes ready.
+    _preflight()
     devices = select_devices(settings.devices)
-    app = create_app(settings, devices=devices)
-    # The connection guards (header timeout, header size, connection limit) live in the
-    # protocol: the app only sees a request once its headers are complete.
-    protocol = guarded_protocol(settings, app.state.service.metrics)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, lifespan="on", http=protocol,
-                timeout_keep_alive=settings.keep_alive_seconds)
+    run = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
+           "access_log": False, "lifespan": "on",
+           "timeout_keep_alive": settings.keep_alive_seconds}
+    if settings.workers == 1:
+        app = create_app(settings, devices=devices)
+        # The connection guards (header timeout, header size, connection limit) live in the
+        # protocol: the app only sees a request once its headers are complete.
+        protocol = guarded_protocol(settings, app.state.service.metrics)
+        uvicorn.run(app, http=protocol, **run)
+        return EXIT_OK
+    # Each worker process builds its own app (and opens its own devices), and imports its
+    # guarded protocol by name, both from the environment.
+    del devices
+    for name, value in overrides.items():
+        os.environ[f"CLBVH_{name.upper()}"] = str(value)
+    uvicorn.run("clbvh.service.http.app:create_app", factory=True, workers=settings.workers,
+                http="clbvh.service.http.worker_protocol:GuardedProtocol", **run)
     return EXIT_OK
 
 

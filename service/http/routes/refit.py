@@ -18,6 +18,7 @@ from ..dispatch import schedule_refit
 from ..errors import BodyTimeout, BodyTooLarge, TreeNotFound, Unauthorized
 from ..negotiation import content_type, wants_json
 from ..openapi import BINARY, error_responses, tree_answer
+from ..reuse import offload
 from ..scheduler import Busy
 from ..state import ServiceState, State
 from ..store import StoredTree
@@ -55,7 +56,7 @@ async def refit_bvh(
     device. The statistics carry the refit tree's ``sah_cost``, the build's
     (``build_sah_cost``) and their ratio (``sah_cost_ratio``)."""
     check_refit_request(request)
-    tree = find_tree(state, tree_id)
+    tree = await find_tree(state, tree_id)
     expected = RAW_TRIANGLE_BYTES * tree.topology.triangle_count
     declared = declared_length(request)
     if declared is not None and declared >= 0 and declared != expected:
@@ -86,9 +87,9 @@ def check_refit_request(request: Request) -> None:
                                 f" not {media_type!r}", content_type=media_type)
 
 
-def find_tree(state: ServiceState, tree_id: str) -> StoredTree:
+async def find_tree(state: ServiceState, tree_id: str) -> StoredTree:
     """The stored tree of ``tree_id``, or a 404 that says why it may be gone."""
-    tree = state.trees.get(tree_id)
+    tree = await offload(state.trees.get, tree_id)
     if tree is None:
         raise TreeNotFound(f"no tree with id {tree_id!r}: unknown, expired (idle for "
                            f"{state.settings.tree_ttl_seconds:g} s) or evicted; build it again",
@@ -101,7 +102,7 @@ async def refit_and_answer(request: Request, state: ServiceState, tree: StoredTr
     """Refit ``tree`` through the scheduler, answer the blob or the statistics."""
     output = await schedule_refit(request, state, tree.topology, triangles)
     timing.lap("refit", "queue wait + refit on the device")
-    state.trees.record_refit(tree)
+    await offload(state.trees.record_refit, tree)
     stats, blob = await run_in_threadpool(refit_answer, tree, output, not as_json)
     timing.lap("encode", "statistics + wire encode")
     if as_json:
