@@ -553,9 +553,20 @@ def test_devices_health_ready_docs_and_logs(client: Client, server: Server) -> N
     missing = httpx.get(f"{server.url}/v2/nothing")
     assert missing.status_code == 404 and missing.json()["error"] == "not_found"
     client.stats(random_soup(10))
-    lines = [json.loads(line) for line in server.log().splitlines() if line.startswith("{")]
-    builds = [r for r in lines if r["path"] == "/v1/bvh" and r["status"] == 200]
-    assert builds and builds[-1]["triangles"] == 10 and builds[-1]["bytes_in"] == 360
+
+    def access_lines() -> list[dict]:
+        return [json.loads(line) for line in server.log().splitlines() if line.startswith("{")]
+
+    def small_builds(lines: list[dict]) -> list[dict]:
+        return [r for r in lines if r["path"] == "/v1/bvh" and r["status"] == 200
+                and r["triangles"] == 10]
+
+    # The access line is written after the answer's last byte: it may lag the client a bit.
+    deadline = time.monotonic() + 10
+    while not small_builds(lines := access_lines()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    builds = small_builds(lines)
+    assert builds and builds[-1]["bytes_in"] == 360
     assert {"method", "seconds", "bytes_out", "error"} <= set(builds[-1])
     errors = [r for r in lines if r["status"] == 404]
     assert errors and errors[-1]["error"] == "not_found"
