@@ -93,8 +93,7 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
 
 
 #: Largest mesh a batch takes: the gain falls with size as the device's work outweighs the
-#: launches a batch shares (bench/results/batch.md, 8 meshes a batch: 2.3x faster per tree
-#: at 1k triangles, 1.4-1.8x at 6k, 1.15x at 13k).
+#: launches a batch shares (bench/results/batch.md).
 BATCH_MAX_TRIANGLES = 16_384
 #: Most triangles in one batch, which bounds its buffers and its first job's wait.
 BATCH_TOTAL_TRIANGLES = 262_144

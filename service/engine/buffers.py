@@ -2,9 +2,8 @@
 
 Why: a fresh PoCL buffer is fresh host memory, so a build's kernels take a page fault on
 every first touch of its gigabyte-scale scratch (and on a busy machine transparent-huge-page
-compaction stalls); reusing the last builds' buffers skips that: igea_loop1's build 428 ->
-376 ms, its levels 181 -> 141 ms, in steady state. Small buffers (under ``MIN_POOLED_BYTES``)
-are cheap to make and are not pooled.
+compaction stalls); reusing the last builds' buffers skips that in steady state. Small
+buffers (under ``MIN_POOLED_BYTES``) are cheap to make and are not pooled.
 
 Buffers come in size classes four to a power of two (at most 19% larger than asked), so a
 build of a similar mesh finds the buffers of the one before. A build takes its buffers with
