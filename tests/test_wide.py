@@ -4,17 +4,10 @@ server answering ``layout=bvh4|bvh8`` to the real client."""
 
 from __future__ import annotations
 
-import contextlib
-import os
-import socket
 import subprocess
 import sys
-import tempfile
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from clbvh.client import BVH, Client, FormatError, OptionRejected, WideBVH, wire
@@ -25,6 +18,7 @@ from clbvh.service.engine.errors import OptionError
 from clbvh.service.engine.options import BuildOptions
 from clbvh.service.engine.stats import node_depths
 from conftest import corpus_files, flat_grid, load_corpus_triangles, random_soup, sphere_triangles
+from test_service import running_server
 
 SMALL_MESHES = {
     "sphere": lambda: sphere_triangles(3),
@@ -324,47 +318,12 @@ def test_cli_writes_a_wide_npz(tmp_path: Path) -> None:
         wire.check_wide({name: npz[name] for name in wire.WIDE_ARRAY_NAMES})
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-@contextlib.contextmanager
-def _server() -> Iterator[str]:
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CLBVH_")}
-    with tempfile.TemporaryFile() as log:
-        process = subprocess.Popen([sys.executable, "-m", "clbvh.service.cli", "serve",
-                                    "--host", "127.0.0.1", "--port", str(port)], env=env,
-                                   stdout=log, stderr=subprocess.STDOUT,
-                                   stdin=subprocess.DEVNULL)
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 120
-            while True:
-                assert process.poll() is None, "clbvh serve exited"
-                with contextlib.suppress(httpx.TransportError):
-                    if httpx.get(f"{url}/ready", timeout=2.0).status_code == 200:
-                        break
-                assert time.monotonic() < deadline, "clbvh serve not ready in 120 s"
-                time.sleep(0.2)
-            yield url
-        finally:
-            process.terminate()
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=5)
-
-
 @pytest.mark.slow
 def test_a_server_answers_wide_layouts_to_the_client() -> None:
     small = sphere_triangles(3)
     # Above the streaming threshold (65,536 triangles): a wide answer is still whole.
     large = random_soup(70_000, seed=8, size=0.003)
-    with _server() as url, Client(url, timeout=300.0) as client:
+    with running_server() as server, Client(server.url, timeout=300.0) as client:
         for layout, width in (("bvh4", 4), ("bvh8", 8)):
             local = build(small, BuildOptions(layout=layout))
             bvh = client.build(small, layout=layout)
