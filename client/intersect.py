@@ -504,17 +504,8 @@ class _Traversal:
         seg_start = np.cumsum(n_tri) - n_tri
         slot = np.repeat(tree.first[at] - seg_start, n_tri) + np.arange(pair_ray.size)
         prim = tree.prim_index[slot]
-        rel = relative_vertices(tree.frame_triangles[prim], rays["o"][pair_ray][:, None, :],
-                                rays["perm"][pair_ray][:, None, :])
-        t = watertight(rel, rays["sx"][pair_ray], rays["sy"][pair_ray], rays["sz"][pair_ray],
-                       tree.triangles[prim])
-        t = np.where((t > 0) & (t < self.best_t[pair_ray]), t, np.inf)
-        seg_min = np.minimum.reduceat(t, seg_start) if t.size else t
-        winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
-        # The first winning pair of each ray: np.unique keeps first occurrences.
-        winner_ray, first_at = np.unique(pair_ray[winner], return_index=True)
-        self.best_t[winner_ray] = t[winner[first_at]]
-        self.best_prim[winner_ray] = prim[winner[first_at]].astype(np.int32)
+        nearest_in_leaves(rays, pair_ray, prim, tree.frame_triangles, tree.triangles, seg_start,
+                          n_tri, self.best_t, self.best_prim)
         self.node[ray] = -1
 
     def pop(self, need: np.ndarray) -> None:
@@ -539,3 +530,26 @@ class _Traversal:
             "node_visits": self.visits,
             "tri_tests": self.tests,
         }
+
+
+def nearest_in_leaves(rays: np.ndarray, pair_ray: np.ndarray, prim: np.ndarray,
+                      frame_triangles: np.ndarray, triangles: np.ndarray,
+                      seg_start: np.ndarray, n_tri: np.ndarray, best_t: np.ndarray,
+                      best_prim: np.ndarray) -> None:
+    """Test every (ray, triangle) pair of the leaves entered at once, each ray's pairs one
+    segment (``seg_start``, ``n_tri``), and keep each ray's nearest hit below its best so far
+    in ``best_t``/``best_prim`` (the first of equal ones). ``frame_triangles`` are the
+    triangles in the query's frame (``relative_vertices``), ``triangles`` as given."""
+    rel = relative_vertices(frame_triangles[prim], rays["o"][pair_ray][:, None, :],
+                            rays["perm"][pair_ray][:, None, :])
+    t = watertight(rel, rays["sx"][pair_ray], rays["sy"][pair_ray], rays["sz"][pair_ray],
+                   triangles[prim])
+    t = np.where((t > 0) & (t < best_t[pair_ray]), t, np.inf)
+    if not t.size:
+        return
+    seg_min = np.minimum.reduceat(t, seg_start)
+    winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
+    # The first winning pair of each ray: np.unique keeps first occurrences.
+    winner_ray, first_at = np.unique(pair_ray[winner], return_index=True)
+    best_t[winner_ray] = t[winner[first_at]]
+    best_prim[winner_ray] = prim[winner[first_at]].astype(np.int32)

@@ -200,7 +200,7 @@ class _WideTraversal:
         self.node[ray] = np.where(n_hit > 0, sorted_node[:, 0], -1)
 
     def test_leaves(self, ray: np.ndarray, at: np.ndarray) -> None:
-        from .intersect import relative_vertices, watertight
+        from .intersect import nearest_in_leaves
 
         if not ray.size:
             return
@@ -210,17 +210,8 @@ class _WideTraversal:
         seg_start = np.cumsum(n_tri) - n_tri
         slot = np.repeat(self.first[at] - seg_start, n_tri) + np.arange(pair_ray.size)
         prim = self.prim_index[slot]
-        r = self.rays
-        rel = relative_vertices(self.triangles[prim], r["o"][pair_ray][:, None, :],
-                                r["perm"][pair_ray][:, None, :])
-        t = watertight(rel, r["sx"][pair_ray], r["sy"][pair_ray], r["sz"][pair_ray],
-                       self.triangles[prim])
-        t = np.where((t > 0) & (t < self.best_t[pair_ray]), t, np.inf)
-        seg_min = np.minimum.reduceat(t, seg_start)
-        winner = np.flatnonzero(np.isfinite(t) & (t == np.repeat(seg_min, n_tri)))
-        winner_ray, first_at = np.unique(pair_ray[winner], return_index=True)
-        self.best_t[winner_ray] = t[winner[first_at]]
-        self.best_prim[winner_ray] = prim[winner[first_at]].astype(np.int32)
+        nearest_in_leaves(self.rays, pair_ray, prim, self.triangles, self.triangles,
+                          seg_start, n_tri, self.best_t, self.best_prim)
         self.node[ray] = -1
 
     def pop(self, need: np.ndarray) -> None:
