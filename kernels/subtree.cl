@@ -13,9 +13,9 @@
 
 #define STACK_SIZE (MAX_DEPTH + 2)
 
-/* PoCL calls its builtins (fmin, fmax, min, select) as functions, one call per use (its
- * kernel library is linked in after the inliner ran), so the hot loops here use plain
- * compares and selects instead. min8 equals PoCL's fmin bit for bit on non-NaN operands
+/* In this large kernel PoCL left fmin, fmax, min and select as out-of-line calls, one per
+ * use (its object code shows them; the small level kernels inline them), so the hot loops
+ * here use plain compares and selects instead. min8 equals PoCL's fmin bit for bit on non-NaN operands
  * (it computes a < b ? a : b, zero signs included), and -min8(-a, -b) its fmax(a, b); the
  * device refuses NaN. */
 inline float8 min8(float8 a, float8 b) { return a < b ? a : b; }
