@@ -231,7 +231,8 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
             float4 lo = pos_lo[j], hi = pos_hi[j], cen = box_centroid(lo, hi);
             int4 b = convert_int4((cen - c_lo) * scale);  // subtree_bin on every lane
             b = b < last_bin ? b : last_bin;
-            int left = median ? (j - first < n_left) : any((b <= planes) & on_axis);
+            int4 below = (b <= planes) & on_axis;  // any() would be a call too
+            int left = median ? (j - first < n_left) : (below.x | below.y | below.z) != 0;
             int side = !left;
             int out = side_at[side]++;
             to_idx[out] = idx[j]; to_lo[out] = lo; to_hi[out] = hi;
