@@ -29,14 +29,6 @@ ALLOWED: list[tuple[str, re.Pattern[str], str]] = [
      "the image's own home folder, inside the container, not this machine's"),
 ]
 
-#: Files regenerated on another branch, whose fix lands at merge: each must still fail here
-#: (``test_pending_files_still_need_their_fix``), so the entry goes once it is clean.
-PENDING = {
-    "bench/results/build.md": "rewritten by the engine's bench_build.py run",
-    "bench/results/build.json": "rewritten by the engine's bench_build.py run",
-}
-
-
 def tracked_text_files() -> list[str]:
     """Every file git tracks that reads as text (binary files such as PNGs are skipped)."""
     try:
@@ -70,19 +62,12 @@ def offending_lines(name: str) -> list[str]:
 
 
 def test_no_tracked_file_names_a_machine_folder_or_lists_processes() -> None:
-    files = [name for name in tracked_text_files() if name not in PENDING and name != THIS_FILE]
+    files = [name for name in tracked_text_files() if name != THIS_FILE]
     assert len(files) > 50  # the listing worked
     offenders = {name: lines for name in files if (lines := offending_lines(name))}
     assert not offenders, "machine paths or process lists (use paths relative to the " \
         "repository; see bench/README.md):\n" + "\n".join(
             f"{name}:{line}" for name, lines in offenders.items() for line in lines[:5])
-
-
-@pytest.mark.parametrize("name", sorted(PENDING))
-def test_pending_files_still_need_their_fix(name: str) -> None:
-    if not (REPO / name).is_file():
-        pytest.fail(f"{name} is gone: remove it from PENDING")
-    assert offending_lines(name), f"{name} is clean now: remove it from PENDING"
 
 
 @pytest.mark.parametrize(("file", "pattern", "why"), ALLOWED)
