@@ -8,8 +8,9 @@ each class to one status code (see ``service/app.py``), so a new error kind need
 from __future__ import annotations
 
 
-class ClbvhError(Exception):
-    """Base of every error clbvh raises on purpose."""
+class KindedError(Exception):
+    """An error with a stable ``kind``, a message and details: the shape of every JSON error
+    body. The engine's errors and the HTTP layer's own both take it."""
 
     #: Stable machine-readable kind, used in JSON error bodies and metrics labels.
     kind = "error"
@@ -21,6 +22,10 @@ class ClbvhError(Exception):
 
     def to_dict(self) -> dict[str, object]:
         return {"error": self.kind, "message": self.message, **self.details}
+
+
+class ClbvhError(KindedError):
+    """Base of every error the engine and the input layer raise on purpose."""
 
 
 class MeshError(ClbvhError, ValueError):

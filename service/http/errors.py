@@ -26,23 +26,21 @@ Every error body is ``error.to_dict()``: ``{"error": <kind>, "message": <text>, 
 
 from __future__ import annotations
 
-from ..engine.errors import ClbvhError, DeviceError, MeshError, MeshTooLarge, OptionError
+from ..engine.errors import (
+    ClbvhError,
+    DeviceError,
+    KindedError,
+    MeshError,
+    MeshTooLarge,
+    OptionError,
+)
 from .scheduler import Busy, Cancelled
 
 
-class HTTPError(Exception):
+class HTTPError(KindedError):
     """Base of the errors the HTTP layer raises on its own (not the engine's)."""
 
-    #: Stable machine-readable kind, used in JSON error bodies and metrics labels.
     kind = "http_error"
-
-    def __init__(self, message: str, **details: object) -> None:
-        super().__init__(message)
-        self.message = message
-        self.details = details
-
-    def to_dict(self) -> dict[str, object]:
-        return {"error": self.kind, "message": self.message, **self.details}
 
 
 class BodyTooLarge(HTTPError):
