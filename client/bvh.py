@@ -135,7 +135,8 @@ class BVH:
 
         ``triangles`` are the input the tree was built from, as any in-memory mesh the
         client accepts ((T,3,3) array, ``(vertices, faces)``, an object with ``.vertices``
-        and ``.faces``); with ``drop_invalid`` builds, only the kept triangles. Hits beyond
+        and ``.faces``); after a ``drop_invalid`` build, all of them (the tree names the source's
+        triangles and never reads the dropped ones). Hits beyond
         ``t_max`` are ignored. Returns ``t`` (inf for a miss), ``prim`` (-1 for a miss),
         ``node_visits`` and ``tri_tests`` per ray.
         """

@@ -59,6 +59,19 @@ def tree_stats(result_or_arrays: Any) -> dict[str, object] | None:
     return dict(stats) if isinstance(stats, Mapping) else None
 
 
+def renamed_to_kept(result_or_arrays: Any, kept: np.ndarray) -> dict[str, Any]:
+    """A ``drop_invalid`` tree (``prim_index`` names source triangles) with ``prim_index``
+    renamed to positions among the sorted ``kept`` source indices, for ``check_tree``
+    against the kept triangles alone."""
+    arrays: dict[str, Any] = tree_arrays(result_or_arrays)
+    prim = arrays["prim_index"]
+    position = np.searchsorted(kept, prim)
+    assert np.array_equal(np.asarray(kept)[position], prim), "prim_index names a dropped one"
+    arrays["prim_index"] = position.astype(np.int32)
+    arrays["stats"] = tree_stats(result_or_arrays)
+    return arrays
+
+
 def assert_same_arrays(a: Any, b: Any) -> None:
     """The seven arrays of ``a`` and ``b`` are byte-identical (same dtype, shape and bytes)."""
     arrays_a, arrays_b = tree_arrays(a), tree_arrays(b)

@@ -170,6 +170,21 @@ def test_the_same_mesh_in_another_encoding_hits_the_triangle_key(server: Server)
     assert _delta(before, after, HITS_BODY) == 1  # then its body key is an alias
 
 
+def test_the_same_kept_triangles_dropped_elsewhere_are_another_tree(server: Server) -> None:
+    # prim_index names source triangles, so where the dropped ones were is part of the key.
+    good = random_soup(300, seed=44)
+    nan = np.full((1, 3, 3), np.nan, np.float32)
+    first = np.concatenate([nan, good])
+    last = np.concatenate([good, nan])
+    params = {"drop_invalid": "true"}
+    a = _post(server.url, first.tobytes(), params)
+    b = _post(server.url, last.tobytes(), params)
+    assert a.headers["X-Clbvh-Cache"] == b.headers["X-Clbvh-Cache"] == "miss"
+    (arrays_a, _), (arrays_b, _) = decode(a.content), decode(b.content)
+    assert np.array_equal(arrays_a["prim_index"], arrays_b["prim_index"] + 1)
+    assert wire.decode_triangle_count(a.content) == 301
+
+
 def test_different_options_miss_and_equal_validated_options_hit(server: Server) -> None:
     triangles = random_soup(2000, seed=44)
     body = triangles.tobytes()

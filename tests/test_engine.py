@@ -33,7 +33,7 @@ from conftest import (
     random_soup,
     sphere_triangles,
 )
-from invariants import assert_same_arrays, check_tree
+from invariants import assert_same_arrays, check_tree, renamed_to_kept
 
 
 def _module_exists(name: str) -> bool:
@@ -531,8 +531,14 @@ def test_dropped_triangles_are_reported() -> None:
     loaded = load_triangles(tri, drop_invalid=True)
     result = build(loaded, BuildOptions(drop_invalid=True))
     assert result.stats["dropped_triangles"] == 2
-    check_tree(result, loaded.array)
-    assert result.prim_index.shape[0] == 48
+    # prim_index names the source's triangles: every one but the two dropped.
+    kept = np.setdiff1d(np.arange(50), [3, 17])
+    assert np.array_equal(np.sort(result.prim_index), kept)
+    check_tree(renamed_to_kept(result, kept), tri[kept])
+    # The same tree as a build of the kept triangles alone, but for the naming.
+    alone = build(tri[kept])
+    assert np.array_equal(kept[alone.prim_index], result.prim_index)
+    assert np.array_equal(alone.node_min, result.node_min)
 
 
 @pytest.mark.parametrize(("option", "value"), [

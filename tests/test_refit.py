@@ -33,7 +33,7 @@ from clbvh.service.engine.refit import (
 from clbvh.service.engine.stats import node_depths, tree_statistics
 from clbvh.service.http.store import TreeStore
 from conftest import flat_grid, load_corpus_triangles, random_soup, sphere_triangles
-from invariants import RECOMPUTED_KEYS, assert_same_arrays, check_tree
+from invariants import RECOMPUTED_KEYS, assert_same_arrays, check_tree, renamed_to_kept
 from test_service import Server, _metrics, running_server
 
 RAW = "application/x-clbvh-triangles"
@@ -418,17 +418,34 @@ def test_a_cached_answer_whose_tree_was_evicted_gets_a_new_tree() -> None:
         assert _metrics(srv.url)[("clbvh_tree_evictions_total", (("reason", "lru"),))] >= 1
 
 
-def test_refit_of_a_build_that_dropped_triangles_takes_the_kept_ones(server: Server) -> None:
+def test_a_build_that_dropped_triangles_names_and_refits_the_source_ones(
+        server: Server) -> None:
     triangles = random_soup(400, seed=31)
     triangles[[5, 50], 0, 0] = np.nan
-    kept = np.delete(triangles, [5, 50], axis=0)
+    kept = np.delete(np.arange(400), [5, 50])
     with Client(server.url, timeout=60) as client:
         built = client.build(triangles, drop_invalid=True)
-        assert built.triangle_count == 398
-        with pytest.raises(MeshRejected, match="398 triangles"):
-            client.refit(built, triangles)
-        moved = kept + np.float32(0.5)
-        check_tree(client.refit(built, moved), moved)
+        # prim_index names the caller's own triangles: T = 400 > M = 398.
+        assert built.triangle_count == 400 and built.prim_index.shape[0] == 398
+        assert np.array_equal(np.sort(built.prim_index), kept)
+        with pytest.raises(MeshRejected, match="400 triangles"):
+            client.refit(built, triangles[kept])
+        # The next frame: the dropped triangles are still NaN, and are not read.
+        moved = triangles + np.float32(0.5)
+        refit = client.refit(built, moved)
+        check_tree(renamed_to_kept(refit, kept), moved[kept])
+        # Rays at kept triangles' centroids hit triangles named by source index.
+        targets = moved[kept[::20]].mean(axis=1)
+        origins = targets - np.float32(100.0) * np.array([0, 0, 1], np.float32)
+        hits = refit.intersect(origins, np.tile(np.float32([0, 0, 1]), (len(targets), 1)),
+                               moved)
+        assert np.all(hits["prim"] >= 0) and np.all(np.isin(hits["prim"], kept))
+        # A triangle the tree refers to must be valid, and the error names it.
+        broken = moved.copy()
+        broken[7, 1, 2] = np.inf
+        with pytest.raises(MeshRejected) as info:
+            client.refit(built, broken)
+        assert info.value.details["triangles"] == [7]
 
 
 def test_a_disabled_store_gives_no_tree_ids() -> None:

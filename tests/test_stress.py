@@ -45,7 +45,7 @@ from clbvh.service.input.meshio import MAX_ABS_COORDINATE, load_triangles
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from invariants import assert_same_arrays, check_tree
+from invariants import assert_same_arrays, check_tree, renamed_to_kept
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -304,7 +304,8 @@ def test_invalid_coordinates_refused_or_dropped(value: float, error: type[Except
     assert np.isfinite(loaded.array).all()
     assert np.array_equal(loaded.array, tri[loaded.kept].astype(np.float32))
     result = build(loaded)
-    check_tree(result, loaded.array)
+    check_tree(renamed_to_kept(result, loaded.kept), loaded.array)
+    assert np.array_equal(np.sort(result.prim_index), loaded.kept)  # source indices
     assert result.stats["dropped_triangles"] == 2
 
 

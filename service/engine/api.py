@@ -35,6 +35,14 @@ def as_triangle_array(triangles: object) -> np.ndarray:
     return array
 
 
+def index_source_triangles(result: BuildResult, triangles: object) -> None:
+    """Make ``prim_index`` name the source's triangles when validation dropped some
+    (``Triangles.kept``): a caller indexes its own mesh, dropped triangles included."""
+    kept = getattr(triangles, "kept", None)
+    if kept is not None:
+        result.prim_index = np.ascontiguousarray(kept[result.prim_index], dtype=np.int32)
+
+
 def on_host(n_triangles: int, options: BuildOptions) -> bool:
     """Tiny binned builds run on the host: launching kernels costs more than the build
     (bench/results/host.md); the output bytes are the same."""
@@ -81,6 +89,7 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
 
         result = optimize_on_device(result, options, (devices or [device or default_device()])[0],
                                     cancel)
+    index_source_triangles(result, triangles)
     if options.layout != "bvh2":
         from .collapse import collapse_result
 
@@ -132,6 +141,7 @@ def build_batch(meshes: Sequence[object], options: BuildOptions | None = None,
         trees = build_batch_on_device([arrays[i] for i in members], options, device, cancel,
                                       [boxes[i] for i in members])
         for i, result in zip(members, trees, strict=True):
+            index_source_triangles(result, meshes[i])
             result.stats["dropped_triangles"] = int(getattr(meshes[i], "dropped", 0))
             finish_statistics(result, options)
             results[i] = result

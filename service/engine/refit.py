@@ -110,6 +110,7 @@ def _check_triangles(topology: Topology, triangles: np.ndarray) -> np.ndarray:
     if tri.shape[0] != topology.triangle_count:
         raise ValueError(f"the tree has {topology.triangle_count} triangles, "
                          f"got {tri.shape[0]}")
+    tri = topology.blank_unreferenced(tri)
     check_device_coordinates(tri)
     return tri
 

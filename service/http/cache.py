@@ -39,7 +39,7 @@ if TYPE_CHECKING:  # pragma: no cover
 #: Bytes of bookkeeping charged per entry on top of its blob and statistics.
 ENTRY_OVERHEAD = 512
 DIGEST_SIZE = 32
-_VERSION = b"clbvh-cache-1"
+_VERSION = b"clbvh-cache-2"
 
 
 def hasher() -> Any:

@@ -519,9 +519,7 @@ def assemble(instances: SceneInstances, blas: Sequence[BuildResult], tlas: Build
              seconds: float) -> InstancedBVH:
     """The :class:`InstancedBVH` of finished builds, with its statistics."""
     counts: list[int] = []
-    for result, mesh in zip(blas, instances.meshes, strict=True):
-        if mesh.kept is not None:  # prim_index refers to the source triangles
-            result.prim_index = mesh.kept[result.prim_index].astype(np.int32)
+    for mesh in instances.meshes:  # engine.build made prim_index name source triangles
         counts.append(mesh.source_triangles)
     uses = np.bincount(instances.mesh_of, minlength=len(blas))
     device_seconds = [float(b.stats.get("build_seconds", 0.0)) for b in blas]  # type: ignore[arg-type]

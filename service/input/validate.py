@@ -48,6 +48,12 @@ class Triangles:
     def count(self) -> int:
         return int(self.array.shape[0])
 
+    @property
+    def source_count(self) -> int:
+        """Triangles a tree built from these refers to: ``engine.build`` makes ``prim_index``
+        name the source's triangles, dropped ones included (the wire header's T)."""
+        return self.source_triangles if self.kept is not None else self.count
+
 
 def check_limit(count: int, max_triangles: int | None) -> None:
     if max_triangles is not None and count > max_triangles:

@@ -213,6 +213,8 @@ def triangles_key(triangles: Triangles, fmt: str | None, body_digest: bytes | No
         digest = body_digest
     else:
         digest = response_cache.digest(triangles.array)
+    if triangles.kept is not None:  # prim_index names source triangles: where they were
+        digest += response_cache.digest(triangles.kept)
     return response_cache.triangles_key(digest, triangles.dropped, options)
 
 
@@ -234,13 +236,14 @@ async def build_and_answer(job: BuildRequest, triangles: Triangles) -> Response:
         timing.add("device", float(seconds), "device build (part of build)")
     keys = [job.body_key, job.triangles_key]
     if stream:
-        return await streamed_answer(state, result, triangles.count, job.options, keys,
-                                     timing)
+        return await streamed_answer(state, result, triangles.source_count, job.options,
+                                     keys, timing)
     encode = state.cache.enabled or not job.as_json
     if triangles.count <= INLINE_TRIANGLES and not is_remote(state.trees):
-        entry = keep_result(state, result, triangles.count, job.options, encode, timing)
+        entry = keep_result(state, result, triangles.source_count, job.options, encode,
+                            timing)
     else:
-        entry = await run_in_threadpool(keep_result, state, result, triangles.count,
+        entry = await run_in_threadpool(keep_result, state, result, triangles.source_count,
                                         job.options, encode, timing)
     await offload(state.cache.put, keys, entry)
     return await answer_entry(job.request, state, entry, job.as_json, "miss", timing)

@@ -66,7 +66,16 @@ async def refit_bvh(
     timing.body_complete("read", "read body")
     if len(body) != expected:
         raise TopologyMismatch.of(tree_id, tree.topology.triangle_count, len(body))
-    triangles = await parse_triangles(body, "raw", max_triangles=state.settings.max_triangles,
+    source: object = body
+    if tree.topology.prim_index.shape[0] < tree.topology.triangle_count:
+        # Built with drop_invalid: the dropped triangles' positions are not read, and the
+        # validation names the others by their index in the body.
+        positions = np.frombuffer(body, dtype="<f4").reshape(-1, 3, 3)
+        blank = tree.topology.blank_unreferenced
+        source = (blank(positions) if inline_parse(body, "raw")
+                  else await run_in_threadpool(blank, positions))
+    fmt = "raw" if source is body else None
+    triangles = await parse_triangles(source, fmt, max_triangles=state.settings.max_triangles,
                                       inline=inline_parse(body, "raw"))
     del body
     timing.lap("parse", "parse + validate")
