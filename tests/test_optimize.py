@@ -53,7 +53,28 @@ def test_optimised_tree_is_valid_cheaper_and_the_twins(scene: str, options: Buil
     assert stats["optimize_treelets"][0] > 0
     assert stats["optimize_seconds"] > 0
     assert stats["sah_cost_relative_error"] < 1e-5  # the device's sums of the new tree
-    assert_same_arrays(tree, optimize_numpy(greedy, options))
+    assert_same_arrays(tree, optimize_numpy(greedy, triangles, options))
+
+
+def _leaf_sets(tree: object) -> set[frozenset[int]]:
+    leaves = np.flatnonzero(tree.left < 0)
+    return {frozenset(tree.prim_index[tree.first[n]:tree.first[n] + tree.count[n]].tolist())
+            for n in leaves}
+
+
+def test_primitives_regroup_across_the_greedy_leaves() -> None:
+    """The optimiser starts from leaves of one primitive and collapses its own leaves, so a
+    leaf of the optimised tree may take primitives of several greedy leaves."""
+    triangles = SCENES["soup"]
+    options = BuildOptions(method="sweep", optimize="auto", c_trav=1.0)
+    greedy, tree = _optimised(triangles, options)
+    greedy_leaf = np.empty(triangles.shape[0], dtype=np.int64)
+    for index, prims in enumerate(_leaf_sets(greedy)):
+        greedy_leaf[list(prims)] = index
+    mixed = [prims for prims in _leaf_sets(tree)
+             if len({greedy_leaf[p] for p in prims}) > 1]
+    assert mixed
+    assert max(len(prims) for prims in _leaf_sets(tree)) <= options.max_leaf_size
 
 
 def test_the_optimiser_is_deterministic() -> None:
@@ -70,7 +91,7 @@ def test_corpus_mesh_matches_the_twin(corpus: Path) -> None:
     greedy, tree = _optimised(triangles, options)
     check_tree(tree, triangles, options)
     assert tree.stats["sah_cost"] < tree.stats["sah_cost_before_optimize"]
-    assert_same_arrays(tree, optimize_numpy(greedy, options))
+    assert_same_arrays(tree, optimize_numpy(greedy, triangles, options))
 
 
 @pytest.mark.parametrize("triangles", [
@@ -83,7 +104,7 @@ def test_degenerate_meshes_stay_valid(triangles: np.ndarray) -> None:
     greedy, tree = _optimised(triangles, options)
     check_tree(tree, triangles, options)
     assert tree.stats["sah_cost"] <= tree.stats["sah_cost_before_optimize"]
-    assert_same_arrays(tree, optimize_numpy(greedy, options))
+    assert_same_arrays(tree, optimize_numpy(greedy, triangles, options))
 
 
 def test_optimised_tree_finds_the_closest_hits() -> None:

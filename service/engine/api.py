@@ -79,8 +79,8 @@ def build(triangles: object, options: BuildOptions | None = None, device: Device
     if options.optimize:
         from .optimize import optimize_on_device
 
-        result = optimize_on_device(result, options, (devices or [device or default_device()])[0],
-                                    cancel)
+        result = optimize_on_device(result, array, options,
+                                    (devices or [device or default_device()])[0], cancel)
     if options.layout != "bvh2":
         from .collapse import collapse_result
 

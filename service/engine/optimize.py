@@ -1,14 +1,18 @@
 """The optimiser after the greedy build: treelet restructuring on the device.
 
-Karras and Aila 2013: every interior node is the root of a treelet of up to 7 leaves, whose
-internal topology is re-solved optimally by dynamic programming over subsets
+Karras and Aila 2013, in their own setting: the greedy tree's leaves are split into leaves of
+one primitive (``pointer_tree.split_leaves``), every node carries its primitive count and
+optimal cost (a subtree of at most ``max_leaf_size`` primitives may be one leaf), and every
+interior node is the root of a treelet of up to 7 leaves, whose internal topology and
+collapses are re-solved optimally by dynamic programming over subsets
 (``kernels/optimize.cl``, one work-item per root). A pass takes the depths deepest first, one
 launch each: the roots of one depth have disjoint subtrees, so there is nothing to resolve
 between work-items, and the tree is the same on every run, device and device count. Passes
 repeat ``options.optimize`` times, or with ``"auto"`` until one gains under
-``AUTO_MIN_GAIN`` of the cost (at most ``MAX_OPTIMIZE_PASSES``). The leaves keep their
-primitives and boxes, so the optimised tree is tight wherever the input was; the host lays
-it out again (``pointer_tree.lay_out``).
+``AUTO_MIN_GAIN`` of the cost (at most ``MAX_OPTIMIZE_PASSES``). The host then collapses
+every node that is cheaper as a leaf, so primitives regroup across the greedy leaves, and
+lays the tree out again (``pointer_tree.collapse_and_lay_out``). Boxes are unions of the
+primitives' float32 boxes, so the tree is exactly conservative.
 
 Why treelets and not reinsertion: conflict-free by construction (reinsertion's parallel
 moves need a lock-and-retry scheme whose winners depend on timing unless serialised), and the
@@ -26,17 +30,19 @@ import numpy as np
 
 from .device import Device, cl
 from .errors import DeviceError
-from .geometry import area_scale, half_area, half_area32
+from .geometry import area_scale, half_area32
 from .options import MAX_DEPTH, MAX_OPTIMIZE_PASSES, BuildOptions
-from .pointer_tree import interior_levels, lay_out, treelet_roots
+from .pointer_tree import collapse_and_lay_out, interior_levels, split_leaves, treelet_roots
 from .result import BuildResult
 
 #: ``optimize="auto"`` stops after a pass that lowers the SAH cost by less than this share.
 AUTO_MIN_GAIN = 1e-3
 
-#: One pass over the pointer tree, in place: the treelet roots of each depth, deepest first
-#: -> treelets rewritten.
-PassRunner = Callable[[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray], int]
+#: One pass over the pointer tree, in place: the treelet roots of each depth, deepest first,
+#: and the tree (lo, hi, left, right, count, cost) -> treelets rewritten.
+PassRunner = Callable[..., int]
+
+F32 = np.float32
 
 
 def tree_scale(result: BuildResult) -> np.float32:
@@ -46,65 +52,91 @@ def tree_scale(result: BuildResult) -> np.float32:
                                  result.node_max[0].astype(np.float64)))
 
 
-def _interior_area(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, scale: float) -> float:
-    interior = left >= 0
-    return float(np.sum(half_area(lo[interior, :3], hi[interior, :3], scale)))
+def node_cost(count: np.ndarray, area: np.ndarray, children: np.ndarray,
+              options: BuildOptions) -> tuple[np.ndarray, np.ndarray]:
+    """optimize.cl ``node_cost`` in float32: (cost, whether the node is best as a leaf)."""
+    interior = F32(options.c_trav) * area + children
+    with np.errstate(over="ignore"):
+        leaf = np.where(count <= options.max_leaf_size,
+                        (F32(options.c_isect) * area) * count.astype(F32), F32(np.inf))
+    as_leaf = leaf <= interior
+    return np.where(as_leaf, leaf, interior).astype(F32), as_leaf
 
 
-def optimize_tree(result: BuildResult, options: BuildOptions, run_pass: PassRunner,
+def subtree_costs(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
+                  prim: np.ndarray, options: BuildOptions,
+                  scale: np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bottom-up over a tree of one-primitive leaves: every node's primitive count, optimal
+    cost (``node_cost``) and whether it is collapsed into a leaf."""
+    count = (prim >= 0).astype(np.int32)
+    area = half_area32(lo[:, :3], hi[:, :3], scale)
+    cost = np.where(prim >= 0, F32(options.c_isect) * area, F32(0)).astype(F32)
+    collapse = prim >= 0
+    for level in reversed(interior_levels(left, right)):
+        count[level] = count[left[level]] + count[right[level]]
+        cost[level], collapse[level] = node_cost(
+            count[level], area[level], cost[left[level]] + cost[right[level]], options)
+    return count, cost, collapse
+
+
+def prim_boxes(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every triangle's float32 box as float4 rows (w = 0)."""
+    pad = np.zeros((triangles.shape[0], 1), dtype=np.float32)
+    tri = np.asarray(triangles, dtype=np.float32)
+    return np.hstack([tri.min(axis=1), pad]), np.hstack([tri.max(axis=1), pad])
+
+
+def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
+                  run_pass: PassRunner,
                   cancel: threading.Event | None = None) -> tuple[BuildResult, dict[str, object]]:
-    """Run the passes the options ask for with ``run_pass``; the laid-out tree and the
-    optimiser's statistics (passes run, treelets rewritten per pass)."""
+    """Run the passes the options ask for with ``run_pass``; the collapsed, laid-out tree
+    and the optimiser's statistics (passes run, treelets rewritten per pass)."""
     from .builder import BuildCancelled
 
     passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
-    pad = np.zeros((result.node_count, 1), dtype=np.float32)
-    lo = np.hstack([result.node_min, pad])
-    hi = np.hstack([result.node_max, pad])
-    left = result.left.astype(np.int32, copy=True)
-    right = result.right.astype(np.int32, copy=True)
-    scale = float(tree_scale(result))
-    is_leaf = left < 0
-    leaf_term = options.c_isect * float(np.sum(
-        half_area(lo[is_leaf, :3], hi[is_leaf, :3], scale) * result.count[is_leaf]))
-    cost = options.c_trav * _interior_area(lo, hi, left, scale) + leaf_term
+    scale = tree_scale(result)
+    lo, hi, left, right, prim = split_leaves(result, *prim_boxes(triangles))
+    count, node_costs, collapse = subtree_costs(lo, hi, left, right, prim, options, scale)
+    cost = float(node_costs[0])
     rewritten: list[int] = []
     levels = interior_levels(left, right)
     while len(rewritten) < passes and cost > 0.0:
         if cancel is not None and cancel.is_set():
             raise BuildCancelled()
-        saved = (lo.copy(), hi.copy(), left.copy(), right.copy())
-        changed = run_pass(treelet_roots(left, right, levels), lo, hi, left, right)
+        saved = (lo.copy(), hi.copy(), left.copy(), right.copy(), count.copy(),
+                 node_costs.copy())
+        changed = run_pass(treelet_roots(left, right, levels), lo, hi, left, right, count,
+                           node_costs)
         new_levels = interior_levels(left, right)
         if len(new_levels) > MAX_DEPTH:  # deeper than the ray stack: undo, stop
-            lo, hi, left, right = saved
+            lo, hi, left, right, count, node_costs = saved
             break
         levels = new_levels
         rewritten.append(changed)
-        new_cost = options.c_trav * _interior_area(lo, hi, left, scale) + leaf_term
+        new_cost = float(node_costs[0])
         gain = (cost - new_cost) / cost
         cost = new_cost
         if changed == 0 or (options.optimize == "auto" and gain < AUTO_MIN_GAIN):
             break
-    tree = lay_out(lo, hi, left, right, result.first, result.count, result.prim_index)
+    _, _, collapse = subtree_costs(lo, hi, left, right, prim, options, scale)
+    tree = collapse_and_lay_out(lo, hi, left, right, prim, collapse)
     return tree, {"optimize_passes": len(rewritten), "optimize_treelets": rewritten}
 
 
-def device_pass(device: Device, scale: np.float32) -> PassRunner:
+def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> PassRunner:
     """The optimiser's pass on ``device``: the tree uploaded once, one launch per depth."""
     from .builder import compile_options
     from .programs import kernels_of
 
     kernels = kernels_of(device, "optimize.cl", compile_options(2))  # common.h needs a BINS
 
-    def run(roots: list[np.ndarray], lo: np.ndarray, hi: np.ndarray, left: np.ndarray,
-            right: np.ndarray) -> int:
+    def run(roots: list[np.ndarray], *tree: np.ndarray) -> int:
         all_roots = np.concatenate(roots) if roots else np.zeros(0, np.int32)
         if all_roots.size == 0:
             return 0
         mf, ctx, queue = cl.mem_flags, device.context, device.queue
         buffers = [cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=array)
-                   for array in (lo, hi, left, right)]
+                   for array in tree]
         root_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=all_roots)
         changed = np.zeros(all_roots.size, dtype=np.int32)
         changed_buf = cl.Buffer(ctx, mf.WRITE_ONLY, changed.nbytes)
@@ -114,10 +146,12 @@ def device_pass(device: Device, scale: np.float32) -> PassRunner:
                 if level.size:
                     kernels.restructure_treelets(
                         queue, level.size, n_roots=level.size, root_offset=offset,
-                        scale=scale, roots=root_buf, lo=buffers[0], hi=buffers[1],
-                        left=buffers[2], right=buffers[3], changed=changed_buf)
+                        scale=scale, c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
+                        max_leaf=np.int32(options.max_leaf_size), roots=root_buf,
+                        lo=buffers[0], hi=buffers[1], left=buffers[2], right=buffers[3],
+                        count=buffers[4], cost_of=buffers[5], changed=changed_buf)
                 offset += level.size
-            for host, buffer in zip((lo, hi, left, right), buffers, strict=True):
+            for host, buffer in zip(tree, buffers, strict=True):
                 cl.enqueue_copy(queue, host, buffer)
             cl.enqueue_copy(queue, changed, changed_buf)
             queue.finish()
@@ -128,8 +162,8 @@ def device_pass(device: Device, scale: np.float32) -> PassRunner:
     return run
 
 
-def optimize_on_device(result: BuildResult, options: BuildOptions, device: Device,
-                       cancel: threading.Event | None = None) -> BuildResult:
+def optimize_on_device(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
+                       device: Device, cancel: threading.Event | None = None) -> BuildResult:
     """The greedy tree ``result`` optimised on ``device``, with the build's statistics, the
     optimiser's, the SAH cost before it and the device's float32 cost sums of the new tree."""
     from .builder import device_cost_sums
@@ -137,7 +171,8 @@ def optimize_on_device(result: BuildResult, options: BuildOptions, device: Devic
 
     start = time.perf_counter()
     scale = tree_scale(result)
-    tree, extra = optimize_tree(result, options, device_pass(device, scale), cancel)
+    tree, extra = optimize_tree(result, triangles, options, device_pass(device, scale, options),
+                                cancel)
     root_area = float(half_area32(tree.node_min[0], tree.node_max[0], scale))
     stats = {key: value for key, value in result.stats.items() if key != "device_sums"}
     stats["device_sums"] = device_cost_sums(tree, device, options, float(scale), root_area)

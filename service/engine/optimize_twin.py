@@ -9,7 +9,7 @@ from functools import cache
 import numpy as np
 
 from .geometry import half_area32 as geometry_half_area32
-from .optimize import PassRunner, optimize_tree, tree_scale
+from .optimize import PassRunner, node_cost, optimize_tree, tree_scale
 from .options import BuildOptions
 from .result import BuildResult
 
@@ -38,7 +38,8 @@ def partitions(s: int) -> np.ndarray:
 
 
 def restructure_level(roots: np.ndarray, lo: np.ndarray, hi: np.ndarray, left: np.ndarray,
-                      right: np.ndarray, scale: np.float32) -> int:
+                      right: np.ndarray, count: np.ndarray, cost_of: np.ndarray,
+                      scale: np.float32, options: BuildOptions) -> int:
     """Restructure the treelets of ``roots`` (one depth) in place; return how many changed."""
     n = roots.shape[0]
     if n == 0:
@@ -62,16 +63,17 @@ def restructure_level(roots: np.ndarray, lo: np.ndarray, hi: np.ndarray, left: n
         leaf[g, k[g]] = right[node]
         k[g] += 1
     changed = 0
-    for size in range(3, TREELET_LEAVES + 1):
+    for size in range(2, TREELET_LEAVES + 1):
         g = rows[k == size]
         if g.size:
             changed += _solve(leaf[g, :size], internal[g, :size - 1], lo, hi, left, right,
-                              scale)
+                              count, cost_of, scale, options)
     return changed
 
 
 def _solve(leaf: np.ndarray, internal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-           left: np.ndarray, right: np.ndarray, scale: np.float32) -> int:
+           left: np.ndarray, right: np.ndarray, count: np.ndarray, cost_of: np.ndarray,
+           scale: np.float32, options: BuildOptions) -> int:
     """Steps 2-4 of the kernel for treelets of one leaf count."""
     g, k = leaf.shape
     rows = np.arange(g)
@@ -81,20 +83,23 @@ def _solve(leaf: np.ndarray, internal: np.ndarray, lo: np.ndarray, hi: np.ndarra
     area = np.zeros((g, full + 1), dtype=F32)
     cost = np.zeros((g, full + 1), dtype=F32)
     part = np.zeros((g, full + 1), dtype=np.int64)
+    prims = np.zeros((g, full + 1), dtype=np.int32)
     # Step 2: subsets in increasing order (every proper subset comes first).
     for s in range(1, full + 1):
         low = s & -s
         if s == low:
             i = low.bit_length() - 1
             box_lo[:, s], box_hi[:, s] = lo[leaf[:, i]], hi[leaf[:, i]]
+            cost[:, s], prims[:, s] = cost_of[leaf[:, i]], count[leaf[:, i]]
             continue
         box_lo[:, s] = np.minimum(box_lo[:, s ^ low], box_lo[:, low])
         box_hi[:, s] = np.maximum(box_hi[:, s ^ low], box_hi[:, low])
         area[:, s] = half_area32(box_lo[:, s], box_hi[:, s], scale)
+        prims[:, s] = prims[:, s ^ low] + prims[:, low]
         ps = partitions(s)
         sums = cost[:, ps] + cost[:, s ^ ps]
         pick = np.argmin(sums, axis=1)  # the first minimum: the kernel's strict <
-        cost[:, s] = area[:, s] + sums[rows, pick]
+        cost[:, s] = node_cost(prims[:, s], area[:, s], sums[rows, pick], options)[0]
         part[:, s] = ps[pick]
 
     # Step 3: the current topology's cost, internals from the last formed.
@@ -106,21 +111,27 @@ def _solve(leaf: np.ndarray, internal: np.ndarray, lo: np.ndarray, hi: np.ndarra
         c = []
         m_sides = []
         for kids in (left[node], right[node]):
-            m = np.where(leaf == kids[:, None], bits, 0).sum(axis=1)
+            is_leaf = leaf == kids[:, None]
+            m = np.where(is_leaf, bits, 0).sum(axis=1)
             later = internal[:, j + 1:] == kids[:, None]
             m = m + np.where(later, mask[:, j + 1:], 0).sum(axis=1)
-            c.append(np.where(later, current[:, j + 1:], F32(0)).sum(axis=1, dtype=F32))
+            # One of the two matches: the other term adds an exact 0.
+            c.append(np.where(is_leaf, cost[:, bits], F32(0)).sum(axis=1, dtype=F32)
+                     + np.where(later, current[:, j + 1:], F32(0)).sum(axis=1, dtype=F32))
             m_sides.append(m)
         mask[:, j] = m_sides[0] | m_sides[1]
-        current[:, j] = area[rows, mask[:, j]] + (c[0] + c[1])
+        current[:, j] = node_cost(prims[rows, mask[:, j]], area[rows, mask[:, j]],
+                                  c[0] + c[1], options)[0]
     accept = cost[:, full] < current[:, 0] * ACCEPT
+    cost_of[internal[~accept, 0]] = current[~accept, 0]
     a = rows[accept]
     if a.size == 0:
         return 0
 
     # Step 4: rewrite breadth-first, reusing the internals' slots in order.
     leaf, internal, part = leaf[a], internal[a], part[a]
-    box_lo, box_hi = box_lo[a], box_hi[a]
+    box_lo, box_hi, prims, cost = box_lo[a], box_hi[a], prims[a], cost[a]
+    cost_of[internal[:, 0]] = cost[:, full]
     rows = np.arange(a.size)
     queue_node = np.zeros((a.size, k - 1), dtype=np.int64)
     queue_mask = np.zeros((a.size, k - 1), dtype=np.int64)
@@ -137,6 +148,8 @@ def _solve(leaf: np.ndarray, internal: np.ndarray, lo: np.ndarray, hi: np.ndarra
             grown = rows[~single]
             lo[child[grown]] = box_lo[grown, m[grown]]
             hi[child[grown]] = box_hi[grown, m[grown]]
+            count[child[grown]] = prims[grown, m[grown]]
+            cost_of[child[grown]] = cost[grown, m[grown]]
             queue_node[grown, tail[grown]] = child[grown]
             queue_mask[grown, tail[grown]] = m[grown]
             tail[grown] += 1
@@ -145,17 +158,18 @@ def _solve(leaf: np.ndarray, internal: np.ndarray, lo: np.ndarray, hi: np.ndarra
     return int(a.size)
 
 
-def numpy_pass(scale: np.float32) -> PassRunner:
+def numpy_pass(scale: np.float32, options: BuildOptions) -> PassRunner:
     """The optimiser's pass in numpy (``optimize_twin``): the device's bytes."""
-    def run(roots: list[np.ndarray], lo: np.ndarray, hi: np.ndarray, left: np.ndarray,
-            right: np.ndarray) -> int:
-        return sum(restructure_level(level, lo, hi, left, right, scale) for level in roots)
+    def run(roots: list[np.ndarray], *tree: np.ndarray) -> int:
+        return sum(restructure_level(level, *tree, scale, options) for level in roots)
 
     return run
 
 
-def optimize_numpy(result: BuildResult, options: BuildOptions) -> BuildResult:
+def optimize_numpy(result: BuildResult, triangles: np.ndarray,
+                   options: BuildOptions) -> BuildResult:
     """The optimised tree computed by the numpy twin (tests compare it with the device's)."""
-    tree, extra = optimize_tree(result, options, numpy_pass(tree_scale(result)))
+    tree, extra = optimize_tree(result, triangles, options,
+                                numpy_pass(tree_scale(result), options))
     tree.stats = extra
     return tree

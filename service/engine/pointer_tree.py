@@ -84,3 +84,60 @@ def lay_out(node_lo: np.ndarray, node_hi: np.ndarray, left: np.ndarray, right: n
         node_max=np.ascontiguousarray(node_hi[order, :3], dtype=np.float32),
         left=new_left, right=new_right, first=new_first.astype(np.int32), count=new_count,
         prim_index=np.ascontiguousarray(new_prims, dtype=np.int32), depth=depth)
+
+
+def split_leaves(result: BuildResult, prim_lo: np.ndarray,
+                 prim_hi: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The tree with every leaf split into leaves of one primitive (halves of its
+    ``prim_index`` range, the first half left), in pointer form: ``(lo, hi, left, right,
+    prim)`` with float4 boxes recomputed bottom-up from the primitives' boxes
+    ``prim_lo``/``prim_hi`` (n, 4) and ``prim`` the primitive of each leaf (-1 elsewhere)."""
+    n_old = result.node_count
+    n_new = n_old + 2 * int(np.sum(np.maximum(result.count[result.left < 0] - 1, 0)))
+    left = np.full(n_new, -1, dtype=np.int32)
+    right = np.full(n_new, -1, dtype=np.int32)
+    left[:n_old], right[:n_old] = result.left, result.right
+    prim = np.full(n_new, -1, dtype=np.int32)
+    slot = np.flatnonzero(result.left < 0)
+    first = result.first[slot].astype(np.int64)
+    count = result.count[slot].astype(np.int64)
+    free = n_old
+    while slot.size:
+        single = count == 1
+        prim[slot[single]] = result.prim_index[first[single]]
+        slot, first, count = slot[~single], first[~single], count[~single]
+        kids = free + 2 * np.arange(slot.size)
+        free += 2 * slot.size
+        left[slot], right[slot] = kids, kids + 1
+        half = (count + 1) // 2
+        slot = np.stack([kids, kids + 1], axis=1).reshape(-1)
+        first = np.stack([first, first + half], axis=1).reshape(-1)
+        count = np.stack([half, count - half], axis=1).reshape(-1)
+    lo = np.zeros((n_new, 4), dtype=np.float32)
+    hi = np.zeros((n_new, 4), dtype=np.float32)
+    leaves = prim >= 0
+    lo[leaves], hi[leaves] = prim_lo[prim[leaves]], prim_hi[prim[leaves]]
+    for level in reversed(interior_levels(left, right)):
+        lo[level] = np.minimum(lo[left[level]], lo[right[level]])
+        hi[level] = np.maximum(hi[left[level]], hi[right[level]])
+    return lo, hi, left, right, prim
+
+
+def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
+                         prim: np.ndarray, collapse: np.ndarray) -> BuildResult:
+    """The pointer tree of one-primitive leaves (``prim``) with every ``collapse`` node made
+    one leaf of the primitives under it (left to right), laid out canonically."""
+    levels = interior_levels(left, right)
+    size = (prim >= 0).astype(np.int64)
+    for level in reversed(levels):
+        size[level] = size[left[level]] + size[right[level]]
+    first = np.zeros(left.shape[0], dtype=np.int64)
+    for level in levels:
+        first[left[level]] = first[level]
+        first[right[level]] = first[level] + size[left[level]]
+    leaves = prim >= 0
+    order = np.empty(int(size[0]), dtype=np.int32)
+    order[first[leaves]] = prim[leaves]
+    cut_left = np.where(collapse, -1, left).astype(np.int32)
+    cut_right = np.where(collapse, -1, right).astype(np.int32)
+    return lay_out(lo, hi, cut_left, cut_right, first, size.astype(np.int32), order)
