@@ -25,7 +25,7 @@
  */
 #include "common.h"
 
-#define TREELET_LEAVES 7
+/* TREELET_LEAVES: from the host (service/engine/optimize.py), at most 7. */
 #define SUBSETS (1 << TREELET_LEAVES)
 #define ACCEPT (1.0f - 0x1p-16f)
 

@@ -77,6 +77,39 @@ def test_primitives_regroup_across_the_greedy_leaves() -> None:
     assert max(len(prims) for prims in _leaf_sets(tree)) <= options.max_leaf_size
 
 
+def test_kept_costs_are_the_subtree_costs_and_dirty_passes_equal_full_ones(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """After every pass each node's kept count and cost are those recomputed bottom-up (the
+    final collapse reads them), and passes over the dirty roots only give the tree that
+    passes over every root give."""
+    from clbvh.service.engine import optimize
+    from clbvh.service.engine.optimize_twin import numpy_pass
+
+    triangles = SCENES["soup"]
+    options = BuildOptions(method="sweep", optimize=6, c_trav=1.0)
+    greedy = build(triangles, options.replace(optimize=0), statistics=False)
+    scale = optimize.tree_scale(greedy)
+    plain = numpy_pass(scale, options)
+    checked: list[int] = []
+
+    def checking(roots: list[np.ndarray], *tree: np.ndarray) -> int:
+        changed = plain(roots, *tree)
+        lo, hi, left, right, count, cost = tree
+        ones = np.where(left < 0, 0, -1)
+        again = optimize.subtree_costs(lo, hi, left, right, ones, options, scale)
+        np.testing.assert_array_equal(count, again[0])
+        np.testing.assert_array_equal(cost, again[1])
+        checked.append(sum(level.size for level in roots))
+        return changed
+
+    dirty, _ = optimize.optimize_tree(greedy, triangles, options, checking)
+    assert len(checked) >= 3 and checked[1] < checked[0]  # later passes take fewer roots
+    monkeypatch.setattr(optimize, "dirty_roots",
+                        lambda levels, left, *_: np.ones(left.shape[0], dtype=bool))
+    full, _ = optimize.optimize_tree(greedy, triangles, options, plain)
+    assert_same_arrays(dirty, full)
+
+
 def test_the_optimiser_is_deterministic() -> None:
     triangles = SCENES["soup"]
     options = BuildOptions(optimize="auto")

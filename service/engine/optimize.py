@@ -32,17 +32,25 @@ from .device import Device, cl
 from .errors import DeviceError
 from .geometry import area_scale, half_area32
 from .options import MAX_DEPTH, MAX_OPTIMIZE_PASSES, BuildOptions
-from .pointer_tree import collapse_and_lay_out, interior_levels, split_leaves, treelet_roots
+from .pointer_tree import (
+    collapse_and_lay_out,
+    dirty_roots,
+    interior_levels,
+    split_leaves,
+    treelet_roots,
+)
 from .result import BuildResult
 
 #: ``optimize="auto"`` stops after a pass that lowers the SAH cost by less than this share.
-AUTO_MIN_GAIN = 1e-3
+AUTO_MIN_GAIN = 2.5e-3
 
 #: One pass over the pointer tree, in place: the treelet roots of each depth, deepest first,
 #: and the tree (lo, hi, left, right, count, cost) -> treelets rewritten.
 PassRunner = Callable[..., int]
 
 F32 = np.float32
+#: Most leaves of a treelet (optimize.cl): its programme takes ~3^n/2 steps.
+TREELET_LEAVES = 7
 
 
 def tree_scale(result: BuildResult) -> np.float32:
@@ -65,25 +73,27 @@ def node_cost(count: np.ndarray, area: np.ndarray, children: np.ndarray,
 
 def subtree_costs(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
                   prim: np.ndarray, options: BuildOptions,
-                  scale: np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bottom-up over a tree of one-primitive leaves: every node's primitive count, optimal
-    cost (``node_cost``) and whether it is collapsed into a leaf."""
+                  scale: np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Bottom-up over a tree of one-primitive leaves: every node's primitive count and
+    optimal cost (``node_cost``)."""
     count = (prim >= 0).astype(np.int32)
     area = half_area32(lo[:, :3], hi[:, :3], scale)
     cost = np.where(prim >= 0, F32(options.c_isect) * area, F32(0)).astype(F32)
-    collapse = prim >= 0
     for level in reversed(interior_levels(left, right)):
         count[level] = count[left[level]] + count[right[level]]
-        cost[level], collapse[level] = node_cost(
-            count[level], area[level], cost[left[level]] + cost[right[level]], options)
-    return count, cost, collapse
+        cost[level] = node_cost(count[level], area[level],
+                                cost[left[level]] + cost[right[level]], options)[0]
+    return count, cost
 
 
 def prim_boxes(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every triangle's float32 box as float4 rows (w = 0)."""
-    pad = np.zeros((triangles.shape[0], 1), dtype=np.float32)
     tri = np.asarray(triangles, dtype=np.float32)
-    return np.hstack([tri.min(axis=1), pad]), np.hstack([tri.max(axis=1), pad])
+    lo = np.zeros((tri.shape[0], 4), dtype=np.float32)
+    hi = np.zeros_like(lo)
+    np.minimum(np.minimum(tri[:, 0], tri[:, 1], out=lo[:, :3]), tri[:, 2], out=lo[:, :3])
+    np.maximum(np.maximum(tri[:, 0], tri[:, 1], out=hi[:, :3]), tri[:, 2], out=hi[:, :3])
+    return lo, hi
 
 
 def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
@@ -96,17 +106,20 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
     passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
     scale = tree_scale(result)
     lo, hi, left, right, prim = split_leaves(result, *prim_boxes(triangles))
-    count, node_costs, collapse = subtree_costs(lo, hi, left, right, prim, options, scale)
+    count, node_costs = subtree_costs(lo, hi, left, right, prim, options, scale)
     cost = float(node_costs[0])
     rewritten: list[int] = []
     levels = interior_levels(left, right)
+    selected: np.ndarray | None = None  # every root on the first pass
     while len(rewritten) < passes and cost > 0.0:
         if cancel is not None and cancel.is_set():
             raise BuildCancelled()
         saved = (lo.copy(), hi.copy(), left.copy(), right.copy(), count.copy(),
                  node_costs.copy())
-        changed = run_pass(treelet_roots(left, right, levels), lo, hi, left, right, count,
-                           node_costs)
+        roots = treelet_roots(left, right, levels, count, TREELET_LEAVES)
+        if selected is not None:
+            roots = [level[selected[level]] for level in roots]
+        changed = run_pass(roots, lo, hi, left, right, count, node_costs)
         new_levels = interior_levels(left, right)
         if len(new_levels) > MAX_DEPTH:  # deeper than the ray stack: undo, stop
             lo, hi, left, right, count, node_costs = saved
@@ -118,9 +131,24 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
         cost = new_cost
         if changed == 0 or (options.optimize == "auto" and gain < AUTO_MIN_GAIN):
             break
-    _, _, collapse = subtree_costs(lo, hi, left, right, prim, options, scale)
-    tree = collapse_and_lay_out(lo, hi, left, right, prim, collapse)
+        selected = dirty_roots(levels, left, right,
+                               (left != saved[2]) | (right != saved[3]))
+    tree = collapse_and_lay_out(lo, hi, left, right, prim,
+                                collapsed(lo, hi, left, right, count, node_costs, options,
+                                          scale))
     return tree, {"optimize_passes": len(rewritten), "optimize_treelets": rewritten}
+
+
+def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
+              count: np.ndarray, node_costs: np.ndarray, options: BuildOptions,
+              scale: np.float32) -> np.ndarray:
+    """Nodes that are cheaper as one leaf, by ``node_cost`` on the costs the passes keep
+    (every node's is ``node_cost`` of its children's; tests check it against
+    ``subtree_costs``)."""
+    interior = left >= 0
+    area = half_area32(lo[:, :3], hi[:, :3], scale)
+    children = np.where(interior, node_costs[left] + node_costs[right], F32(0))
+    return node_cost(count, area, children, options)[1] | ~interior
 
 
 def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> PassRunner:
@@ -128,7 +156,8 @@ def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> Pas
     from .builder import compile_options
     from .programs import kernels_of
 
-    kernels = kernels_of(device, "optimize.cl", compile_options(2))  # common.h needs a BINS
+    kernels = kernels_of(device, "optimize.cl",  # common.h needs a BINS
+                         f"{compile_options(2)} -DTREELET_LEAVES={TREELET_LEAVES}")
 
     def run(roots: list[np.ndarray], *tree: np.ndarray) -> int:
         all_roots = np.concatenate(roots) if roots else np.zeros(0, np.int32)

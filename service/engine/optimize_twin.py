@@ -9,12 +9,11 @@ from functools import cache
 import numpy as np
 
 from .geometry import half_area32 as geometry_half_area32
-from .optimize import PassRunner, node_cost, optimize_tree, tree_scale
+from .optimize import TREELET_LEAVES, PassRunner, node_cost, optimize_tree, tree_scale
 from .options import BuildOptions
 from .result import BuildResult
 
 F32 = np.float32
-TREELET_LEAVES = 7
 #: optimize.cl ACCEPT: 1 - 2^-16, exact in float32.
 ACCEPT = F32(1.0 - 2.0 ** -16)
 
