@@ -133,9 +133,8 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
             break
         selected = dirty_roots(levels, left, right,
                                (left != saved[2]) | (right != saved[3]))
-    tree = collapse_and_lay_out(lo, hi, left, right, prim,
-                                collapsed(lo, hi, left, right, count, node_costs, options,
-                                          scale))
+    leaves = collapsed(lo, hi, left, right, count, node_costs, options, scale)
+    tree = collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels)
     return tree, {"optimize_passes": len(rewritten), "optimize_treelets": rewritten}
 
 
@@ -145,10 +144,13 @@ def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarra
     """Nodes that are cheaper as one leaf, by ``node_cost`` on the costs the passes keep
     (every node's is ``node_cost`` of its children's; tests check it against
     ``subtree_costs``)."""
-    interior = left >= 0
-    area = half_area32(lo[:, :3], hi[:, :3], scale)
-    children = np.where(interior, node_costs[left] + node_costs[right], F32(0))
-    return node_cost(count, area, children, options)[1] | ~interior
+    interior = np.flatnonzero(left >= 0)
+    area = half_area32(np.take(lo, interior, axis=0)[:, :3],
+                       np.take(hi, interior, axis=0)[:, :3], scale)
+    children = node_costs[left[interior]] + node_costs[right[interior]]
+    leaf = left < 0
+    leaf[interior] = node_cost(count[interior], area, children, options)[1]
+    return leaf
 
 
 def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> PassRunner:

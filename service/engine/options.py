@@ -53,8 +53,8 @@ class BuildOptions:
     #: item each (0 = level by level down to the leaves).
     subtree_threshold: int = 256
     #: After the greedy build, restructure treelets on the device to lower the SAH cost
-    #: (service/engine/optimize.py): 0 = off, 1..16 passes, or ``"auto"`` (until a pass
-    #: gains under 0.1 % of the cost).
+    #: (service/engine/optimize.py; its leaves are re-formed, up to ``max_leaf_size``):
+    #: 0 = off, 1..16 passes, or ``"auto"`` (until a pass gains under 0.25 % of the cost).
     optimize: Optimize = 0
     #: ``"bvh2"``: the binary tree; ``"bvh4"``/``"bvh8"``: the finished binary tree collapsed
     #: into a 4- or 8-wide tree by SAH (service/engine/collapse.py, the optimal collapse of
@@ -109,7 +109,7 @@ QUALITY_PRESETS: dict[str, dict[str, object]] = {
     "high": {"method": "sweep"},
     "max": {"method": "sweep", "optimize": "auto"},
 }
-#: ``max``: the least gain of the optimiser over the sweep on the corpus, -0.14 % on igea_loop1
+#: ``max``: the least gain of the optimiser over the sweep on the corpus, -0.12 % on igea_loop1
 #: (docs/ACCURACY.md, bench/results/optimize.md), so a negative ``max_cost_overhead`` down to
 #: it picks ``max``.
 QUALITY_WORST_OVERHEAD = {"fast": 0.039, "balanced": 0.017, "high": 0.0, "max": -0.001}

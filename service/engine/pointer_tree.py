@@ -168,13 +168,11 @@ def dirty_roots(levels: list[np.ndarray], left: np.ndarray, right: np.ndarray,
 
 
 def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
-                         prim: np.ndarray, collapse: np.ndarray) -> BuildResult:
-    """The pointer tree of one-primitive leaves (``prim``) with every ``collapse`` node made
-    one leaf of the primitives under it (left to right), laid out canonically."""
-    levels = interior_levels(left, right)
-    size = (prim >= 0).astype(np.int64)
-    for level in reversed(levels):
-        size[level] = size[left[level]] + size[right[level]]
+                         prim: np.ndarray, size: np.ndarray, collapse: np.ndarray,
+                         levels: list[np.ndarray]) -> BuildResult:
+    """The pointer tree of one-primitive leaves (``prim``; ``size`` primitives under each
+    node, ``levels`` its ``interior_levels``) with every ``collapse`` node made one leaf of
+    the primitives under it (left to right), laid out canonically."""
     first = np.zeros(left.shape[0], dtype=np.int64)
     for level in levels:
         first[left[level]] = first[level]
