@@ -53,7 +53,61 @@ def test_optimised_tree_is_valid_cheaper_and_the_twins(scene: str, options: Buil
     assert stats["optimize_treelets"][0] > 0
     assert stats["optimize_seconds"] > 0
     assert stats["sah_cost_relative_error"] < 1e-5  # the device's sums of the new tree
-    assert_same_arrays(tree, optimize_numpy(greedy, options))
+    assert_same_arrays(tree, optimize_numpy(greedy, triangles, options))
+
+
+def _leaf_sets(tree: object) -> set[frozenset[int]]:
+    leaves = np.flatnonzero(tree.left < 0)
+    return {frozenset(tree.prim_index[tree.first[n]:tree.first[n] + tree.count[n]].tolist())
+            for n in leaves}
+
+
+def test_primitives_regroup_across_the_greedy_leaves() -> None:
+    """The optimiser starts from leaves of one primitive and collapses its own leaves, so a
+    leaf of the optimised tree may take primitives of several greedy leaves."""
+    triangles = SCENES["soup"]
+    options = BuildOptions(method="sweep", optimize="auto", c_trav=1.0)
+    greedy, tree = _optimised(triangles, options)
+    greedy_leaf = np.empty(triangles.shape[0], dtype=np.int64)
+    for index, prims in enumerate(_leaf_sets(greedy)):
+        greedy_leaf[list(prims)] = index
+    mixed = [prims for prims in _leaf_sets(tree)
+             if len({greedy_leaf[p] for p in prims}) > 1]
+    assert mixed
+    assert max(len(prims) for prims in _leaf_sets(tree)) <= options.max_leaf_size
+
+
+def test_kept_costs_are_the_subtree_costs_and_dirty_passes_equal_full_ones(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """After every pass each node's kept count and cost are those recomputed bottom-up (the
+    final collapse reads them), and passes over the dirty roots only give the tree that
+    passes over every root give."""
+    from clbvh.service.engine import optimize
+    from clbvh.service.engine.optimize_twin import numpy_pass
+
+    triangles = SCENES["soup"]
+    options = BuildOptions(method="sweep", optimize=6, c_trav=1.0)
+    greedy = build(triangles, options.replace(optimize=0), statistics=False)
+    scale = optimize.tree_scale(greedy)
+    plain = numpy_pass(scale, options)
+    checked: list[int] = []
+
+    def checking(roots: list[np.ndarray], *tree: np.ndarray) -> int:
+        changed = plain(roots, *tree)
+        lo, hi, left, right, count, cost = tree
+        ones = np.where(left < 0, 0, -1)
+        again = optimize.subtree_costs(lo, hi, left, right, ones, options, scale)
+        np.testing.assert_array_equal(count, again[0])
+        np.testing.assert_array_equal(cost, again[1])
+        checked.append(sum(level.size for level in roots))
+        return changed
+
+    dirty, _ = optimize.optimize_tree(greedy, triangles, options, checking)
+    assert len(checked) >= 3 and checked[1] < checked[0]  # later passes take fewer roots
+    monkeypatch.setattr(optimize, "dirty_roots",
+                        lambda levels, left, *_: np.ones(left.shape[0], dtype=bool))
+    full, _ = optimize.optimize_tree(greedy, triangles, options, plain)
+    assert_same_arrays(dirty, full)
 
 
 def test_the_optimiser_is_deterministic() -> None:
@@ -70,7 +124,7 @@ def test_corpus_mesh_matches_the_twin(corpus: Path) -> None:
     greedy, tree = _optimised(triangles, options)
     check_tree(tree, triangles, options)
     assert tree.stats["sah_cost"] < tree.stats["sah_cost_before_optimize"]
-    assert_same_arrays(tree, optimize_numpy(greedy, options))
+    assert_same_arrays(tree, optimize_numpy(greedy, triangles, options))
 
 
 @pytest.mark.parametrize("triangles", [
@@ -83,7 +137,7 @@ def test_degenerate_meshes_stay_valid(triangles: np.ndarray) -> None:
     greedy, tree = _optimised(triangles, options)
     check_tree(tree, triangles, options)
     assert tree.stats["sah_cost"] <= tree.stats["sah_cost_before_optimize"]
-    assert_same_arrays(tree, optimize_numpy(greedy, options))
+    assert_same_arrays(tree, optimize_numpy(greedy, triangles, options))
 
 
 def test_optimised_tree_finds_the_closest_hits() -> None:
