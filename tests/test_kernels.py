@@ -8,13 +8,15 @@ same bits). Each kernel's inputs are made by numpy, not by the previous kernel, 
 failure names one kernel; argument lists follow ``kernels/*.cl``.
 
 Layouts (kernels/*.cl): boxes are float4 with w = 0; ``chunks`` rows are int4
-(node, begin, end, bin_slot); ``chunk_bins`` holds, per bin slot, 3·BINS records of two
-float4 (lo with the count's int bits in w, hi); ``level`` is int[8]
-{begin, end, n_chunks, n_small, next_end, n_nodes, ...}.
+(node, begin, end, fresh bin slot or -1) and ``chunk_runs`` int2 (first slot, end slot;
+stride 2); ``run_bins`` holds, per bin slot, 3·BINS float16 records (lo, -hi of the boxes,
+lo, -hi of the centroids; the count's int bits in lane 3) and ``runs`` each slot's count;
+``level`` is int[8] {begin, end, n_chunks, n_small, next_end, n_nodes, n_fresh, ...}.
 """
 
 from __future__ import annotations
 
+import itertools
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -267,44 +269,53 @@ def port_bins(c: np.ndarray, c_lo: F32, c_hi: F32, nb: int) -> np.ndarray:
 
 
 def histogram(lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, nb: int,
-              bin_index: Any = port_bins) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(3, nb) counts and (3, nb, 3) boxes of the primitives in each bin; on an axis of zero
-    centroid extent (bin scale 0) every primitive lands in bin 0, as in accumulate_bins,
-    which updates all axes without a branch (best_bin_plane skips such axes)."""
+              bin_index: Any = port_bins) -> tuple[np.ndarray, ...]:
+    """(3, nb) counts, (3, nb, 3) boxes (lo, hi) and (3, nb, 3) centroid boxes (lo, hi) of
+    the primitives in each bin; on an axis of zero centroid extent (bin scale 0) every
+    primitive lands in bin 0, as in accumulate_level_bins, which updates all axes without a
+    branch (level_best_plane skips such axes)."""
     cen = centroid32(lo, hi)
     counts = np.zeros((3, nb), dtype=np.int64)
-    bin_lo = np.full((3, nb, 3), np.inf, dtype=F32)
-    bin_hi = np.full((3, nb, 3), -np.inf, dtype=F32)
+    boxes = [np.full((3, nb, 3), v, dtype=F32) for v in (np.inf, -np.inf, np.inf, -np.inf)]
     for axis in range(3):
         if c_hi[axis] > c_lo[axis]:
             b = bin_index(cen[:, axis], c_lo[axis], c_hi[axis], nb)
         else:
             b = np.zeros(cen.shape[0], dtype=np.int64)
         np.add.at(counts[axis], b, 1)
-        np.minimum.at(bin_lo[axis], b, lo)
-        np.maximum.at(bin_hi[axis], b, hi)
-    return counts, bin_lo, bin_hi
+        np.minimum.at(boxes[0][axis], b, lo)
+        np.maximum.at(boxes[1][axis], b, hi)
+        np.minimum.at(boxes[2][axis], b, cen)
+        np.maximum.at(boxes[3][axis], b, cen)
+    return (counts, *boxes)
 
 
-def chunk_bin_slot(counts: np.ndarray, bin_lo: np.ndarray, bin_hi: np.ndarray, bins: int
-                   ) -> np.ndarray:
-    """One bin slot in chunk_bins layout, (3·BINS·2, 4): records beyond nb stay zero."""
+def run_slot(counts: np.ndarray, blo: np.ndarray, bhi: np.ndarray, clo: np.ndarray,
+             chi: np.ndarray, bins: int) -> np.ndarray:
+    """One bin slot in run_bins layout, (3·BINS, 16); records beyond nb stay zero."""
     nb = counts.shape[1]
-    rec = np.zeros((3, bins, 2, 4), dtype=F32)
-    rec[:, :nb, 0, :3], rec[:, :nb, 1, :3] = bin_lo, bin_hi
-    rec[:, :nb, 0, 3] = counts.astype(I32).view(F32)
-    return rec.reshape(-1, 4)
+    rec = np.zeros((3, bins, 16), dtype=F32)
+    rec[:, :nb, 0:3], rec[:, :nb, 4:7] = blo, -bhi
+    rec[:, :nb, 8:11], rec[:, :nb, 12:15] = clo, -chi
+    rec[:, :nb, 3] = counts.astype(I32).view(F32)
+    return rec.reshape(-1, 16)
+
+
+def slot_parts(rec: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(counts, box lo, box hi, centroid lo, centroid hi) of (..., 16) records."""
+    return (rec[..., 3].view(I32), rec[..., 0:3], -rec[..., 4:7], rec[..., 8:11],
+            -rec[..., 12:15])
 
 
 @pytest.mark.parametrize(("bins", "adaptive"), [(2, False), (16, False), (64, True),
                                                 (256, True)])
 def test_bin_chunks_matches_twin_histogram(dev: Dev, bins: int, adaptive: bool) -> None:
-    """Two multi-chunk nodes and a chunk without a bin slot (w = -1, must be skipped).
-    Node B is flat (zero centroid extent on z: that axis stays empty). Counts and boxes
-    match the float32 bin formula bit for bit, and twin.bin_indices up to boundary
-    rounding. The maximal centroid lies on
-    the upper bound and lands in the last bin. With adaptive bins and BINS = 256, these
-    nodes get bins_for(n) < 256 bins."""
+    """Two multi-chunk nodes and a chunk without a fresh slot (w = -1: binned by a
+    partition, must be skipped). Node B is flat (zero centroid extent on z: that axis keeps
+    everything in bin 0). Counts, boxes and centroid boxes match the float32 bin formula
+    bit for bit, and twin.bin_indices up to boundary rounding; runs gets each slot's count.
+    The maximal centroid lies on the upper bound and lands in the last bin. With adaptive
+    bins and BINS = 256, these nodes get bins_for(n) < 256 bins."""
     a = dyadic_soup(CHUNK + 300, seed=1)
     b = dyadic_soup(2 * CHUNK + 10, seed=2, flat_z=True)
     lo_a, hi_a = prim_boxes(a)
@@ -322,39 +333,42 @@ def test_bin_chunks_matches_twin_histogram(dev: Dev, bins: int, adaptive: bool) 
                    [1, na, na + CHUNK, 2], [1, na + CHUNK, na + 2 * CHUNK, -1],
                    [1, na + 2 * CHUNK, na + nb_, 3]])
     n_slots = 4
-    out_host = np.full(((n_slots + 1) * 6 * bins, 4), SENTINEL_FLOAT, dtype=F32)
+    out_host = np.full(((n_slots + 1) * 3 * bins, 16), SENTINEL_FLOAT, dtype=F32)
     out = dev.buf(out_host)
+    runs = dev.buf(np.full(n_slots + 1, SENTINEL_INT, I32))
     dev.call(bins, "bin_chunks", len(chunks), chunks=dev.buf(chunks),
              node_count=dev.buf(node_count), adaptive=I32(adaptive),
              node_clo=dev.buf(float4(node_clo)), node_chi=dev.buf(float4(node_chi)),
-             pos_lo=dev.buf(float4(lo)), pos_hi=dev.buf(float4(hi)), chunk_bins=out,
+             pos_lo=dev.buf(float4(lo)), pos_hi=dev.buf(float4(hi)), run_bins=out, runs=runs,
              n_chunks=I32(len(chunks)))
-    got = dev.read(out, out_host).reshape(n_slots + 1, 3, bins, 2, 4)
+    got = dev.read(out, out_host).reshape(n_slots + 1, 3, bins, 16)
+    got_runs = dev.read(runs, np.zeros(n_slots + 1, I32))
     for node, begin, end, slot in chunks.tolist():
         if slot < 0:
             continue
+        assert got_runs[slot] == end - begin
         nb = bins_for(int(node_count[node]), bins, adaptive)
         assert nb == bins or adaptive
         s = slice(begin, end)
-        counts, blo, bhi = histogram(lo[s], hi[s], node_clo[node], node_chi[node], nb)
+        want = histogram(lo[s], hi[s], node_clo[node], node_chi[node], nb)
         # The twin's float64 bins may differ by rounding at bin boundaries only.
         twin = histogram(lo[s], hi[s], node_clo[node], node_chi[node], nb, twin_bins)
-        assert np.abs(twin[0] - counts).sum() <= 2e-2 * counts.sum()
-        rec = got[slot, :, :nb]
-        assert np.array_equal(rec[:, :, 0, 3].view(I32), counts), (node, slot)
-        assert np.array_equal(rec[:, :, 0, :3], blo), (node, slot)
-        assert np.array_equal(rec[:, :, 1, :3], bhi), (node, slot)
+        assert np.abs(twin[0] - want[0]).sum() <= 2e-2 * want[0].sum()
+        for got_part, want_part in zip(slot_parts(got[slot, :, :nb]), want, strict=True):
+            assert np.array_equal(got_part, want_part), (node, slot)
         # The chunk holding the node's maximal centroid has it in the last bin.
         for axis in range(3 if node == 0 else 2):
             if np.any(cen[s, axis] == node_chi[node, axis]):
-                assert counts[axis, -1] > 0
+                assert want[0][axis, -1] > 0
     assert np.all(got[n_slots] == SENTINEL_FLOAT), "bin_chunks wrote to an unused slot"
+    assert got_runs[n_slots] == SENTINEL_INT
+    counts = slot_parts(got)[0]
     nb_b = bins_for(nb_, bins, adaptive)
     # node B, z (no extent): everything in bin 0
-    assert got[2, 2, 0, 0, 3].view(I32) == CHUNK
-    assert np.all(got[2, 2, 1:nb_b, 0, 3].view(I32) == 0)
+    assert counts[2, 2, 0] == CHUNK
+    assert np.all(counts[2, 2, 1:nb_b] == 0)
     nb_a = bins_for(na, bins, adaptive)
-    assert np.all(got[0, :, :nb_a, 0, 3].view(I32).sum(axis=1) == CHUNK)  # once per axis
+    assert np.all(counts[0, :, :nb_a].sum(axis=1) == CHUNK)  # once per axis
 
 
 def test_bin_position_port_agrees_with_twin_bins_except_at_boundaries() -> None:
@@ -407,24 +421,64 @@ class Level:
     def ids(self, k: int) -> slice:
         return slice(int(self.first[k]), int(self.first[k] + self.count[k]))
 
-    def chunks(self, nodes: list[int], slotted: list[int]
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Chunk rows of CHUNK positions for ``nodes`` (as plan_level makes them), with bin
-        slots for the chunks of the multi-chunk nodes among ``slotted`` (binned nodes);
-        per-node chunk ranges."""
+    def runs(self, nodes: list[int], binned: list[int], bins: int, adaptive: bool
+             ) -> Runs:
+        """Chunks of CHUNK positions for ``nodes`` (as plan_binned_level makes them), and
+        for those among ``binned`` their runs: one slot per chunk, except the first chunk of
+        a multi-chunk node, which holds three runs (a third, an empty one whose slot is left
+        garbage, the rest) as a chunk grouped from a parent's runs does. Slots go by 2 (a
+        parent chunk writes two), the odd ones unused; run_bins from the numpy histogram
+        in each node's bin frame."""
         rows: list[list[int]] = []
+        chunk_runs: list[list[int]] = []
+        spans: list[tuple[int, int, int]] = []  # (node, begin, end) per run, slot = 2 * index
         begin, end = np.zeros(len(self.count), I32), np.zeros(len(self.count), I32)
-        slots = 0
         for k in range(len(self.count)):
             begin[k] = len(rows)
             if k in nodes:
                 n, f = int(self.count[k]), int(self.first[k])
-                multi = k in slotted and n > CHUNK
                 for b in range(0, n, CHUNK):
-                    rows.append([k, f + b, f + min(b + CHUNK, n), slots if multi else -1])
-                    slots += multi
+                    lo, hi = f + b, f + min(b + CHUNK, n)
+                    rows.append([k, lo, hi, -1])
+                    if k not in binned:
+                        chunk_runs.append([-1, 1])
+                        continue
+                    cuts = [lo, lo + (hi - lo) // 3, lo + (hi - lo) // 3, hi] \
+                        if b == 0 and n > CHUNK else [lo, hi]
+                    first_slot = 2 * len(spans)
+                    spans += [(k, x, y) for x, y in itertools.pairwise(cuts)]
+                    chunk_runs.append([first_slot, 2 * len(spans)])
             end[k] = len(rows)
-        return ints(rows).reshape(-1, 4), begin, end
+        n_slots = 2 * len(spans) + 2
+        runs = np.full(n_slots, 1 << 20, I32)  # odd slots: absurd counts, never read
+        run_bins = np.full((n_slots * 3 * bins, 16), SENTINEL_FLOAT, F32)
+        for j, (k, x, y) in enumerate(spans):
+            runs[2 * j] = y - x
+            if y > x:
+                nb = bins_for(int(self.count[k]), bins, adaptive)
+                hist = histogram(self.lo[x:y], self.hi[x:y], self.node_clo[k],
+                                 self.node_chi[k], nb)
+                run_bins[2 * j * 3 * bins:(2 * j + 1) * 3 * bins] = run_slot(*hist, bins)
+        return Runs(ints(rows).reshape(-1, 4), ints(chunk_runs).reshape(-1, 2), runs, run_bins,
+                    begin, end, len(spans))
+
+
+@dataclass
+class Runs:
+    """A level's chunks with the runs and bins of its binned nodes (Level.runs)."""
+
+    chunks: np.ndarray
+    chunk_runs: np.ndarray
+    runs: np.ndarray
+    run_bins: np.ndarray
+    c_begin: np.ndarray
+    c_end: np.ndarray
+    n_runs: int
+
+    def buffers(self, dev: Dev) -> dict[str, Any]:
+        return {"chunks": dev.buf(self.chunks), "chunk_runs": dev.buf(self.chunk_runs),
+                "runs": dev.buf(self.runs), "run_bins": dev.buf(self.run_bins),
+                "node_chunk_begin": dev.buf(self.c_begin), "node_chunk_end": dev.buf(self.c_end)}
 
 
 def twin_decision(lev: Level, k: int, nb: int, scale: float, options: BuildOptions
@@ -466,8 +520,9 @@ def overlapping(n: int) -> np.ndarray:
 @pytest.mark.parametrize(("bins", "adaptive"), [(4, False), (16, False), (16, True),
                                                 (64, True)])
 def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> None:
-    """A level of one-chunk nodes (binned by evaluate_splits itself) and a multi-chunk node
-    (merged from chunk_bins, prepared here from a numpy histogram), against
+    """A level of one-chunk nodes and a multi-chunk node whose first chunk holds three runs
+    (one empty, with garbage bins), merged from run_bins prepared here from numpy
+    histograms, against
     twin.best_binned_split with bins_for(n) bins: the same axis and plane, or (a float32
     near-tie) a plane whose float64 metric equals the twin's within 1e-6; the same leaf
     decision unless the leaf test is a near-tie. Leaf- and small-mode nodes in the range
@@ -488,32 +543,24 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
     modes = np.full(n_nodes, MODE_BIN, I32)
     modes[8], modes[10] = MODE_LEAF, MODE_SMALL
     binned = [k for k in range(n_nodes) if modes[k] == MODE_BIN]
-    chunks, c_begin, c_end = lev.chunks(binned, slotted=binned)
+    layout = lev.runs(binned, binned, bins, adaptive)
+    assert layout.n_runs == len(layout.chunks) + 2  # the multi-chunk node's first has 3
     scale = area_scale(lev.lo.min(0).astype(np.float64), lev.hi.max(0).astype(np.float64))
-    n_slots = int(chunks[:, 3].max()) + 1
-    assert n_slots == 3
-    chunk_bins = np.zeros((n_slots * 6 * bins, 4), dtype=F32)
-    for node, begin, end, slot in chunks.tolist():
-        if slot >= 0:
-            nb = bins_for(int(lev.count[node]), bins, adaptive)
-            hist = histogram(lev.lo[begin:end], lev.hi[begin:end], lev.node_clo[node],
-                             lev.node_chi[node], nb)
-            chunk_bins[slot * 6 * bins:(slot + 1) * 6 * bins] = chunk_bin_slot(*hist, bins)
-    level = ints([0, n_nodes, len(chunks), 0, n_nodes, 0, 0, 0])
+    level = ints([0, n_nodes, len(layout.chunks), 0, n_nodes, 0, 0, 0])
     mode_buf = dev.buf(modes)
     axis_buf = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
     plane_buf = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
     n_left_buf = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
+    split_cen_host = np.full((4 * len(layout.chunks), 4), SENTINEL_FLOAT, F32)
+    split_cen = dev.buf(split_cen_host)
     dev.call(bins, "evaluate_splits", n_nodes, level=dev.buf(level), area_scale=F32(scale),
              c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
              max_leaf=I32(options.max_leaf_size), adaptive=I32(adaptive), node_mode=mode_buf,
-             node_axis=axis_buf, node_plane=plane_buf, node_chunk_begin=dev.buf(c_begin),
-             node_chunk_end=dev.buf(c_end), node_first=dev.buf(lev.first),
-             node_count=dev.buf(lev.count), node_lo=dev.buf(float4(lev.node_lo)),
-             node_hi=dev.buf(float4(lev.node_hi)), node_clo=dev.buf(float4(lev.node_clo)),
-             node_chi=dev.buf(float4(lev.node_chi)), pos_lo=dev.buf(float4(lev.lo)),
-             pos_hi=dev.buf(float4(lev.hi)), chunks=dev.buf(chunks),
-             chunk_bins=dev.buf(chunk_bins), node_n_left=n_left_buf)
+             node_axis=axis_buf, node_plane=plane_buf, node_count=dev.buf(lev.count),
+             node_lo=dev.buf(float4(lev.node_lo)), node_hi=dev.buf(float4(lev.node_hi)),
+             node_clo=dev.buf(float4(lev.node_clo)), node_chi=dev.buf(float4(lev.node_chi)),
+             node_n_left=n_left_buf, split_cen=split_cen, **layout.buffers(dev))
+    got_cen = dev.read(split_cen, split_cen_host).reshape(-1, 4, 4)[:, :, :3]
     got_mode = dev.read(mode_buf, modes)
     got_axis = dev.read(axis_buf, modes)
     got_plane = dev.read(plane_buf, modes)
@@ -534,9 +581,15 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
         a = int(got_axis[k])
         cen = centroid32(lev.lo[s], lev.hi[s])[:, a]
         mine = port_bins(cen, lev.node_clo[k, a], lev.node_chi[k, a], nb) <= got_plane[k]
-        # The left count of the chosen plane (the partition of a one-chunk node uses it).
-        assert got_n_left[k] == mine.sum(), k
+        # For a bin split: the left count of the chosen plane (the partition of a one-chunk
+        # node uses it), and the children's centroid boxes at the node's first chunk.
         assert 0 < mine.sum() < len(mine)
+        if got_mode[k] == MODE_SPLIT_BIN:
+            assert got_n_left[k] == mine.sum(), k
+            all_cen = centroid32(lev.lo[s], lev.hi[s])
+            want = [all_cen[mine].min(0), all_cen[mine].max(0), all_cen[~mine].min(0),
+                    all_cen[~mine].max(0)]
+            assert np.array_equal(got_cen[layout.c_begin[k]], np.stack(want)), k
         if (got_axis[k], got_plane[k]) != (axis, plane):
             assert relative(partition_metric(lev.lo[s], lev.hi[s], mine, scale), metric) < 1e-6, \
                 (k, (got_axis[k], got_plane[k]), (axis, plane))
@@ -557,13 +610,22 @@ class PartitionCase:
     axis: np.ndarray
     plane: np.ndarray
     node_left: np.ndarray  # over level nodes + their children
-    chunks: np.ndarray
-    c_begin: np.ndarray
-    c_end: np.ndarray
+    layout: Runs  # chunks, and the bin splits' runs
     idx: np.ndarray
-    chunk_bins: np.ndarray  # bin_chunks' output for the slotted chunks
     bins: int = BINS_PARTITION
     adaptive: bool = True
+
+    @property
+    def chunks(self) -> np.ndarray:
+        return self.layout.chunks
+
+    @property
+    def c_begin(self) -> np.ndarray:
+        return self.layout.c_begin
+
+    @property
+    def c_end(self) -> np.ndarray:
+        return self.layout.c_end
 
     @property
     def n_level(self) -> int:
@@ -597,7 +659,7 @@ class PartitionCase:
 @pytest.fixture(scope="module")
 def partition_case() -> PartitionCase:
     """Level nodes: a leaf, a one-chunk bin split, a 3-chunk index split (n/2 crosses a
-    chunk border), a leaf, a 3-chunk bin split on z (left counts from its chunk bins), a
+    chunk border), a leaf, a 3-chunk bin split on z (left counts from its runs' bins), a
     small node, and a bin split with bins_for(64) = 8 adaptive bins whose plane takes all
     but the last bin. Positions hold a shuffled idx, so indices and boxes moving together
     is visible."""
@@ -616,20 +678,9 @@ def partition_case() -> PartitionCase:
     node_left = np.full(len(groups) + 2 * len(split), -1, I32)
     for j, k in enumerate(split):
         node_left[k] = len(groups) + 2 * j
-    chunks, c_begin, c_end = lev.chunks(split, slotted=binned)
-    n_slots = int(chunks[:, 3].max()) + 1
-    assert n_slots == 3
-    chunk_bins = np.zeros((n_slots * 6 * BINS_PARTITION, 4), dtype=F32)
-    for node, begin, end, slot in chunks.tolist():
-        if slot >= 0:
-            nb = bins_for(int(lev.count[node]), BINS_PARTITION, True)
-            hist = histogram(lev.lo[begin:end], lev.hi[begin:end], lev.node_clo[node],
-                             lev.node_chi[node], nb)
-            rows = slice(slot * 6 * BINS_PARTITION, (slot + 1) * 6 * BINS_PARTITION)
-            chunk_bins[rows] = chunk_bin_slot(*hist, BINS_PARTITION)
+    layout = lev.runs(split, binned, BINS_PARTITION, True)
     idx = np.random.default_rng(9).permutation(lev.lo.shape[0]).astype(I32)
-    case = PartitionCase(lev, modes, axis, plane, node_left, chunks, c_begin, c_end, idx,
-                         chunk_bins)
+    case = PartitionCase(lev, modes, axis, plane, node_left, layout, idx)
     for k in split:  # every split separates something
         mask = case.goes_left(k)
         assert 0 < mask.sum() < len(mask), k
@@ -702,54 +753,111 @@ def split_positions(case: PartitionCase) -> np.ndarray:
     return split
 
 
+def child_centroid_boxes(case: PartitionCase) -> tuple[np.ndarray, np.ndarray]:
+    """node_clo/node_chi over level nodes and children: the children of bin splits get
+    their centroid boxes (as emit_offsets writes them), those of index splits a sentinel
+    (their boxes come later, from finish_children)."""
+    lev = case.lev
+    clo = case.padded(lev.node_clo, SENTINEL_FLOAT)
+    chi = case.padded(lev.node_chi, SENTINEL_FLOAT)
+    for k in case.splits():
+        if case.modes[k] != MODE_SPLIT_BIN:
+            continue
+        s = lev.ids(k)
+        cen = centroid32(lev.lo[s], lev.hi[s])
+        mask, child = case.goes_left(k), case.node_left[k]
+        for node, m in ((child, mask), (child + 1, ~mask)):
+            clo[node], chi[node] = cen[m].min(0), cen[m].max(0)
+    return clo, chi
+
+
 def test_emit_offsets(dev: Dev, partition_case: PartitionCase) -> None:
     """Left counts from the index (median), from evaluate_splits' node_n_left (one-chunk
-    bin split) and from the chunk bins (multi-chunk bin split); their per-node exclusive
-    scans; the child ranges."""
+    bin split) and from the runs' bins (multi-chunk bin split, one chunk of three runs);
+    their per-node exclusive scans; the child ranges; for bin splits the children's
+    centroid boxes (from split_cen) and runs (the slots 2c, 2c + 1 of the node's chunks),
+    for index splits no runs."""
     case, lev = partition_case, partition_case.lev
     want_scan, want_n_left, want_first, want_count = reference_offsets(case)
+    want_clo, want_chi = child_centroid_boxes(case)
     n_left_in = np.full(case.n_total, SENTINEL_INT, I32)
+    split_cen = np.full((len(case.chunks), 4, 4), SENTINEL_FLOAT, F32)
     for k in case.splits():  # evaluate_splits leaves each bin split's left count here
         if case.modes[k] == MODE_SPLIT_BIN:
             n_left_in[k] = want_n_left[k]
+            child = case.node_left[k]
+            split_cen[case.c_begin[k], :, :3] = [want_clo[child], want_chi[child],
+                                                 want_clo[child + 1], want_chi[child + 1]]
     n_left = dev.buf(n_left_in)
     first = dev.buf(case.padded(lev.first, SENTINEL_INT))
     count = dev.buf(case.padded(lev.count, SENTINEL_INT))
+    clo = dev.buf(case.padded(float4(lev.node_clo), SENTINEL_FLOAT))
+    chi = dev.buf(case.padded(float4(lev.node_chi), SENTINEL_FLOAT))
     chunk_left = dev.buf(np.full(len(case.chunks), SENTINEL_INT, I32))
+    buffers = case.layout.buffers(dev)
+    buffers["node_chunk_begin"] = c_begin = dev.buf(case.padded(case.c_begin, SENTINEL_INT))
+    buffers["node_chunk_end"] = c_end = dev.buf(case.padded(case.c_end, SENTINEL_INT))
     level = ints([0, case.n_level, len(case.chunks), 0, case.n_total, 0, 0, 0])
     dev.call(case.bins, "emit_offsets", case.n_level, level=dev.buf(level),
              node_mode=dev.buf(case.modes), node_axis=dev.buf(case.axis),
              node_plane=dev.buf(case.plane), node_left=dev.buf(case.node_left),
-             node_chunk_begin=dev.buf(case.c_begin), node_chunk_end=dev.buf(case.c_end),
-             chunks=dev.buf(case.chunks), chunk_bins=dev.buf(case.chunk_bins),
-             node_first=first, node_count=count, node_n_left=n_left, chunk_left=chunk_left)
+             split_cen=dev.buf(split_cen.reshape(-1, 4)), node_first=first, node_count=count,
+             node_n_left=n_left, node_clo=clo, node_chi=chi, chunk_left=chunk_left, **buffers)
     assert np.array_equal(dev.read(chunk_left, want_scan), want_scan)
     assert np.array_equal(dev.read(n_left, want_n_left), want_n_left)
     assert np.array_equal(dev.read(first, want_first), want_first)
     assert np.array_equal(dev.read(count, want_count), want_count)
     assert want_n_left[2] == lev.count[2] // 2  # the index split
+    got_clo = dev.read(clo, np.zeros((case.n_total, 4), F32))[:, :3]
+    got_chi = dev.read(chi, np.zeros((case.n_total, 4), F32))[:, :3]
+    got_begin, got_end = dev.read(c_begin, want_first), dev.read(c_end, want_first)
+    for k in case.splits():
+        child = case.node_left[k]
+        if case.modes[k] == MODE_SPLIT_BIN:
+            for side in (0, 1):
+                node = child + side
+                assert np.array_equal(got_clo[node], want_clo[node])
+                assert np.array_equal(got_chi[node], want_chi[node])
+                assert got_begin[node] == 2 * case.c_begin[k] + side
+                assert got_end[node] == 2 * case.c_end[k] + side
+        else:
+            assert got_begin[child] == got_begin[child + 1] == -1
+            assert np.all(got_clo[child:child + 2] == SENTINEL_FLOAT)
+
+
+#: partition_scatter's plan rule for the children: depth 3 + 1, deferred at <= 100.
+SCATTER_DEPTH, SCATTER_THRESHOLD, SCATTER_MAX_LEAF = 3, 100, 8
 
 
 def test_partition_scatter(dev: Dev, partition_case: PartitionCase) -> None:
-    """The stable partition into the tmp arrays (indices and boxes), and each chunk's side
-    boxes; nothing written outside splitting nodes."""
+    """The stable partition into the tmp arrays (indices and boxes), each chunk's side
+    boxes, and each chunk's runs: both sides' counts, and for the children the next level
+    bins (bin splits' children above the threshold) the bins of the side, in the child's
+    frame; nothing written outside splitting nodes, no bins for other children."""
     case, lev = partition_case, partition_case.lev
-    n_chunks, n_tri = len(case.chunks), lev.lo.shape[0]
+    n_chunks, n_tri, bins = len(case.chunks), lev.lo.shape[0], case.bins
     scan, n_left, first, count = reference_offsets(case)
+    clo, chi = child_centroid_boxes(case)
     idx_tmp = dev.buf(np.full(n_tri, SENTINEL_INT, I32))
     tmp_lo = dev.buf(np.full((n_tri, 4), SENTINEL_FLOAT, F32))
     tmp_hi = dev.buf(np.full((n_tri, 4), SENTINEL_FLOAT, F32))
     boxes_host = np.full((8 * n_chunks, 4), SENTINEL_FLOAT, F32)
     boxes = dev.buf(boxes_host)
-    dev.call(case.bins, "partition_scatter", n_chunks, chunks=dev.buf(case.chunks),
-             n_chunks=I32(n_chunks), adaptive=I32(case.adaptive), node_mode=dev.buf(case.modes),
-             node_axis=dev.buf(case.axis), node_plane=dev.buf(case.plane),
-             node_first=dev.buf(first), node_left=dev.buf(case.node_left),
-             node_count=dev.buf(count), node_n_left=dev.buf(n_left),
-             node_clo=dev.buf(float4(lev.node_clo)), node_chi=dev.buf(float4(lev.node_chi)),
-             idx=dev.buf(case.idx), pos_lo=dev.buf(float4(lev.lo)),
-             pos_hi=dev.buf(float4(lev.hi)), chunk_left=dev.buf(scan), idx_tmp=idx_tmp,
-             tmp_lo=tmp_lo, tmp_hi=tmp_hi, chunk_boxes=boxes)
+    runs_host = np.full(2 * n_chunks, SENTINEL_INT, I32)
+    runs = dev.buf(runs_host)
+    bins_host = np.full((2 * n_chunks * 3 * bins, 16), SENTINEL_FLOAT, F32)
+    run_bins = dev.buf(bins_host)
+    dev.call(bins, "partition_scatter", n_chunks, chunks=dev.buf(case.chunks),
+             n_chunks=I32(n_chunks), adaptive=I32(case.adaptive), depth=I32(SCATTER_DEPTH),
+             subtree_threshold=I32(SCATTER_THRESHOLD), max_leaf=I32(SCATTER_MAX_LEAF),
+             node_mode=dev.buf(case.modes), node_axis=dev.buf(case.axis),
+             node_plane=dev.buf(case.plane), node_first=dev.buf(first),
+             node_left=dev.buf(case.node_left), node_count=dev.buf(count),
+             node_n_left=dev.buf(n_left), node_clo=dev.buf(float4(clo)),
+             node_chi=dev.buf(float4(chi)), idx=dev.buf(case.idx),
+             pos_lo=dev.buf(float4(lev.lo)), pos_hi=dev.buf(float4(lev.hi)),
+             chunk_left=dev.buf(scan), idx_tmp=idx_tmp, tmp_lo=tmp_lo, tmp_hi=tmp_hi,
+             chunk_boxes=boxes, runs=runs, run_bins=run_bins)
     want_idx, want_lo, want_hi = stable_partition(case)
     got_idx = dev.read(idx_tmp, case.idx)
     got_lo = dev.read(tmp_lo, np.zeros((n_tri, 4), F32))
@@ -762,6 +870,31 @@ def test_partition_scatter(dev: Dev, partition_case: PartitionCase) -> None:
     assert np.all(got_lo[~split] == SENTINEL_FLOAT)
     got_boxes = dev.read(boxes, boxes_host).reshape(n_chunks, 8, 4)[:, :, :3]
     assert np.array_equal(got_boxes, reference_boxes(case))
+    got_runs = dev.read(runs, runs_host)
+    got_bins = dev.read(run_bins, bins_host).reshape(2 * n_chunks, 3, bins, 16)
+    binned_runs = 0
+    for c, ((node, begin, end, _), mask) in enumerate(zip(case.chunks.tolist(),
+                                                          chunk_masks(case), strict=True)):
+        if case.node_left[node] < 0:
+            assert got_runs[2 * c] == got_runs[2 * c + 1] == SENTINEL_INT
+            continue
+        for side, m in enumerate((mask, ~mask)):
+            slot, child = 2 * c + side, case.node_left[node] + side
+            assert got_runs[slot] == m.sum(), (c, side)
+            n_child = int(count[child])
+            binned = (case.modes[node] == MODE_SPLIT_BIN and n_child > SCATTER_THRESHOLD
+                      and np.any(chi[child] > clo[child]))
+            if not binned or not m.any():
+                assert np.all(got_bins[slot] == SENTINEL_FLOAT), (c, side)
+                continue
+            binned_runs += 1
+            nb = bins_for(n_child, bins, case.adaptive)
+            s = slice(begin, end)
+            want = histogram(lev.lo[s][m], lev.hi[s][m], clo[child], chi[child], nb)
+            for got_part, want_part in zip(slot_parts(got_bins[slot, :, :nb]), want,
+                                           strict=True):
+                assert np.array_equal(got_part, want_part), (c, side)
+    assert binned_runs >= 4  # both children of node 4 over its chunks, and node 1's right
 
 
 def test_finish_children(dev: Dev, partition_case: PartitionCase) -> None:
@@ -833,7 +966,7 @@ def test_gather_index() -> None:
 @pytest.mark.parametrize("depth", [3, SAH_DEPTH_LIMIT])
 def test_plan_level_and_allocate_children(dev: Dev, depth: int) -> None:
     """plan_level's rules (one primitive: leaf; <= threshold: small; no centroid extent or
-    too deep: leaf or index split by max_leaf; else bin), its chunk rows and bin slots,
+    too deep: leaf or index split by max_leaf; else bin), its chunk rows (no bin slots),
     the small list (appended after the 5 already there) and the level record;
     allocate_children numbers the children of splitting nodes in level order after the
     level's end."""
@@ -877,15 +1010,11 @@ def test_plan_level_and_allocate_children(dev: Dev, depth: int) -> None:
             m = MODE_BIN
         want_mode.append(m)
     want_chunks: list[list[int]] = []
-    slot = 0
     for k, m in enumerate(want_mode):
         if m in (MODE_BIN, MODE_MEDIAN):
             n, f = int(counts[k]), int(first[begin + k])
-            multi = m == MODE_BIN and n > CHUNK
             for b in range(0, n, CHUNK):
-                want_chunks.append([begin + k, f + b, f + min(b + CHUNK, n),
-                                    slot if multi else -1])
-                slot += multi
+                want_chunks.append([begin + k, f + b, f + min(b + CHUNK, n), -1])
     got_level = dev.read(level, np.zeros(8, I32))
     assert got_level[:4].tolist() == [begin, begin + n_level, len(want_chunks),
                                       5 + len(want_small)]
@@ -920,6 +1049,82 @@ def test_plan_level_and_allocate_children(dev: Dev, depth: int) -> None:
             assert got_left[k] == -1
     assert next_child > begin + n_level + 2  # several splitting nodes
     assert dev.read(level, np.zeros(8, I32))[4] == next_child
+
+
+@pytest.mark.parametrize("first_level", [0, 1])
+def test_plan_binned_level_groups_runs(dev: Dev, first_level: int) -> None:
+    """plan_binned_level: a binned node with runs gets chunks of consecutive runs up to
+    CHUNK primitives (a run never split, empty runs carried along) named by chunk_runs; a
+    binned node without runs (node_chunk_begin -1, or every node on the first level) gets
+    CHUNK chunks with fresh slots from 2 * the previous level's chunk count (level[6]
+    counts them); an index split plain chunks; leaves and small nodes none."""
+    threshold, max_leaf, prev_chunks = 100, 4, 7
+    run_counts = [600, 500, 0, 300, 1024, 10]
+    counts = ints([sum(run_counts), 2 * CHUNK + 5, 1, 50, 3000])
+    flat = [False, False, False, False, True]
+    n_level, begin = len(counts), 3
+    n_nodes = begin + 3 * n_level
+    first = np.zeros(n_nodes, I32)
+    count = np.zeros(n_nodes, I32)
+    count[begin:begin + n_level] = counts
+    first[begin:begin + n_level] = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    clo, chi = np.zeros((n_nodes, 4), F32), np.zeros((n_nodes, 4), F32)
+    chi[begin:begin + n_level, 0] = np.where(flat, 0.0, 1.0)
+    run_first = 4  # node begin's runs: slots 4, 6, ..., 14 (a parent's left children)
+    runs = np.full(32, 1 << 20, I32)
+    runs[run_first:run_first + 2 * len(run_counts):2] = run_counts
+    node_begin = np.full(n_nodes, -1, I32)
+    node_end = np.full(n_nodes, SENTINEL_INT, I32)
+    node_begin[begin], node_end[begin] = run_first, run_first + 2 * len(run_counts)
+    c_begin, c_end = dev.buf(node_begin), dev.buf(node_end)
+    level = dev.buf(ints([0, begin, prev_chunks, 5, begin + n_level, 0, SENTINEL_INT, 0]))
+    chunks = dev.buf(np.full((64, 4), SENTINEL_INT, I32))
+    chunk_runs = dev.buf(np.full((64, 2), SENTINEL_INT, I32))
+    small_nodes, small_depth = (dev.buf(np.full(16, SENTINEL_INT, I32)) for _ in range(2))
+    mode = dev.buf(np.full(n_nodes, SENTINEL_INT, I32))
+    dev.call(16, "plan_binned_level", 1, level=level, depth=I32(2), odd=I32(0),
+             subtree_threshold=I32(threshold), max_leaf=I32(max_leaf),
+             first_level=I32(first_level), node_first=dev.buf(first),
+             node_count=dev.buf(count), node_clo=dev.buf(clo), node_chi=dev.buf(chi),
+             node_mode=mode, node_chunk_begin=c_begin, node_chunk_end=c_end, chunks=chunks,
+             chunk_runs=chunk_runs, runs=dev.buf(runs), small_nodes=small_nodes,
+             small_depth=small_depth, node_odd=dev.buf(np.zeros(n_nodes, np.uint8)))
+    fresh = 2 * prev_chunks
+    want_rows: list[list[int]] = []
+    want_runs: list[list[int]] = []
+
+    def plain(node: int, slotted: bool) -> None:
+        nonlocal fresh
+        n, f = int(count[node]), int(first[node])
+        for b in range(0, n, CHUNK):
+            slot = fresh if slotted else -1
+            fresh += slotted
+            want_rows.append([node, f + b, f + min(b + CHUNK, n), slot])
+            want_runs.append([slot, slot + 2])
+
+    if first_level:
+        plain(begin, True)
+    else:  # groups: [600] [500, 0, 300] [1024] [10]
+        at = 0
+        for size, (r0, r1) in zip((600, 800, 1024, 10), ((0, 1), (1, 4), (4, 5), (5, 6)),
+                                  strict=True):
+            want_rows.append([begin, at, at + size, -1])
+            want_runs.append([run_first + 2 * r0, run_first + 2 * r1])
+            at += size
+    plain(begin + 1, True)
+    plain(begin + 4, False)  # flat: an index split
+    got_level = dev.read(level, np.zeros(8, I32))
+    assert got_level[:4].tolist() == [begin, begin + n_level, len(want_rows), 6]
+    assert got_level[6] == fresh - 2 * prev_chunks
+    got_mode = dev.read(mode, np.zeros(n_nodes, I32))[begin:begin + n_level]
+    assert got_mode.tolist() == [MODE_BIN, MODE_BIN, MODE_LEAF, MODE_SMALL, MODE_MEDIAN]
+    got_rows = dev.read(chunks, np.zeros((64, 4), I32))[:len(want_rows)]
+    assert got_rows.tolist() == want_rows
+    assert dev.read(chunk_runs, np.zeros((64, 2), I32))[:len(want_rows)].tolist() == want_runs
+    assert max(r[2] - r[1] for r in want_rows) <= CHUNK
+    got_begin, got_end = dev.read(c_begin, first), dev.read(c_end, first)
+    rows = [sum(1 for r in want_rows if r[0] == begin + k) for k in range(n_level)]
+    assert (got_end - got_begin)[begin:begin + n_level].tolist() == rows
 
 
 # -- subtree.cl ---------------------------------------------------------------------------

@@ -268,7 +268,7 @@ class DeviceBuild:
 
         Nodes of at most ``defer_threshold`` primitives (default: the method's subtree
         threshold) are deferred; ``depth_offset`` is the depth of the roots."""
-        kern, queue, options = self.kern, self.queue, self.options
+        queue, options = self.queue, self.options
         self.method = method
         threshold = _I32(method.subtree_threshold if defer_threshold is None
                          else defer_threshold)
@@ -286,16 +286,9 @@ class DeviceBuild:
                 self.chunks = self.buffer(16 * self.chunk_capacity)
                 method.grow(self.chunk_capacity)
             odd = (depth - depth_offset) & 1  # levels alternate between two position buffers
-            # plan_level: leaf, deferred small subtree, index split or binned split, and
-            # the level's chunks.
-            kern.plan_level(queue, 1, level=self.level, depth=depth, odd=odd,
-                            subtree_threshold=threshold, max_leaf=max_leaf,
-                            node_first=self.node_first, node_count=self.node_count,
-                            node_clo=self.node_clo, node_chi=self.node_chi,
-                            node_mode=self.node_mode, node_chunk_begin=self.node_chunk_begin,
-                            node_chunk_end=self.node_chunk_end, chunks=self.chunks,
-                            small_nodes=self.small_nodes, small_depth=self.small_depth,
-                            node_odd=self.node_odd)
+            # The plan: leaf, deferred small subtree, index split or binned split, and the
+            # level's chunks.
+            method.plan(depth, odd, threshold, max_leaf, first_level=depth == depth_offset)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             begin, end = int(self.level_host[0]), int(self.level_host[1])
             n_chunks = int(self.level_host[2])
@@ -305,8 +298,9 @@ class DeviceBuild:
             if depth >= MAX_DEPTH:  # cannot happen: index splits end every branch before this
                 raise DeviceError("tree depth limit exceeded", device=self.device.name)
             method.split_level(end - begin, n_chunks, odd)
-            # Next level: two children per splitting node, each at most its parent's chunks + 1.
-            max_next_chunks = self.n_bound_chunks + 2 * n_chunks + 1
+            # Next level: two children per splitting node; a node of n primitives gets at most
+            # 2 ceil(n / CHUNK) - 1 chunks (plan_binned_level).
+            max_next_chunks = 2 * self.n_bound_chunks + 2 * n_chunks + 1
             depth += 1
             level_seconds.append(time.perf_counter() - t_level)
         self.phases["levels"] = level_seconds
@@ -489,9 +483,24 @@ class LevelMethod:
     """How the nodes of one planned level are split (binned or sweep)."""
 
     subtree_threshold = 0
+    b: DeviceBuild
 
     def grow(self, chunk_capacity: int) -> None:
         """Reallocate per-chunk buffers for ``chunk_capacity`` chunks."""
+
+    def plan(self, depth: int, odd: int, threshold: np.int32, max_leaf: np.int32,
+             first_level: bool) -> None:
+        """Enqueue the plan of the next level (``kernels/plan.cl``): one chunk per CHUNK
+        primitives of every partitioned node."""
+        b = self.b
+        b.kern.plan_level(b.queue, 1, level=b.level, depth=depth, odd=odd,
+                          subtree_threshold=threshold, max_leaf=max_leaf,
+                          node_first=b.node_first, node_count=b.node_count,
+                          node_clo=b.node_clo, node_chi=b.node_chi, node_mode=b.node_mode,
+                          node_chunk_begin=b.node_chunk_begin,
+                          node_chunk_end=b.node_chunk_end, chunks=b.chunks,
+                          small_nodes=b.small_nodes, small_depth=b.small_depth,
+                          node_odd=b.node_odd)
 
     def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
         """Split the planned level; its data is in position buffer ``odd`` (0 or 1)."""
@@ -502,18 +511,54 @@ class LevelMethod:
 
 
 class BinnedLevels(LevelMethod):
-    """Binned SAH: bin counting, prefix-scan split evaluation, stable partition."""
+    """Binned SAH, one pass over the primitives per level: the partition of a level bins
+    the children it writes (per chunk and child, a "run" of bins), so the next level's split
+    evaluation and left counts read those bins instead of the primitives. Only nodes whose
+    parent could not bin them (the roots, children of index splits) are binned by a pass of
+    their own (``bin_chunks``)."""
 
     def __init__(self, build: DeviceBuild) -> None:
         self.b = build
         self.subtree_threshold = build.options.subtree_threshold
-        # Bin slots go only to chunks of multi-chunk nodes: at most 2 per CHUNK primitives.
-        slots = 2 * build.n_bound_chunks + 1
-        self.chunk_bins = build.float4s(slots * 6 * build.options.bins)
+        #: Bytes of one bin slot (BIN_RECORDS float16 records, ``kernels/bins.h``).
+        self.slot_bytes = 3 * build.options.bins * 64
+        self.slot_capacity = 0
+        self._grow_slots(2 * (build.n_bound_chunks + build.n_roots), keep=0)
+        self.prev_chunks = 0
+        self.depth = 0
+        self.threshold = self.max_leaf = _I32(0)
+
+    def _grow_slots(self, slots: int, keep: int) -> None:
+        """Room for ``slots`` bin slots; the first ``keep`` (runs in use) are copied over."""
+        b = self.b
+        old = (self.runs, self.run_bins) if self.slot_capacity else None
+        self.slot_capacity = slots
+        self.runs, self.run_bins = b.ints(slots), b.buffer(slots * self.slot_bytes)
+        if old is not None and keep:
+            cl.enqueue_copy(b.queue, self.runs, old[0], byte_count=4 * keep)
+            cl.enqueue_copy(b.queue, self.run_bins, old[1], byte_count=keep * self.slot_bytes)
 
     def grow(self, chunk_capacity: int) -> None:
-        self.chunk_left = self.b.ints(chunk_capacity)
-        self.chunk_boxes = self.b.float4s(8 * chunk_capacity)
+        b = self.b
+        self.chunk_left = b.ints(chunk_capacity)
+        self.chunk_runs = b.ints(2 * chunk_capacity)
+        self.chunk_boxes = b.float4s(8 * chunk_capacity)
+        self.split_cen = b.float4s(4 * chunk_capacity)
+
+    def plan(self, depth: int, odd: int, threshold: np.int32, max_leaf: np.int32,
+             first_level: bool) -> None:
+        b = self.b
+        self.depth, self.threshold, self.max_leaf = depth, threshold, max_leaf
+        b.kern.plan_binned_level(b.queue, 1, level=b.level, depth=depth, odd=odd,
+                                 subtree_threshold=threshold, max_leaf=max_leaf,
+                                 first_level=first_level, node_first=b.node_first,
+                                 node_count=b.node_count, node_clo=b.node_clo,
+                                 node_chi=b.node_chi, node_mode=b.node_mode,
+                                 node_chunk_begin=b.node_chunk_begin,
+                                 node_chunk_end=b.node_chunk_end, chunks=b.chunks,
+                                 chunk_runs=self.chunk_runs, runs=self.runs,
+                                 small_nodes=b.small_nodes, small_depth=b.small_depth,
+                                 node_odd=b.node_odd)
 
     def split_level(self, n_level: int, n_chunks: int, odd: int) -> None:
         b, kern, queue, o = self.b, self.b.kern, self.b.queue, self.b.options
@@ -521,50 +566,63 @@ class BinnedLevels(LevelMethod):
         # This level's data is in buffer `odd`; the scatter fills the other one for the next
         # level (no copy back).
         (idx, lo, hi), (to_idx, to_lo, to_hi) = b.position_buffers(odd)
+        n_fresh = int(b.level_host[6])
+        runs = {"runs": self.runs, "run_bins": self.run_bins}
         if n_chunks:
-            # bin_chunks: the bins of every chunk of a node spread over several chunks.
-            kern.bin_chunks(queue, n_chunks, chunks=b.chunks, node_count=b.node_count,
-                            adaptive=adaptive, node_clo=b.node_clo, node_chi=b.node_chi,
-                            pos_lo=lo, pos_hi=hi, chunk_bins=self.chunk_bins,
-                            n_chunks=n_chunks)
-            # evaluate_splits: prefix scans over the bins, arg-min, leaf decision.
+            # Slots: this level's runs (below 2 * the previous chunk count), its fresh
+            # slots after them, and the 2 per chunk its partition writes.
+            need = max(2 * self.prev_chunks + n_fresh, 2 * n_chunks)
+            if need > self.slot_capacity:
+                self._grow_slots(max(need, 2 * self.slot_capacity), keep=2 * self.prev_chunks)
+                runs = {"runs": self.runs, "run_bins": self.run_bins}
+            if n_fresh:
+                # bin_chunks: the bins of the nodes no partition binned (roots and children
+                # of index splits).
+                kern.bin_chunks(queue, n_chunks, chunks=b.chunks, node_count=b.node_count,
+                                adaptive=adaptive, node_clo=b.node_clo, node_chi=b.node_chi,
+                                pos_lo=lo, pos_hi=hi, n_chunks=n_chunks, **runs)
+            # evaluate_splits: merge each node's runs, prefix scans, arg-min, leaf decision.
             kern.evaluate_splits(queue, n_level, level=b.level, area_scale=b.scale,
                                  c_trav=o.c_trav, c_isect=o.c_isect, max_leaf=o.max_leaf_size,
                                  adaptive=adaptive, node_mode=b.node_mode,
                                  node_axis=b.node_axis, node_plane=b.node_plane,
                                  node_chunk_begin=b.node_chunk_begin,
-                                 node_chunk_end=b.node_chunk_end, node_first=b.node_first,
-                                 node_count=b.node_count, node_lo=b.node_lo, node_hi=b.node_hi,
-                                 node_clo=b.node_clo, node_chi=b.node_chi, pos_lo=lo, pos_hi=hi,
-                                 chunks=b.chunks, chunk_bins=self.chunk_bins,
-                                 node_n_left=b.node_n_left)
+                                 node_chunk_end=b.node_chunk_end, node_count=b.node_count,
+                                 node_lo=b.node_lo, node_hi=b.node_hi, node_clo=b.node_clo,
+                                 node_chi=b.node_chi, chunk_runs=self.chunk_runs,
+                                 node_n_left=b.node_n_left, split_cen=self.split_cen, **runs)
         # allocate_children: children numbered in level order.
         kern.allocate_children(queue, 1, level=b.level, node_mode=b.node_mode,
                                node_left=b.node_left)
         if n_chunks:
             # The stable partition: emit_offsets (each chunk's first left and right position,
-            # read off the bins), partition_scatter (into the other position buffer, with
-            # per-chunk child boxes), finish_children (the child records).
+            # read off the runs' bins; the children's records), partition_scatter (into the
+            # other position buffer, binning the children, with per-chunk child boxes),
+            # finish_children (the child boxes).
             kern.emit_offsets(queue, n_level, level=b.level, node_mode=b.node_mode,
                               node_axis=b.node_axis, node_plane=b.node_plane,
                               node_left=b.node_left, node_chunk_begin=b.node_chunk_begin,
                               node_chunk_end=b.node_chunk_end, chunks=b.chunks,
-                              chunk_bins=self.chunk_bins, node_first=b.node_first,
-                              node_count=b.node_count, node_n_left=b.node_n_left,
-                              chunk_left=self.chunk_left)
+                              chunk_runs=self.chunk_runs, split_cen=self.split_cen,
+                              node_first=b.node_first, node_count=b.node_count,
+                              node_n_left=b.node_n_left, node_clo=b.node_clo,
+                              node_chi=b.node_chi, chunk_left=self.chunk_left, **runs)
             kern.partition_scatter(queue, n_chunks, chunks=b.chunks, n_chunks=n_chunks,
-                                   adaptive=adaptive, node_mode=b.node_mode,
-                                   node_axis=b.node_axis, node_plane=b.node_plane,
-                                   node_first=b.node_first, node_left=b.node_left,
-                                   node_count=b.node_count, node_n_left=b.node_n_left,
-                                   node_clo=b.node_clo, node_chi=b.node_chi, idx=idx, pos_lo=lo,
-                                   pos_hi=hi, chunk_left=self.chunk_left, idx_tmp=to_idx,
-                                   tmp_lo=to_lo, tmp_hi=to_hi, chunk_boxes=self.chunk_boxes)
+                                   adaptive=adaptive, depth=self.depth,
+                                   subtree_threshold=self.threshold, max_leaf=self.max_leaf,
+                                   node_mode=b.node_mode, node_axis=b.node_axis,
+                                   node_plane=b.node_plane, node_first=b.node_first,
+                                   node_left=b.node_left, node_count=b.node_count,
+                                   node_n_left=b.node_n_left, node_clo=b.node_clo,
+                                   node_chi=b.node_chi, idx=idx, pos_lo=lo, pos_hi=hi,
+                                   chunk_left=self.chunk_left, idx_tmp=to_idx, tmp_lo=to_lo,
+                                   tmp_hi=to_hi, chunk_boxes=self.chunk_boxes, **runs)
             kern.finish_children(queue, n_level, level=b.level, node_mode=b.node_mode,
                                  node_left=b.node_left, node_chunk_begin=b.node_chunk_begin,
                                  node_chunk_end=b.node_chunk_end, node_lo=b.node_lo,
                                  node_hi=b.node_hi, node_clo=b.node_clo, node_chi=b.node_chi,
                                  chunk_boxes=self.chunk_boxes)
+        self.prev_chunks = n_chunks
 
     def finish(self, with_small: bool = False) -> None:
         """Bring the indices of leaves made at odd levels (and, ``with_small``, of deferred
