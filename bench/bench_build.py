@@ -89,9 +89,13 @@ TWIN_TOLERANCE = 1e-3  # exact sweep within 0.1% of the float64 twin
 THRESHOLD_SPEEDUP = 1.5  # default >= 1.5x faster than subtree_threshold=0 ...
 THRESHOLD_COST_TOLERANCE = 5e-3  # ... at equal cost within 0.5%
 LEVEL_FLOOR_TARGET = 3.0  # each breadth-first level within 3x of its streaming floor
-#: Bytes a level must move per primitive of the nodes it splits: the binning reads the two
-#: float4 corners (32), the partition reads index and corners and writes them (2 x 36).
-LEVEL_BYTES_PER_PRIMITIVE = 32 + 2 * 36
+#: Bytes a level must move per primitive of the nodes it splits: the partition reads index
+#: and corners and writes them (2 x 36), and the children's bins it fills as it goes, written
+#: once and read once by the next level (per chunk of 1024 primitives 2 slots of 3 x 16
+#: records of 64 bytes: 12 per primitive, more for nodes of fewer primitives).
+LEVEL_BYTES_PER_PRIMITIVE = 2 * 36 + 12
+#: The first level also bins the root itself (bin_chunks reads the two float4 corners).
+ROOT_LEVEL_EXTRA_BYTES = 32
 
 PHASES = ("upload", "bounds", "levels", "subtrees", "download")
 QUICK_MAX_TRIANGLES = 100_000
@@ -339,8 +343,9 @@ def level_floors(triangles: Any) -> dict[str, Any]:
     per_depth = np.bincount(depth[split], weights=sizes[split]).astype(np.int64)
     bandwidth = memory_bandwidth()
     return {"primitives": per_depth.tolist(), "bandwidth": bandwidth,
-            "floor_seconds": [int(p) * LEVEL_BYTES_PER_PRIMITIVE / bandwidth
-                              for p in per_depth]}
+            "floor_seconds": [int(p) * (LEVEL_BYTES_PER_PRIMITIVE
+                                        + (ROOT_LEVEL_EXTRA_BYTES if d == 0 else 0)) / bandwidth
+                              for d, p in enumerate(per_depth)]}
 
 
 def twin_check(triangles: Any, sweep: Outcome) -> dict[str, Any]:
@@ -620,8 +625,10 @@ def level_floor_table(meshes: list[dict[str, Any]]) -> str:
         return f"{TIME_TARGET_MESH} not in this run.\n"
     bandwidth = mesh["level_floors"]["bandwidth"]
     return (f"{TIME_TARGET_MESH}, default options: each level's streaming floor is the "
-            f"primitives of the nodes it splits × {LEVEL_BYTES_PER_PRIMITIVE} bytes (binning "
-            "reads the two float4 corners, the partition reads and writes index and corners) "
+            f"primitives of the nodes it splits × {LEVEL_BYTES_PER_PRIMITIVE} bytes (the "
+            "partition reads and writes index and corners, and writes the children's bins, "
+            "which the next level reads; the first level "
+            f"{ROOT_LEVEL_EXTRA_BYTES} more: it bins the root) "
             f"at {bandwidth / 1e9:.1f} GB/s (a two-thread numpy copy, read + write, best of "
             "4, measured in this run); measured = the level's kernels in the fastest default "
             "build (timed in the next level's clock).\n\n"

@@ -9,16 +9,21 @@ names):
 
 * ``primitive_bounds``, then ``root_bounds`` (or ``forest_roots``): every primitive's box,
   and the root(s).
-* Per level:
-  ``plan_level``         what each node needs: leaf, deferred small subtree, index split,
-                         bins; the level's chunks of CHUNK primitives
-  ``bin_chunks``         the bins of nodes spread over several chunks
-  ``evaluate_splits``    forward/backward prefix scans over the bins, arg-min, leaf decision
+* Per level (binned; one pass over the primitives: the partition bins the children):
+  ``plan_binned_level``  what each node needs: leaf, deferred small subtree, index split,
+                         bins; the level's chunks, grouped from the runs (per parent chunk
+                         and child, the bins the parent's partition filled)
+  ``bin_chunks``         the bins of nodes no partition binned (roots, children of index
+                         splits)
+  ``evaluate_splits``    merge of a node's runs, forward/backward prefix scans, arg-min,
+                         leaf decision, the children's centroid boxes off the bins
   ``allocate_children``  children numbered in level order (deterministic)
-  ``emit_offsets``       per-node scan of the chunks' left counts, read off the bins
-  ``partition_scatter``  the stable partition, with per-chunk child boxes
-  ``finish_children``    child records from those boxes; the next level reads the scatter's
-                         target (two position buffers alternate by level parity)
+  ``emit_offsets``       per-node scan of the chunks' left counts, read off the runs; child
+                         ranges, centroid boxes and runs
+  ``partition_scatter``  the stable partition, with per-chunk child boxes, filling the
+                         children's bins
+  ``finish_children``    child boxes from those chunk boxes; the next level reads the
+                         scatter's target (two position buffers alternate by level parity)
 * ``build_subtrees`` finishes every deferred small node in one launch,
   ``place_subtrees``/``relocate_subtrees`` append them after the level nodes, and
   ``node_sums``/``fold_sums`` reduce the cost statistics.
