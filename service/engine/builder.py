@@ -528,7 +528,9 @@ class BinnedLevels(LevelMethod):
         #: Bytes of one bin slot (BIN_RECORDS float16 records, ``kernels/bins.h``).
         self.slot_bytes = 3 * build.options.bins * 64
         self.slot_capacity = 0
-        self._grow_slots(2 * (build.n_bound_chunks + build.n_roots), keep=0)
+        # Two slots per chunk; a level has at most about 2 n / CHUNK chunks until its nodes
+        # get small, so this rarely grows (a grown buffer's predecessor stays held).
+        self._grow_slots(2 * (2 * build.n_bound_chunks + build.n_roots), keep=0)
         self.prev_chunks = 0
         self.depth = 0
         self.threshold = self.max_leaf = _I32(0)
