@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from clbvh.service.engine import build, errors
 from clbvh.service.engine.builder import CHUNK
+from clbvh.service.engine.geometry import bin_scale, bins_for
 from clbvh.service.engine.options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
 from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
 from clbvh.service.engine.stats import node_depths
@@ -232,6 +233,30 @@ def test_exact_inputs_give_the_twin_tree(name: str, base: BuildOptions, threshol
         assert np.array_equal(result.prim_index, twin.prim_index)
         assert _node_records(result) == _node_records(twin)
     assert result.stats["sah_cost"] == twin.stats["sah_cost"]
+
+
+@pytest.mark.parametrize("threshold", [0, 8])
+def test_children_of_an_index_split_are_binned_by_their_own_pass(threshold: int) -> None:
+    """A centroid extent of ~2e-38: 16 bins overflow the bin scale (the root has no plane
+    and splits by index), the 6 bins of its 32-primitive children do not, so the children
+    are binned although no partition binned them (bin_chunks at a later level, fresh
+    slots): the tree equals the twin's, array for array."""
+    rng = np.random.default_rng(1)
+    corner = rng.integers(0, 8, size=(64, 1, 3)).astype(np.float64)
+    unit = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=np.float64)
+    tri = ((corner + unit) * 2.0 ** -128).astype(np.float32)
+    cen = np.float32(0.5) * tri.min(1) + np.float32(0.5) * tri.max(1)
+    extent = float((cen.max(0) - cen.min(0)).max())
+    assert bin_scale(extent, bins_for(64, 16, True)) == 0.0
+    assert bin_scale(extent, bins_for(32, 16, True)) > 0.0
+    options = BuildOptions(subtree_threshold=threshold)
+    result, twin = build(tri, options), build_twin(tri, options)
+    assert result.stats["levels"] >= 3
+    if threshold == 0:
+        assert_same_arrays(result, twin)
+    else:
+        assert _node_records(result) == _node_records(twin)
+    assert np.array_equal(result.prim_index, twin.prim_index)
 
 
 def test_zero_area_root_device_statistics_are_finite() -> None:
