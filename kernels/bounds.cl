@@ -62,3 +62,10 @@ __kernel void forest_roots(__global const int2 *roots, int n_roots,
     node_lo[r] = lo; node_hi[r] = hi; node_clo[r] = clo; node_chi[r] = chi;
     node_first[r] = range.x; node_count[r] = range.y; node_left[r] = -1;
 }
+
+/* The identity order of a whole mesh (position j holds triangle j), made on the device
+ * instead of uploaded; one work-item per CHUNK positions. */
+__kernel void identity_order(int n_tri, __global int *order) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_tri);
+    for (int t = begin; t < end; ++t) order[t] = t;
+}

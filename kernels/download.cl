@@ -1,16 +1,73 @@
-/* pack_boxes: the nodes' float4 corners as packed (x, y, z) rows, so that the host downloads
- * the (N, 3) arrays it returns and nothing else (copies: the same bits). One work-item per
- * CHUNK nodes. */
+/* The download: the finished nodes, compacted into the arrays the host returns (boxes as
+ * packed (x, y, z) rows, left and right links, first, count, depth). On a device that
+ * computes on the host's memory those arrays are the host's own (builder.py), so these
+ * kernels are the whole download; elsewhere the host copies them as they are. Copies only:
+ * the same bits.
+ *
+ * pack_nodes: nodes [0, n_nodes) as they are (the level nodes, or every node of a build
+ * without subtrees), one work-item per CHUNK nodes. pack_subtrees: one work-item per small
+ * node, its descendants moved from the slots build_subtrees wrote them to
+ * (subtree_slot[k] + l - 1) to their place in the compacted tree (subtree_offset[k] + l - 1),
+ * links renumbered, depths from the small node's down (with_depth). */
 #include "common.h"
 
-__kernel void pack_boxes(int n_nodes, __global const float4 *node_lo,
-                         __global const float4 *node_hi, __global float *node_min,
-                         __global float *node_max) {
+inline void pack_node(int src, int dst, int shift, __global const float4 *node_lo,
+                      __global const float4 *node_hi, __global const int *node_left,
+                      __global const int *node_first, __global const int *node_count,
+                      __global float *out_min, __global float *out_max, __global int *out_left,
+                      __global int *out_right, __global int *out_first,
+                      __global int *out_count) {
+    float4 lo = node_lo[src], hi = node_hi[src];
+    out_min[3 * dst] = lo.x; out_min[3 * dst + 1] = lo.y; out_min[3 * dst + 2] = lo.z;
+    out_max[3 * dst] = hi.x; out_max[3 * dst + 1] = hi.y; out_max[3 * dst + 2] = hi.z;
+    int left = node_left[src];
+    left = left >= 0 ? left - shift : -1;
+    out_left[dst] = left;
+    out_right[dst] = left >= 0 ? left + 1 : -1;
+    out_first[dst] = node_first[src];
+    out_count[dst] = node_count[src];
+}
+
+__kernel void pack_nodes(int n_nodes, __global const float4 *node_lo,
+                         __global const float4 *node_hi, __global const int *node_left,
+                         __global const int *node_first, __global const int *node_count,
+                         __global float *out_min, __global float *out_max,
+                         __global int *out_left, __global int *out_right,
+                         __global int *out_first, __global int *out_count) {
     int begin = get_global_id(0) * CHUNK;
     int end = min(begin + CHUNK, n_nodes);
-    for (int i = begin; i < end; ++i) {
-        float4 lo = node_lo[i], hi = node_hi[i];
-        node_min[3 * i] = lo.x; node_min[3 * i + 1] = lo.y; node_min[3 * i + 2] = lo.z;
-        node_max[3 * i] = hi.x; node_max[3 * i + 1] = hi.y; node_max[3 * i + 2] = hi.z;
+    for (int i = begin; i < end; ++i)
+        pack_node(i, i, 0, node_lo, node_hi, node_left, node_first, node_count, out_min,
+                  out_max, out_left, out_right, out_first, out_count);
+}
+
+__kernel void pack_subtrees(__global const int *small_nodes, __global const int *small_depth,
+                            int n_small, int with_depth, __global const int *subtree_slot,
+                            __global const int *subtree_size,
+                            __global const int *subtree_offset,
+                            __global const float4 *node_lo, __global const float4 *node_hi,
+                            __global const int *node_left, __global const int *node_first,
+                            __global const int *node_count, __global float *out_min,
+                            __global float *out_max, __global int *out_left,
+                            __global int *out_right, __global int *out_first,
+                            __global int *out_count, __global int *out_depth) {
+    int k = get_global_id(0);
+    if (k >= n_small) return;
+    int root = small_nodes[k];
+    int slot = subtree_slot[k], offset = subtree_offset[k], shift = slot - offset;
+    // The small node keeps its index (pack_nodes copied it); only its link moves.
+    pack_node(root, root, shift, node_lo, node_hi, node_left, node_first, node_count, out_min,
+              out_max, out_left, out_right, out_first, out_count);
+    int root_left = out_left[root];
+    if (with_depth && root_left >= 0)
+        out_depth[root_left] = out_depth[root_left + 1] = small_depth[k] + 1;
+    // Children come after their parent in slot order, so a parent's depth is known first.
+    for (int l = 0; l < subtree_size[k]; ++l) {
+        int dst = offset + l;
+        pack_node(slot + l, dst, shift, node_lo, node_hi, node_left, node_first, node_count,
+                  out_min, out_max, out_left, out_right, out_first, out_count);
+        int child = out_left[dst];
+        if (with_depth && child >= 0)
+            out_depth[child] = out_depth[child + 1] = out_depth[dst] + 1;
     }
 }

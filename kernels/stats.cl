@@ -14,10 +14,11 @@ inline void kahan_add(float *sum, float *carry, float value) {
 }
 
 /* One node's share of the cost sums: its half area if interior, half area x count if leaf. */
-inline void add_node(int i, float area_scale, int unit_areas, __global const float4 *node_lo,
-                     __global const float4 *node_hi, __global const int *node_left,
+inline void add_node(int i, float area_scale, int unit_areas, __global const float *node_min,
+                     __global const float *node_max, __global const int *node_left,
                      __global const int *node_count, float4 *sums) {
-    float area = unit_areas ? 1.0f : half_area(node_lo[i], node_hi[i], area_scale);
+    float4 lo = (float4)(vload3(i, node_min), 0.0f), hi = (float4)(vload3(i, node_max), 0.0f);
+    float area = unit_areas ? 1.0f : half_area(lo, hi, area_scale);
     float x = sums->x, y = sums->y, z = sums->z, w = sums->w;  // interior, carry, leaf, carry
     if (node_left[i] >= 0) kahan_add(&x, &y, area);
     else kahan_add(&z, &w, area * (float)node_count[i]);
@@ -35,14 +36,14 @@ inline float2 fold_range(__global const float2 *partial, int begin, int end) {
 }
 
 __kernel void node_sums(int n_nodes, float area_scale, int unit_areas,
-                        __global const float4 *node_lo,
-                        __global const float4 *node_hi, __global const int *node_left,
+                        __global const float *node_min,
+                        __global const float *node_max, __global const int *node_left,
                         __global const int *node_count, __global float2 *partial) {
     int c = get_global_id(0);
     int begin = c * CHUNK, end = min(begin + CHUNK, n_nodes);
     float4 sums = (float4)(0.0f);
     for (int i = begin; i < end; ++i)
-        add_node(i, area_scale, unit_areas, node_lo, node_hi, node_left, node_count, &sums);
+        add_node(i, area_scale, unit_areas, node_min, node_max, node_left, node_count, &sums);
     partial[c] = sums.xz;
 }
 
@@ -61,7 +62,7 @@ __kernel void tree_node_sums(int n_items, float area_scale, __global const int *
                              __global const int *item_begin, __global const int *tree_begin,
                              __global const int *tree_unit_areas,
                              __global const int *node_order,
-                             __global const float4 *node_lo, __global const float4 *node_hi,
+                             __global const float *node_min, __global const float *node_max,
                              __global const int *node_left, __global const int *node_count,
                              __global float2 *partial) {
     int w = get_global_id(0);
@@ -70,7 +71,7 @@ __kernel void tree_node_sums(int n_items, float area_scale, __global const int *
     int begin = item_begin[w], end = min(begin + CHUNK, tree_begin[t + 1]);
     float4 sums = (float4)(0.0f);
     for (int j = begin; j < end; ++j)
-        add_node(node_order[j], area_scale, tree_unit_areas[t], node_lo, node_hi, node_left,
+        add_node(node_order[j], area_scale, tree_unit_areas[t], node_min, node_max, node_left,
                  node_count, &sums);
     partial[w] = sums.xz;
 }

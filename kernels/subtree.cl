@@ -4,9 +4,13 @@
  * level kernels (bins.h), applied depth first with an explicit stack, with the bins and
  * the split scans in vector form (same decisions, bit for bit: hostbuild.py ports them).
  *
- * Nodes are written to scratch at slots [2*first, 2*first + 2n - 1) (local numbering, root =
- * local 0): the ranges of different small nodes never overlap, so no allocation is shared.
- * relocate_subtrees then moves them after the level nodes, in small-list order.
+ * Nodes are written straight into the node arrays (t_* are those arrays): the small node
+ * itself is local 0 and keeps its index, its descendants (local l >= 1) go to
+ * subtree_slot[k] + l - 1, where allot_subtrees gave every small node room for the 2n - 2
+ * descendants a node of n primitives can have. The level nodes and these bounds fit the
+ * capacity 2T - roots (a forest of L level nodes has (L + roots) / 2 leaves, each with >= 1
+ * primitive; a small one of n takes 2n - 2 more slots, any other at most 2 x its count), so
+ * no allocation is shared and nothing is copied: the download (download.cl) compacts.
  */
 #include "common.h"
 #include "bins.h"
@@ -133,7 +137,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                              __global float4 *lo_odd, __global float4 *hi_odd,
                              __global float4 *t_lo, __global float4 *t_hi,
                              __global int *t_first, __global int *t_count, __global int *t_left,
-                             __global int *subtree_size) {
+                             __global const int *subtree_slot, __global int *subtree_size) {
     int k = get_global_id(0);
     if (k >= n_small) return;
     int root = small_nodes[k];
@@ -143,9 +147,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
     // small node's data is where its level left it (node_odd).
     __global int *idx_of[2] = {idx_even, idx_odd};
     __global float4 *lo_of[2] = {lo_even, lo_odd}, *hi_of[2] = {hi_even, hi_odd};
-    int base = 2 * root_first;  // scratch slots of this subtree
-    t_lo[base] = node_lo[root]; t_hi[base] = node_hi[root];
-    t_first[base] = root_first; t_count[base] = node_count[root];
+    int base = subtree_slot[k] - 1;  // local l >= 1 is node base + l; local 0 is root
     // Stack entries: local node, depth, buffer, and the node's centroid bounds (computed by
     // the parent's partition pass, so no node reads its primitives an extra time for them).
     int stack_node[STACK_SIZE], stack_depth[STACK_SIZE];
@@ -162,7 +164,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         float4 c_lo = stack_clo[top], c_hi = stack_chi[top];
         __global int *idx = idx_of[odd];
         __global const float4 *pos_lo = lo_of[odd], *pos_hi = hi_of[odd];
-        int slot = base + here;
+        int slot = here ? base + here : root;
         int first = t_first[slot], n = t_count[slot];
         t_left[slot] = -1;
         float4 extent = c_hi - c_lo;
@@ -244,7 +246,7 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         // Children: adjacent local slots; push the right one first so the left is next.
         int child = used;
         used += 2;
-        t_left[slot] = child;
+        t_left[slot] = base + child;
         t_count[slot] = 0;
         int ls = base + child, rs = ls + 1;
         t_lo[ls] = llo; t_hi[ls] = lhi; t_first[ls] = first; t_count[ls] = n_left;
@@ -257,8 +259,20 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
     subtree_size[k] = used - 1;  // descendants of the small node
 }
 
-/* Exclusive scan of the subtree sizes (one work-item, in small-list order): the subtrees
- * follow the level nodes. level[5] gets the final node count. */
+/* Room for every small node's descendants (one work-item, in small-list order): at most
+ * 2n - 2 for n primitives, after the level nodes (see build_subtrees). */
+__kernel void allot_subtrees(__global const int *small_nodes, int n_small, int n_level_nodes,
+                             __global const int *node_count, __global int *subtree_slot) {
+    int slot = n_level_nodes;
+    for (int k = 0; k < n_small; ++k) {
+        subtree_slot[k] = slot;
+        slot += 2 * node_count[small_nodes[k]] - 2;
+    }
+}
+
+/* Exclusive scan of the subtree sizes (one work-item, in small-list order): where each
+ * subtree's descendants go in the compacted tree, after the level nodes. level[5] gets the
+ * final node count. */
 __kernel void place_subtrees(__global int *level, int n_small, int n_level_nodes,
                              __global const int *subtree_size, __global int *subtree_offset) {
     int offset = n_level_nodes;
@@ -267,41 +281,4 @@ __kernel void place_subtrees(__global int *level, int n_small, int n_level_nodes
         offset += subtree_size[k];
     }
     level[5] = offset;
-}
-
-/* Move each subtree's descendants from scratch to their final slots (local l >= 1 goes to
- * offset + l - 1); the small node itself keeps its index and gets its child link and count.
- * node_depth: every descendant's depth (the small node's is small_depth[k]; the host fills
- * in the level nodes'), so the statistics need no walk over the tree. */
-__kernel void relocate_subtrees(__global const int *small_nodes,
-                                __global const int *small_depth, int n_small,
-                                __global const int *subtree_size,
-                                __global const int *subtree_offset,
-                                __global const float4 *t_lo, __global const float4 *t_hi,
-                                __global const int *t_first, __global const int *t_count,
-                                __global const int *t_left,
-                                __global float4 *node_lo, __global float4 *node_hi,
-                                __global int *node_first, __global int *node_count,
-                                __global int *node_left, __global int *node_depth) {
-    int k = get_global_id(0);
-    if (k >= n_small) return;
-    int root = small_nodes[k];
-    int base = 2 * node_first[root];
-    int shift = subtree_offset[k] - 1;
-    int root_left = t_left[base];
-    node_left[root] = root_left >= 0 ? shift + root_left : -1;
-    node_count[root] = t_count[base];
-    if (root_left >= 0) {
-        node_depth[shift + root_left] = node_depth[shift + root_left + 1] = small_depth[k] + 1;
-    }
-    // Children get later local slots than their parent, so this pass in slot order has
-    // every parent's depth before it gives its children theirs.
-    for (int l = 1; l <= subtree_size[k]; ++l) {
-        int slot = base + l, dst = shift + l;
-        node_lo[dst] = t_lo[slot]; node_hi[dst] = t_hi[slot];
-        node_first[dst] = t_first[slot]; node_count[dst] = t_count[slot];
-        int child = t_left[slot];
-        node_left[dst] = child >= 0 ? shift + child : -1;
-        if (child >= 0) node_depth[shift + child] = node_depth[shift + child + 1] = node_depth[dst] + 1;
-    }
 }

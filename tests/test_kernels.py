@@ -926,7 +926,7 @@ def test_plan_level_and_allocate_children(dev: Dev, depth: int) -> None:
 
 @dataclass
 class SubtreeRun:
-    tree: BuildResult  # assembled from the node arrays after relocate_subtrees
+    tree: BuildResult  # compacted by pack_nodes/pack_subtrees
     subtree_size: np.ndarray
     pos_lo: np.ndarray  # position-order boxes after the kernel's partitions
     pos_hi: np.ndarray
@@ -934,7 +934,8 @@ class SubtreeRun:
 
 def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
                  depth: int = 1) -> SubtreeRun:
-    """Run build_subtrees, place_subtrees and relocate_subtrees on prepared level nodes.
+    """Run allot_subtrees, build_subtrees, place_subtrees, pack_nodes and pack_subtrees on
+    prepared level nodes.
 
     One group: node 0 (the root, depth 0) is the only level node and the small node.
     Two groups: node 0 is a level-built interior root (left = 1) and its children 1 and 2
@@ -970,53 +971,75 @@ def run_subtrees(dev: Dev, groups: list[np.ndarray], options: BuildOptions,
              "node_lo": grown(float4(node_lo)), "node_hi": grown(float4(node_hi))}
     centroid_boxes = {"node_clo": grown(float4(node_clo)), "node_chi": grown(float4(node_chi))}
     node_left_buf = grown(node_left)
-    scratch = {"t_lo": dev.buf(np.zeros((2 * n_tri, 4), F32)),
-               "t_hi": dev.buf(np.zeros((2 * n_tri, 4), F32)),
-               "t_first": dev.buf(np.zeros(2 * n_tri, I32)),
-               "t_count": dev.buf(np.zeros(2 * n_tri, I32)),
-               "t_left": dev.buf(np.zeros(2 * n_tri, I32))}
     idx = dev.buf(np.arange(n_tri, dtype=I32))
     pos_lo, pos_hi = dev.buf(float4(lev.lo)), dev.buf(float4(lev.hi))
     n_small = I32(len(small))
+    slot = dev.buf(np.zeros(len(small), I32))
     size = dev.buf(np.zeros(len(small), I32))
     offset = dev.buf(np.zeros(len(small), I32))
     scale = area_scale(lev.lo.min(0).astype(np.float64), lev.hi.max(0).astype(np.float64))
     small_buf = dev.buf(ints(small))
+    depth_buf = dev.buf(ints(depths))
+    dev.call(bins, "allot_subtrees", 1, small_nodes=small_buf, n_small=n_small,
+             n_level_nodes=I32(n_level_nodes), node_count=nodes["node_count"],
+             subtree_slot=slot)
+    slots = dev.read(slot, np.zeros(len(small), I32))
+    room = 2 * node_count[small] - 2
+    assert slots.tolist() == (n_level_nodes + np.cumsum(room) - room).tolist()
+    assert slots[-1] + room[-1] <= capacity  # the bound build_subtrees relies on
+    # The subtree kernel writes into the node arrays themselves.
+    into_nodes = {"t_lo": nodes["node_lo"], "t_hi": nodes["node_hi"],
+                  "t_first": nodes["node_first"], "t_count": nodes["node_count"],
+                  "t_left": node_left_buf}
     dev.call(bins, "build_subtrees", len(small), small_nodes=small_buf,
-             small_depth=dev.buf(ints(depths)), n_small=n_small, area_scale=F32(scale),
+             small_depth=depth_buf, n_small=n_small, area_scale=F32(scale),
              c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
              max_leaf=I32(options.max_leaf_size), adaptive=I32(options.adaptive_bins),
              **nodes, **centroid_boxes, **even_odd_buffers(dev, idx, pos_lo, pos_hi, n_tri),
-             **scratch, subtree_size=size)
+             **into_nodes, subtree_slot=slot, subtree_size=size)
     level = dev.buf(np.zeros(8, I32))
     dev.call(bins, "place_subtrees", 1, level=level, n_small=n_small,
              n_level_nodes=I32(n_level_nodes), subtree_size=size, subtree_offset=offset)
-    node_depth_buf = dev.buf(np.full(capacity, -7, I32))
-    dev.call(bins, "relocate_subtrees", len(small), small_nodes=small_buf,
-             small_depth=dev.buf(ints(depths)), n_small=n_small,
-             subtree_size=size, subtree_offset=offset, **scratch, **nodes,
-             node_left=node_left_buf, node_depth=node_depth_buf)
     sizes = dev.read(size, np.zeros(len(small), I32))
+    assert (sizes <= room).all()
     n_nodes = int(dev.read(level, np.zeros(8, I32))[5])
     assert n_nodes == n_level_nodes + sizes.sum()
     offsets = dev.read(offset, sizes)
     assert offsets.tolist() == (n_level_nodes + np.concatenate([[0], np.cumsum(sizes)[:-1]])
                                 ).tolist()
-    lo4 = dev.read(nodes["node_lo"], np.zeros((capacity, 4), F32))[:n_nodes]
-    hi4 = dev.read(nodes["node_hi"], np.zeros((capacity, 4), F32))[:n_nodes]
-    left = dev.read(node_left_buf, np.zeros(capacity, I32))[:n_nodes]
-    tree = BuildResult(node_min=np.ascontiguousarray(lo4[:, :3]),
-                       node_max=np.ascontiguousarray(hi4[:, :3]), left=left,
-                       right=np.where(left >= 0, left + 1, -1).astype(I32),
-                       first=dev.read(nodes["node_first"], np.zeros(capacity, I32))[:n_nodes],
-                       count=dev.read(nodes["node_count"], np.zeros(capacity, I32))[:n_nodes],
+    # download.cl compacts them into the returned arrays (sentinels: every slot written).
+    out = {name: dev.buf(np.full(shape, SENTINEL_INT, I32)) for name, shape in
+           (("out_left", n_nodes), ("out_right", n_nodes), ("out_first", n_nodes),
+            ("out_count", n_nodes), ("out_depth", n_nodes))}
+    out |= {name: dev.buf(np.full((n_nodes, 3), SENTINEL_FLOAT, F32))
+            for name in ("out_min", "out_max")}
+    node_args = {**{k: nodes[k] for k in ("node_lo", "node_hi", "node_first", "node_count")},
+                 "node_left": node_left_buf}
+    dev.call(bins, "pack_nodes", 1, n_nodes=I32(n_level_nodes), **node_args,
+             **{k: v for k, v in out.items() if k != "out_depth"})
+    dev.call(bins, "pack_subtrees", len(small), small_nodes=small_buf, small_depth=depth_buf,
+             n_small=n_small, with_depth=I32(1), subtree_slot=slot, subtree_size=size,
+             subtree_offset=offset, **node_args, **out)
+
+    def got(name: str, like: np.ndarray) -> np.ndarray:
+        return dev.read(out[name], like)
+
+    left = got("out_left", np.zeros(n_nodes, I32))
+    tree = BuildResult(node_min=got("out_min", np.zeros((n_nodes, 3), F32)),
+                       node_max=got("out_max", np.zeros((n_nodes, 3), F32)), left=left,
+                       right=got("out_right", np.zeros(n_nodes, I32)),
+                       first=got("out_first", np.zeros(n_nodes, I32)),
+                       count=got("out_count", np.zeros(n_nodes, I32)),
                        prim_index=dev.read(idx, np.zeros(n_tri, I32)))
+    assert np.array_equal(tree.right, np.where(left >= 0, left + 1, -1))
+    assert not (tree.node_min == SENTINEL_FLOAT).any()
+    assert (tree.first >= 0).all() and (tree.count >= 0).all()
     # The descendants' depths (the host gives the level nodes theirs) against the tree
     # walk, shifted by the depth the small nodes were said to have.
     walked = node_depths(left)
     shift = depths[0] - int(walked[small[0]])
-    got = dev.read(node_depth_buf, np.zeros(capacity, I32))[:n_nodes]
-    np.testing.assert_array_equal(got[n_level_nodes:], walked[n_level_nodes:] + shift)
+    depth = got("out_depth", np.zeros(n_nodes, I32))
+    np.testing.assert_array_equal(depth[n_level_nodes:], walked[n_level_nodes:] + shift)
     return SubtreeRun(tree, sizes, dev.read(pos_lo, np.zeros((n_tri, 4), F32))[:, :3],
                       dev.read(pos_hi, np.zeros((n_tri, 4), F32))[:, :3])
 
@@ -1147,8 +1170,8 @@ def test_node_sums_and_fold_sums(dev: Dev, unit_areas: bool, lopsided: bool) -> 
     partial_host = np.zeros((n_partials, 2), F32)
     partial = dev.buf(partial_host)
     dev.call(16, "node_sums", n_partials, n_nodes=I32(n_nodes), area_scale=F32(scale),
-             unit_areas=I32(unit_areas), node_lo=dev.buf(float4(lo)),
-             node_hi=dev.buf(float4(hi)), node_left=dev.buf(left), node_count=dev.buf(count),
+             unit_areas=I32(unit_areas), node_min=dev.buf(lo), node_max=dev.buf(hi),
+             node_left=dev.buf(left), node_count=dev.buf(count),
              partial=partial)
     area = (np.ones(n_nodes) if unit_areas
             else half_area(lo.astype(np.float64), hi.astype(np.float64), scale))

@@ -178,15 +178,17 @@ def _tree_sums(build: DeviceBuild, order: np.ndarray, bounds: np.ndarray,
                   ).astype(_I32)
     unit = np.array([area == 0 for area in root_areas], dtype=_I32)
     up = build.upload
+    nodes = build.outputs.buffers  # the forest's downloaded nodes (still resident)
     partial = build.buffer(8 * rounded_count(n_items))
     totals_buffer = build.buffer(8 * rounded_count(n_trees))
     tree_begin = up(bounds.astype(_I32))
     build.kern.tree_node_sums(build.queue, n_items, n_items=n_items, area_scale=build.scale,
                               item_tree=up(item_tree), item_begin=up(item_begin),
                               tree_begin=tree_begin, tree_unit_areas=up(unit),
-                              node_order=up(order.astype(_I32)), node_lo=build.node_lo,
-                              node_hi=build.node_hi, node_left=build.node_left,
-                              node_count=build.node_count, partial=partial)
+                              node_order=up(order.astype(_I32)),
+                              node_min=nodes["out_min"], node_max=nodes["out_max"],
+                              node_left=nodes["out_left"], node_count=nodes["out_count"],
+                              partial=partial)
     build.kern.tree_fold_sums(build.queue, n_trees, n_trees=n_trees, tree_items=up(tree_items),
                               partial=partial, totals=totals_buffer)
     totals = np.empty((n_trees, 2), dtype=_F32)

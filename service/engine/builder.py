@@ -38,6 +38,7 @@ from clbvh.client.memory import host_array as new_array
 
 from .buffers import MIN_POOLED_BYTES, pool_for
 from .device import Device
+from .download import NodeOutputs
 from .errors import DeviceError
 from .geometry import area_scale, half_area32
 from .options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
@@ -92,7 +93,6 @@ def device_cost_sums(result: BuildResult, device: Device, options: BuildOptions,
     kern = kernels_for(device, options.bins)
     queue, mf, ctx = device.queue, cl.mem_flags, device.context
     n = result.node_count
-    pad = np.zeros((n, 1), dtype=_F32)
 
     def up(array: np.ndarray) -> cl.Buffer:
         return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
@@ -100,8 +100,8 @@ def device_cost_sums(result: BuildResult, device: Device, options: BuildOptions,
     n_chunks = (n + CHUNK - 1) // CHUNK
     partial = cl.Buffer(ctx, mf.READ_WRITE, 8 * rounded_count(n_chunks))
     kern.node_sums(queue, n_chunks, n_nodes=n, area_scale=scale, unit_areas=root_area == 0,
-                   node_lo=up(np.hstack([result.node_min, pad])),
-                   node_hi=up(np.hstack([result.node_max, pad])), node_left=up(result.left),
+                   node_min=up(result.node_min), node_max=up(result.node_max),
+                   node_left=up(result.left),
                    node_count=up(result.count), partial=partial)
     kern.fold_sums(queue, 1, n_partials=n_chunks, partial=partial)
     totals = np.empty(2, dtype=_F32)
@@ -134,9 +134,9 @@ class DeviceBuild:
         self._held_bytes = self.peak_device_bytes = self.host_bytes = 0
         self.kern = kern = kernels_for(device, options.bins)
         self.queue = queue = device.queue
-        order = forest.order if forest is not None else np.arange(len(triangles), dtype=_I32)
-        self.host_bytes = 0 if forest is not None else order.nbytes
-        self.n_tri = n_tri = int(order.shape[0])  # positions, each one triangle
+        #: Whether kernels can write the host's arrays in place (``download.py``).
+        self.host_memory = device.host_cores
+        self.n_tri = n_tri = int(len(triangles) if forest is None else forest.order.shape[0])
         n_roots = 1 if forest is None else int(forest.roots.shape[0])
         capacity = max(2 * n_tri - n_roots, 1)
         self.phases: dict[str, object] = {}
@@ -150,7 +150,18 @@ class DeviceBuild:
         # the partitions; the sweep reads them through its lists.
         self.prim_lo, self.prim_hi = float4s(n_tri), float4s(n_tri)
         self.tmp_lo, self.tmp_hi = float4s(n_tri), float4s(n_tri)
-        self.idx = self.upload(np.ascontiguousarray(order, dtype=_I32))
+        # idx ends as the primitive order: on the host's memory it is the returned array.
+        self.prim_index = new_array((n_tri,), _I32)
+        self.host_bytes = self.prim_index.nbytes
+        if forest is not None and self.host_memory:
+            np.copyto(self.prim_index, forest.order, casting="same_kind")
+            self.idx = self.wrap(self.prim_index)
+        elif forest is not None:
+            self.idx = self.upload(np.ascontiguousarray(forest.order, dtype=_I32))
+        else:
+            self.idx = self.wrap(self.prim_index) if self.host_memory else ints(n_tri)
+            kern.identity_order(queue, (n_tri + CHUNK - 1) // CHUNK, n_tri=n_tri,
+                                order=self.idx)
         self.idx_tmp = ints(n_tri)
         #: Whose first n_tri ints are the final primitive order (the sweep uses its x list).
         self.index_buffer = self.idx
@@ -158,23 +169,18 @@ class DeviceBuild:
         self.node_clo, self.node_chi = float4s(capacity), float4s(capacity)
         self.node_first, self.node_count = ints(capacity), ints(capacity)
         self.node_left, self.node_mode = ints(capacity), ints(capacity)
-        # Level-only records; the first three are dead once the levels are done and hold
-        # the subtree kernel's scratch then (2 slots per position, see finish).
-        scratch = max(capacity, 2 * n_tri)
-        self.node_axis, self.node_plane = ints(scratch), ints(scratch)
-        self.node_chunk_begin, self.node_chunk_end = ints(scratch), ints(capacity)
+        # Level-only records (only the level nodes' pages are ever touched).
+        self.node_axis, self.node_plane = ints(capacity), ints(capacity)
+        self.node_chunk_begin, self.node_chunk_end = ints(capacity), ints(capacity)
         self.node_n_left = ints(capacity)
-        #: Depths of the subtree nodes (relocate_subtrees); the level nodes' come from
-        #: ``level_ranges`` (a level's nodes are one index range).
-        self.node_depth = ints(capacity)
         self.level_ranges: list[tuple[int, int, int]] = []
         self.n_roots = n_roots
         self.node_odd = self.buffer(capacity)
-        self.small_nodes, self.small_depth = ints(n_tri), ints(n_tri)
+        # A deferred node has at least two primitives (plan.cl), so there are <= n_tri / 2.
+        max_small = max(n_tri // 2, 1)
+        self.small_nodes, self.small_depth = ints(max_small), ints(max_small)
         self.level_host = np.array([0, 0, 0, 0, n_roots, 0, 0, 0], dtype=_I32)
         self.level = self.upload(self.level_host)
-        #: Where the download packs the boxes (``_download``).
-        self.pack_into = (self.node_clo, self.node_chi)
         queue.finish()
         t_uploaded = time.perf_counter()
         self.phases["upload"] = t_uploaded - self.t_start
@@ -230,6 +236,12 @@ class DeviceBuild:
         mf = cl.mem_flags
         self._uploading.append(array)
         return cl.Buffer(self.device.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=array)
+
+    def wrap(self, array: np.ndarray) -> cl.Buffer:
+        """A read-write buffer over host ``array`` itself, for a device that computes on the
+        host's memory: what kernels write there is in ``array`` when the queue is done."""
+        mf = cl.mem_flags
+        return cl.Buffer(self.device.context, mf.READ_WRITE | mf.USE_HOST_PTR, hostbuf=array)
 
     def ints(self, n: int) -> cl.Buffer:
         return self.buffer(4 * n)
@@ -322,14 +334,16 @@ class DeviceBuild:
         deferred = np.empty(n_small, dtype=_I32)
         depths = np.empty(n_small, dtype=_I32)
         extra = ((deferred, self.small_nodes), (depths, self.small_depth)) if n_small else ()
-        result = self._download(n_level_nodes, n_small, extra, sums=False)
+        self.n_level_nodes = n_level_nodes
+        result = self._download(n_level_nodes, 0, extra, sums=False)
         return result, deferred, depths
 
     def finish(self, sums: bool = True) -> BuildResult:
-        """Deferred subtrees, cost sums on the device (unless not ``sums``: a batch sums per
-        tree, ``batch.py``), and the one download. ``self.deferred`` keeps the deferred
-        nodes' ids (in plan order) for whoever splits a forest into its trees."""
-        kern, queue, n_tri = self.kern, self.queue, self.n_tri
+        """Deferred subtrees, the download and the cost sums on the device (unless not
+        ``sums``: a batch sums per tree, ``batch.py``). ``self.deferred`` keeps the deferred
+        nodes' ids (in plan order) for whoever splits a forest into its trees;
+        ``self.outputs`` the downloaded arrays' buffers (``download.py``)."""
+        kern, queue = self.kern, self.queue
         options, scale = self.options, self.scale
         n_level_nodes = int(self.level_host[1])  # the last (empty) level starts at the count
         n_small = int(self.level_host[3])
@@ -337,18 +351,18 @@ class DeviceBuild:
         t_sub = time.perf_counter()
         n_nodes = n_level_nodes
         if n_small:
-            # Small subtrees: all deferred nodes in one launch, appended after the level nodes.
-            # Scratch of 2 slots per position: fresh boxes (kept: the download packs the
-            # boxes into their pages, already resident), and for the ints the level-only
-            # records that no kernel reads any more (sized for it in __init__).
-            ints, float4s = self.ints, self.float4s
-            t_lo, t_hi = float4s(2 * n_tri), float4s(2 * n_tri)
-            self.pack_into = (t_lo, t_hi)
-            t_first, t_count = self.node_axis, self.node_plane
-            t_left = self.node_chunk_begin
-            subtree_size, subtree_offset = ints(n_small), ints(n_small)
-            subtree = {"t_lo": t_lo, "t_hi": t_hi, "t_first": t_first, "t_count": t_count,
-                       "t_left": t_left}
+            # Small subtrees: all deferred nodes in one launch, written into the node arrays
+            # after the level nodes, each where allot_subtrees made room for it.
+            ints = self.ints
+            slot, size, offset = ints(n_small), ints(n_small), ints(n_small)
+            self._subtrees = {"subtree_slot": slot, "subtree_size": size,
+                              "subtree_offset": offset}
+            kern.allot_subtrees(queue, 1, small_nodes=self.small_nodes, n_small=n_small,
+                                n_level_nodes=n_level_nodes, node_count=self.node_count,
+                                subtree_slot=slot)
+            into_nodes = {"t_lo": self.node_lo, "t_hi": self.node_hi,
+                          "t_first": self.node_first, "t_count": self.node_count,
+                          "t_left": self.node_left}
             kern.build_subtrees(queue, n_small, small_nodes=self.small_nodes,
                                 small_depth=self.small_depth, node_odd=self.node_odd,
                                 n_small=n_small, area_scale=scale, c_trav=options.c_trav,
@@ -358,17 +372,12 @@ class DeviceBuild:
                                 node_hi=self.node_hi, node_clo=self.node_clo,
                                 node_chi=self.node_chi, idx_even=self.idx, idx_odd=self.idx_tmp,
                                 lo_even=self.prim_lo, hi_even=self.prim_hi, lo_odd=self.tmp_lo,
-                                hi_odd=self.tmp_hi, **subtree, subtree_size=subtree_size)
+                                hi_odd=self.tmp_hi, **into_nodes, subtree_slot=slot,
+                                subtree_size=size)
             self.method.finish()
             kern.place_subtrees(queue, 1, level=self.level, n_small=n_small,
-                                n_level_nodes=n_level_nodes, subtree_size=subtree_size,
-                                subtree_offset=subtree_offset)
-            kern.relocate_subtrees(queue, n_small, small_nodes=self.small_nodes,
-                                   small_depth=self.small_depth, n_small=n_small,
-                                   subtree_size=subtree_size, subtree_offset=subtree_offset,
-                                   **subtree, node_lo=self.node_lo, node_hi=self.node_hi,
-                                   node_first=self.node_first, node_count=self.node_count,
-                                   node_left=self.node_left, node_depth=self.node_depth)
+                                n_level_nodes=n_level_nodes, subtree_size=size,
+                                subtree_offset=offset)
             cl.enqueue_copy(queue, self.level_host, self.level, is_blocking=True)
             n_nodes = int(self.level_host[5])
         else:
@@ -381,41 +390,42 @@ class DeviceBuild:
 
     def _download(self, n_nodes: int, n_small: int, extra: tuple = (),
                   sums: bool = True) -> BuildResult:
-        """Cost sums on the device (when ``sums``), then the one download."""
+        """Compact the nodes into the returned arrays (on the host's memory: the download
+        itself), then the cost sums over them on the device (when ``sums``)."""
         kern, queue, scale = self.kern, self.queue, self.scale
-        n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
-        partial = self.buffer(8 * rounded_count(n_sum_chunks))
-        if sums:
-            kern.node_sums(queue, n_sum_chunks, n_nodes=n_nodes, area_scale=scale,
-                           unit_areas=self.root_area == 0, node_lo=self.node_lo,
-                           node_hi=self.node_hi, node_left=self.node_left,
-                           node_count=self.node_count, partial=partial)
-            kern.fold_sums(queue, 1, n_partials=n_sum_chunks, partial=partial)
-
-        # The boxes packed as (N, 3) into dead scratch: the subtree kernel's (pages it
-        # touched), else the centroid-box records.
-        packed_min, packed_max = self.pack_into
-        kern.pack_boxes(queue, (n_nodes + CHUNK - 1) // CHUNK, n_nodes=n_nodes,
-                        node_lo=self.node_lo, node_hi=self.node_hi, node_min=packed_min,
-                        node_max=packed_max)
         t_down = time.perf_counter()
-        node_min = new_array((n_nodes, 3), _F32)
-        node_max = new_array((n_nodes, 3), _F32)
-        left = new_array((n_nodes,), _I32)
-        first = new_array((n_nodes,), _I32)
-        count = new_array((n_nodes,), _I32)
-        prim_index = new_array((self.n_tri,), _I32)
-        totals = np.zeros(2, dtype=_F32)
-        copies = [(node_min, packed_min), (node_max, packed_max), (left, self.node_left),
-                  (first, self.node_first), (count, self.node_count),
-                  (prim_index, self.index_buffer), *extra]
         # One whole tree: its depths for the statistics (forests split their trees first).
-        depth = None
-        if self.forest is None and self.n_roots == 1:
-            depth = new_array((n_nodes,), _I32)
-            copies.append((depth, self.node_depth))
+        with_depth = self.forest is None and self.n_roots == 1
+        self.outputs = out = NodeOutputs(self, n_nodes, with_depth)
+        nodes = {"node_lo": self.node_lo, "node_hi": self.node_hi,
+                 "node_left": self.node_left, "node_first": self.node_first,
+                 "node_count": self.node_count}
+        n_dense = self.n_level_nodes
+        kern.pack_nodes(queue, (n_dense + CHUNK - 1) // CHUNK, n_nodes=n_dense, **nodes,
+                        **{k: v for k, v in out.buffers.items() if k != "out_depth"})
+        if n_small:
+            kern.pack_subtrees(queue, n_small, small_nodes=self.small_nodes,
+                               small_depth=self.small_depth, n_small=n_small,
+                               with_depth=with_depth, **self._subtrees, **nodes,
+                               **out.buffers)
+        totals = np.zeros(2, dtype=_F32)
+        copies = list(extra)
         if sums:
+            n_sum_chunks = (n_nodes + CHUNK - 1) // CHUNK
+            partial = self.buffer(8 * rounded_count(n_sum_chunks))
+            kern.node_sums(queue, n_sum_chunks, n_nodes=n_nodes, area_scale=scale,
+                           unit_areas=self.root_area == 0, node_min=out.buffers["out_min"],
+                           node_max=out.buffers["out_max"], node_left=out.buffers["out_left"],
+                           node_count=out.buffers["out_count"], partial=partial)
+            kern.fold_sums(queue, 1, n_partials=n_sum_chunks, partial=partial)
             copies.append((totals, partial))
+        prim_index = self.prim_index
+        if self.index_buffer is not self.idx:  # the sweep's x list: positions
+            prim_index = new_array((self.n_tri,), _I32)
+            self.host_bytes += prim_index.nbytes
+        if self.index_buffer is not self.idx or not self.host_memory:
+            copies.append((prim_index, self.index_buffer))
+        out.copy_home(queue)
         for host, dev in copies:
             cl.enqueue_copy(queue, host, dev, is_blocking=False)
         queue.finish()
@@ -424,15 +434,13 @@ class DeviceBuild:
 
         if self.index_buffer is not self.idx and self.forest is not None:
             prim_index = self.forest.order[prim_index]  # sweep lists hold positions
-        right = new_array((n_nodes,), _I32)
-        np.add(left, 1, out=right)
-        right[left < 0] = -1
-        self.host_bytes += sum(host.nbytes for host, _ in copies) + right.nbytes
-        if depth is not None:
+        self.host_bytes += out.nbytes + sum(host.nbytes for host, _ in extra)
+        if out.depth is not None:
             for begin, end, level_depth in self.level_ranges:  # the subtrees' are in place
-                depth[begin:end] = level_depth
-        result = BuildResult(node_min=node_min, node_max=node_max, left=left, right=right,
-                             first=first, count=count, prim_index=prim_index, depth=depth)
+                out.depth[begin:end] = level_depth
+        result = BuildResult(node_min=out.node_min, node_max=out.node_max, left=out.left,
+                             right=out.right, first=out.first, count=out.count,
+                             prim_index=prim_index, depth=out.depth)
         root_area = self.root_area or 1.0  # unit areas: the root counts 1
         result.stats = {
             "build_seconds": t_end - self.t_start,
