@@ -17,9 +17,8 @@ inline void pack_node(int src, int dst, int shift, __global const float4 *node_l
                       __global float *out_min, __global float *out_max, __global int *out_left,
                       __global int *out_right, __global int *out_first,
                       __global int *out_count) {
-    float4 lo = node_lo[src], hi = node_hi[src];
-    out_min[3 * dst] = lo.x; out_min[3 * dst + 1] = lo.y; out_min[3 * dst + 2] = lo.z;
-    out_max[3 * dst] = hi.x; out_max[3 * dst + 1] = hi.y; out_max[3 * dst + 2] = hi.z;
+    vstore3(node_lo[src].xyz, dst, out_min);
+    vstore3(node_hi[src].xyz, dst, out_max);
     int left = node_left[src];
     left = left >= 0 ? left - shift : -1;
     out_left[dst] = left;

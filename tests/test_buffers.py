@@ -61,6 +61,28 @@ def test_the_pool_is_sized_by_its_recent_builds(device: Device) -> None:
     assert pool.take(MIN_POOLED_BYTES).size == MIN_POOLED_BYTES
 
 
+def test_a_build_of_a_new_size_does_not_keep_the_last_sizes_buffers(device: Device) -> None:
+    """Takes that miss drop free buffers of other classes once the buffers out and free
+    would pass the largest recent footprint; takes that hit drop nothing."""
+    pool = BufferPool(device.context)
+    old = [pool.take(4 * MIN_POOLED_BYTES) for _ in range(3)]
+    pool.give(old)  # footprint 12 MiB, all free
+    again = pool.take(4 * MIN_POOLED_BYTES)
+    assert again in old and pool.free_bytes == 8 * MIN_POOLED_BYTES  # a hit drops nothing
+    pool.give([again])
+    three = size_class(3 * MIN_POOLED_BYTES)  # about 3.4 MiB
+    new = [pool.take(three)]  # out 3.4 + free 12 > 12: the oldest goes
+    assert pool.free_bytes == 8 * MIN_POOLED_BYTES
+    new += [pool.take(three) for _ in range(2)]  # out 10.1: under 2 MiB may stay free
+    assert pool.free_bytes == 0
+    pool.give(new)
+    assert pool.free_bytes == 3 * three
+    taken = pool.take(3 * MIN_POOLED_BYTES)
+    pool.forget([taken])  # a failed build keeps it: no longer counted as out
+    pool.take(16 * MIN_POOLED_BYTES)  # out 16 > footprint 12: every free buffer goes
+    assert pool.free_bytes == 0
+
+
 def test_a_build_reports_its_peak_bytes(device: Device) -> None:
     result = engine.build(MESH, BuildOptions(), device)
     stats = result.stats

@@ -14,7 +14,9 @@ fails gives nothing back.
 The pool is sized by the meshes it builds: its free buffers stay under the footprint of the
 largest of its last ``RECENT_BUILDS`` builds (what the next similar build takes again), and
 under ``POOL_MAX_BYTES`` if that is set; beyond that the oldest free buffers are dropped
-(freed with their last reference).
+(freed with their last reference). A take that finds no free buffer of its class drops the
+oldest free ones of other classes while the buffers out plus free ones would pass that
+footprint: a build of a new size does not hold the last size's buffers besides its own.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class BufferPool:
         #: Free buffers by size class, each list oldest first, as (give order, buffer).
         self._free: dict[int, list[tuple[int, cl.Buffer]]] = defaultdict(list)
         self._free_bytes = 0
+        self._out_bytes = 0  # taken and not given back
         self._given = 0
         self._recent: deque[int] = deque(maxlen=RECENT_BUILDS)
         self._lock = threading.Lock()
@@ -57,27 +60,40 @@ class BufferPool:
         """A read-write buffer of at least ``nbytes`` (its contents are undefined)."""
         size = size_class(nbytes)
         with self._lock:
+            self._out_bytes += size
             free = self._free[size]
             if free:
                 self._free_bytes -= size
                 return free.pop()[1]
+            if self._recent:
+                self._drop_oldest(max(self._recent) - self._out_bytes)
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size)
+
+    def _drop_oldest(self, limit: int) -> None:
+        """Drop the oldest free buffers until at most ``limit`` bytes are free (lock held)."""
+        while self._free_bytes > max(limit, 0):
+            oldest = min((free[0][0], size) for size, free in self._free.items() if free)
+            self._free[oldest[1]].pop(0)
+            self._free_bytes -= oldest[1]
 
     def give(self, buffers: list[cl.Buffer]) -> None:
         """Keep ``buffers`` (taken from this pool, no command pending on them) for reuse,
         dropping the oldest free buffers beyond the pool's size."""
         with self._lock:
-            self._recent.append(sum(int(b.size) for b in buffers))
-            limit = min(self.max_bytes, max(self._recent))
+            footprint = sum(int(b.size) for b in buffers)
+            self._recent.append(footprint)
+            self._out_bytes = max(self._out_bytes - footprint, 0)
             for buffer in buffers:
                 size = int(buffer.size)
                 self._given += 1
                 self._free[size].append((self._given, buffer))
                 self._free_bytes += size
-            while self._free_bytes > limit:
-                oldest = min((free[0][0], size) for size, free in self._free.items() if free)
-                self._free[oldest[1]].pop(0)
-                self._free_bytes -= oldest[1]
+            self._drop_oldest(min(self.max_bytes, max(self._recent)))
+
+    def forget(self, buffers: list[cl.Buffer]) -> None:
+        """``buffers`` were taken and will not come back (a failed build keeps them)."""
+        with self._lock:
+            self._out_bytes = max(self._out_bytes - sum(int(b.size) for b in buffers), 0)
 
     def clear(self) -> None:
         with self._lock:

@@ -264,6 +264,9 @@ class DeviceBuild:
         self.queue.finish()
         taken, self._taken, self._uploading = self._taken, [], []
         self._pool.give(taken)
+        # The buffers over returned host arrays: the arrays go back to the host pool when
+        # the caller lets go of them, not when a collection finds this build's cycles.
+        self.outputs = self.idx = self.index_buffer = None
 
     def __enter__(self) -> DeviceBuild:
         return self
@@ -273,6 +276,8 @@ class DeviceBuild:
         from the pool (commands on them may still be queued), to be freed with it."""
         if kind is None:
             self.release()
+        else:
+            self._pool.forget(self._taken)
 
     def run_levels(self, method: LevelMethod, cancel: threading.Event | None,
                    defer_threshold: int | None = None, depth_offset: int = 0) -> None:
