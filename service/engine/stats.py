@@ -99,18 +99,29 @@ def tree_statistics(result: BuildResult, options: BuildOptions,
                     parallel: bool = True) -> dict[str, object]:
     """The float64 statistics (README, "Statistics") of a tree; ``parallel=False`` keeps
     them on the calling thread (see ``cost_statistics``)."""
-    is_leaf = result.left < 0
-    leaf_count = int(np.count_nonzero(is_leaf))
     depth = result.depth if result.depth is not None else node_depths(result.left)
-    # The leaves' sizes and depths from whole-tree passes, not from copies of the leaves'
-    # entries: interior nodes count 0, and every leaf holds at least
-    # one primitive, so the histogram of all counts with bin 0 cleared is the leaves'. The
-    # sums are of integers, exact, so the means are what numpy's mean would give.
-    histogram = np.bincount(result.count)
+    # Leaf counts and depth sums chunk by chunk: no temporaries the size of the tree (they
+    # would add to the build's peak memory).
+    # The leaves' sizes and depths from passes over all nodes, not from copies of the
+    # leaves' entries: interior nodes count 0, and every leaf holds at least one primitive,
+    # so the histogram of all counts with bin 0 cleared is the leaves'. The sums are of
+    # integers, exact, so the means are what numpy's mean would give. Chunk by chunk: no
+    # temporaries the size of the tree (bincount's int64 copy of the counts among them),
+    # which would add to the build's peak memory.
+    leaf_count = depth_sum = 0
+    histogram = np.zeros(1, dtype=np.int64)
+    for begin in range(0, result.left.shape[0], AREA_CHUNK):
+        part = slice(begin, begin + AREA_CHUNK)
+        is_leaf = result.left[part] < 0
+        leaf_count += int(np.count_nonzero(is_leaf))
+        depth_sum += int(np.multiply(depth[part], is_leaf).sum(dtype=np.int64))  # 6x where=
+        counts = np.bincount(result.count[part])
+        if counts.shape[0] > histogram.shape[0]:
+            histogram = np.pad(histogram, (0, counts.shape[0] - histogram.shape[0]))
+        histogram[:counts.shape[0]] += counts
     histogram[0] = 0
     sizes = np.flatnonzero(histogram)
     size_sum = int(np.dot(histogram, np.arange(histogram.shape[0], dtype=np.int64)))
-    depth_sum = int(np.multiply(depth, is_leaf).sum(dtype=np.int64))  # 6x sum(where=)
     return {
         **cost_statistics(result, options, parallel),
         "node_count": int(result.left.shape[0]),
