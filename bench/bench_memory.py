@@ -76,9 +76,13 @@ first = build(triangles)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 stats = first.stats
 del first
-times = [build(triangles).stats["build_seconds"] for _ in range(repeats)]
+warm = [build(triangles).stats for _ in range(repeats)]
+times = [s["build_seconds"] for s in warm]
+# The subtrees and the download (the compaction moved from one to the other).
+tail = [s["phase_seconds"]["subtrees"] + s["phase_seconds"]["download"] for s in warm]
 print(json.dumps({"triangles": int(triangles.shape[0]), "loaded": loaded, "peak": peak,
                   "cold_seconds": stats["build_seconds"], "seconds": statistics.median(times),
+                  "tail_seconds": statistics.median(tail),
                   "peak_device_bytes": stats.get("peak_device_bytes"),
                   "peak_host_bytes": stats.get("peak_host_bytes")}))
 """
@@ -123,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         per_tri = [(x["peak"] - x["loaded"]) / x["triangles"] for x in items]
         return {"triangles": items[0]["triangles"], "bytes_per_triangle": min(per_tri),
                 "seconds": statistics.median(x["seconds"] for x in items),
+                "tail_seconds": statistics.median(x["tail_seconds"] for x in items),
                 "peak_device_bytes": items[0]["peak_device_bytes"],
                 "peak_host_bytes": items[0]["peak_host_bytes"]}
 
@@ -133,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append([version, f"{s['triangles']:,}", f"{s['bytes_per_triangle']:.0f}",
                          f"{s['seconds'] * 1e3:.0f}",
                          f"{s['seconds'] / table[version][1]['seconds']:.2f}x",
+                         f"{s['tail_seconds'] * 1e3:.0f}",
                          _mib(s["peak_device_bytes"]), _mib(s["peak_host_bytes"])])
     new = table["new"]
     mem = new[MEMORY_COPIES]["bytes_per_triangle"]
@@ -158,11 +164,14 @@ def main(argv: list[str] | None = None) -> int:
         f"* mesh: {MESH} (copies side by side, shifted on x); a child process per "
         "measurement; bytes per triangle = (`ru_maxrss` after the first build - RSS once the "
         "triangles are loaded) / triangles, the smallest of the rounds; time = median warm "
-        "`build_seconds`; peak device/host bytes: the build's own statistics (new code only)\n"
+        "`build_seconds`; subtrees + download = median warm `phase_seconds` of the two (the "
+        "nodes' compaction is in one or the other); peak device/host bytes: the build's own "
+        "statistics\n"
         f"* load: start `{load_before['uptime']}`, end `{load_after['uptime']}`\n")
     body = "\n".join(f"    {c}" for c in checks)
     report = markdown_table(["code", "triangles", "peak RSS B/triangle", "warm build ms",
-                             "time / 1x", "peak_device_bytes MiB", "peak_host_bytes MiB"], rows)
+                             "time / 1x", "subtrees + download ms", "peak_device_bytes MiB",
+                             "peak_host_bytes MiB"], rows)
     args.out.mkdir(parents=True, exist_ok=True)
     write_report(args.out / "memory.md", "clbvh memory and scaling benchmark",
                  [("Targets", body), ("Results", report)], preamble)

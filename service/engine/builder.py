@@ -19,9 +19,12 @@ names):
   ``partition_scatter``  the stable partition, with per-chunk child boxes
   ``finish_children``    child records from those boxes; the next level reads the scatter's
                          target (two position buffers alternate by level parity)
-* ``build_subtrees`` finishes every deferred small node in one launch,
-  ``place_subtrees``/``relocate_subtrees`` append them after the level nodes, and
-  ``node_sums``/``fold_sums`` reduce the cost statistics.
+* ``allot_subtrees`` gives every deferred small node room in the node arrays,
+  ``build_subtrees`` finishes them all in one launch, writing there, and ``place_subtrees``
+  numbers them after the level nodes.
+* ``pack_nodes``/``pack_subtrees`` compact the nodes into the returned arrays (on a CPU
+  device: into the host's arrays themselves, ``download.py``), and
+  ``node_sums``/``fold_sums`` reduce the cost statistics over them.
 
 Kernels are called with their arguments by name (``programs.py``).
 """
@@ -136,6 +139,7 @@ class DeviceBuild:
         self.queue = queue = device.queue
         #: Whether kernels can write the host's arrays in place (``download.py``).
         self.host_memory = device.host_cores
+        self.outputs: NodeOutputs | None = None
         self.n_tri = n_tri = int(len(triangles) if forest is None else forest.order.shape[0])
         n_roots = 1 if forest is None else int(forest.roots.shape[0])
         capacity = max(2 * n_tri - n_roots, 1)
