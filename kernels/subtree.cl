@@ -266,7 +266,7 @@ __kernel void allot_subtrees(__global const int *small_nodes, int n_small, int n
     int slot = n_level_nodes;
     for (int k = 0; k < n_small; ++k) {
         subtree_slot[k] = slot;
-        slot += 2 * node_count[small_nodes[k]] - 2;
+        slot += max(2 * node_count[small_nodes[k]] - 2, 0);
     }
 }
 

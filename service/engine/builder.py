@@ -344,7 +344,7 @@ class DeviceBuild:
         depths = np.empty(n_small, dtype=_I32)
         extra = ((deferred, self.small_nodes), (depths, self.small_depth)) if n_small else ()
         self.n_level_nodes = n_level_nodes
-        result = self._download(n_level_nodes, 0, extra, sums=False)
+        result = self._download(n_level_nodes, n_small, extra, sums=False, built=False)
         return result, deferred, depths
 
     def finish(self, sums: bool = True) -> BuildResult:
@@ -397,10 +397,11 @@ class DeviceBuild:
         extra = ((self.deferred, self.small_nodes),) if n_small else ()
         return self._download(n_nodes, n_small, extra, sums=sums)
 
-    def _download(self, n_nodes: int, n_small: int, extra: tuple = (),
-                  sums: bool = True) -> BuildResult:
+    def _download(self, n_nodes: int, n_small: int, extra: tuple = (), sums: bool = True,
+                  built: bool = True) -> BuildResult:
         """Compact the nodes into the returned arrays (on the host's memory: the download
-        itself), then the cost sums over them on the device (when ``sums``)."""
+        itself), then the cost sums over them on the device (when ``sums``). ``built``: the
+        ``n_small`` deferred nodes' subtrees were built (else they stay leaves)."""
         kern, queue, scale = self.kern, self.queue, self.scale
         t_down = time.perf_counter()
         # One whole tree: its depths for the statistics (forests split their trees first).
@@ -412,7 +413,7 @@ class DeviceBuild:
         n_dense = self.n_level_nodes
         kern.pack_nodes(queue, (n_dense + CHUNK - 1) // CHUNK, n_nodes=n_dense, **nodes,
                         **{k: v for k, v in out.buffers.items() if k != "out_depth"})
-        if n_small:
+        if n_small and built:
             kern.pack_subtrees(queue, n_small, small_nodes=self.small_nodes,
                                small_depth=self.small_depth, n_small=n_small,
                                with_depth=with_depth, **self._subtrees, **nodes,
