@@ -11,7 +11,7 @@
  * links renumbered, depths from the small node's down (with_depth). */
 #include "common.h"
 
-inline void pack_node(int src, int dst, int shift, __global const float4 *node_lo,
+inline int pack_node(int src, int dst, int shift, __global const float4 *node_lo,
                       __global const float4 *node_hi, __global const int *node_left,
                       __global const int *node_first, __global const int *node_count,
                       __global float *out_min, __global float *out_max, __global int *out_left,
@@ -25,6 +25,7 @@ inline void pack_node(int src, int dst, int shift, __global const float4 *node_l
     out_right[dst] = left >= 0 ? left + 1 : -1;
     out_first[dst] = node_first[src];
     out_count[dst] = node_count[src];
+    return left;  /* in the compact numbering */
 }
 
 __kernel void pack_nodes(int n_nodes, __global const float4 *node_lo,
@@ -36,7 +37,7 @@ __kernel void pack_nodes(int n_nodes, __global const float4 *node_lo,
     int begin = get_global_id(0) * CHUNK;
     int end = min(begin + CHUNK, n_nodes);
     for (int i = begin; i < end; ++i)
-        pack_node(i, i, 0, node_lo, node_hi, node_left, node_first, node_count, out_min,
+        (void)pack_node(i, i, 0, node_lo, node_hi, node_left, node_first, node_count, out_min,
                   out_max, out_left, out_right, out_first, out_count);
 }
 
@@ -55,17 +56,17 @@ __kernel void pack_subtrees(__global const int *small_nodes, __global const int 
     int root = small_nodes[k];
     int slot = subtree_slot[k], offset = subtree_offset[k], shift = slot - offset;
     // The small node keeps its index (pack_nodes copied it); only its link moves.
-    pack_node(root, root, shift, node_lo, node_hi, node_left, node_first, node_count, out_min,
-              out_max, out_left, out_right, out_first, out_count);
-    int root_left = out_left[root];
+    int root_left = pack_node(root, root, shift, node_lo, node_hi, node_left, node_first,
+                              node_count, out_min, out_max, out_left, out_right, out_first,
+                              out_count);
     if (with_depth && root_left >= 0)
         out_depth[root_left] = out_depth[root_left + 1] = small_depth[k] + 1;
     // Children come after their parent in slot order, so a parent's depth is known first.
     for (int l = 0; l < subtree_size[k]; ++l) {
         int dst = offset + l;
-        pack_node(slot + l, dst, shift, node_lo, node_hi, node_left, node_first, node_count,
-                  out_min, out_max, out_left, out_right, out_first, out_count);
-        int child = out_left[dst];
+        int child = pack_node(slot + l, dst, shift, node_lo, node_hi, node_left, node_first,
+                              node_count, out_min, out_max, out_left, out_right, out_first,
+                              out_count);
         if (with_depth && child >= 0)
             out_depth[child] = out_depth[child + 1] = out_depth[dst] + 1;
     }
