@@ -61,6 +61,16 @@ def test_the_pool_is_sized_by_its_recent_builds(device: Device) -> None:
     assert pool.take(MIN_POOLED_BYTES).size == MIN_POOLED_BYTES
 
 
+def test_the_next_build_gets_each_buffer_back_in_the_same_role(device: Device) -> None:
+    """Buffers of one class come back in the order they were taken, so a role whose pages
+    are mostly never written does not inherit a buffer another role wrote all over."""
+    pool = BufferPool(device.context)
+    taken = [pool.take(2 * MIN_POOLED_BYTES) for _ in range(3)]
+    pool.give(taken)
+    again = [pool.take(2 * MIN_POOLED_BYTES) for _ in range(3)]
+    assert [id(b) for b in again] == [id(b) for b in taken]
+
+
 def test_a_build_of_a_new_size_does_not_keep_the_last_sizes_buffers(device: Device) -> None:
     """Takes that miss drop free buffers of other classes once the buffers out and free
     would pass the largest recent footprint; takes that hit drop nothing."""

@@ -77,13 +77,19 @@ class BufferPool:
             self._free_bytes -= oldest[1]
 
     def give(self, buffers: list[cl.Buffer]) -> None:
-        """Keep ``buffers`` (taken from this pool, no command pending on them) for reuse,
-        dropping the oldest free buffers beyond the pool's size."""
+        """Keep ``buffers`` (taken from this pool, in the order they were taken, no command
+        pending on them) for reuse, dropping the oldest free buffers beyond the pool's size.
+
+        Each class's free list takes them back in reverse, so that the next build's takes
+        (last given first) return them in the order they were taken: a build of the same
+        shape gets every buffer back in the same role, and the pages a role never writes
+        (the level-only records beyond the level nodes) stay untouched instead of becoming
+        resident as roles swap from build to build."""
         with self._lock:
             footprint = sum(int(b.size) for b in buffers)
             self._recent.append(footprint)
             self._out_bytes = max(self._out_bytes - footprint, 0)
-            for buffer in buffers:
+            for buffer in reversed(buffers):
                 size = int(buffer.size)
                 self._given += 1
                 self._free[size].append((self._given, buffer))
