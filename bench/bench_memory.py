@@ -5,10 +5,10 @@ revision, measured in the same run.
 Each measurement runs in a child process of its own (``ru_maxrss`` is a process's high-water
 mark): it loads ``igea_loop1.ply`` (1.07M triangles), puts ``copies`` of it side by side
 (each shifted by the mesh's width on x), builds 20,000 of them (programs loaded), notes its
-RSS, builds once (the figure of the peak:
-``ru_maxrss`` minus that RSS, per triangle), then builds ``--repeats`` more times (the
-median ``build_seconds``: a warm build). Children of the two code versions alternate,
-round by round, so the machine's load hits both alike.
+RSS, builds once (the figure of the peak: ``ru_maxrss`` minus that RSS, per triangle), then
+builds ``--repeats`` more times (the median ``build_seconds``: a warm build; and
+``ru_maxrss`` again: the peak in steady state). Children of the two code versions
+alternate, round by round, so the machine's load hits both alike.
 
     python bench/bench_memory.py [--base REV] [--rounds 2] [--repeats 3] [--out bench/results]
 
@@ -80,7 +80,9 @@ warm = [build(triangles).stats for _ in range(repeats)]
 times = [s["build_seconds"] for s in warm]
 # The subtrees and the download (the compaction moved from one to the other).
 tail = [s["phase_seconds"]["subtrees"] + s["phase_seconds"]["download"] for s in warm]
+warm_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 print(json.dumps({"triangles": int(triangles.shape[0]), "loaded": loaded, "peak": peak,
+                  "warm_peak": warm_peak,
                   "cold_seconds": stats["build_seconds"], "seconds": statistics.median(times),
                   "tail_seconds": statistics.median(tail),
                   "peak_device_bytes": stats.get("peak_device_bytes"),
@@ -125,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     def summary(version: str, copies: int) -> dict[str, float]:
         items = runs[version][copies]
         per_tri = [(x["peak"] - x["loaded"]) / x["triangles"] for x in items]
+        warm_per_tri = [(x["warm_peak"] - x["loaded"]) / x["triangles"] for x in items]
         return {"triangles": items[0]["triangles"], "bytes_per_triangle": min(per_tri),
+                "warm_bytes_per_triangle": min(warm_per_tri),
                 "seconds": statistics.median(x["seconds"] for x in items),
                 "tail_seconds": statistics.median(x["tail_seconds"] for x in items),
                 "peak_device_bytes": items[0]["peak_device_bytes"],
@@ -136,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     for version in versions:
         for s in table[version].values():
             rows.append([version, f"{s['triangles']:,}", f"{s['bytes_per_triangle']:.0f}",
+                         f"{s['warm_bytes_per_triangle']:.0f}",
                          f"{s['seconds'] * 1e3:.0f}",
                          f"{s['seconds'] / table[version][1]['seconds']:.2f}x",
                          f"{s['tail_seconds'] * 1e3:.0f}",
@@ -163,13 +168,16 @@ def main(argv: list[str] | None = None) -> int:
         f"{' with uncommitted changes' if git['changed'] else ''}\n"
         f"* mesh: {MESH} (copies side by side, shifted on x); a child process per "
         "measurement; bytes per triangle = (`ru_maxrss` after the first build - RSS once the "
-        "triangles are loaded) / triangles, the smallest of the rounds; time = median warm "
+        "triangles are loaded) / triangles, the smallest of the rounds; after warm builds: "
+        "the same with `ru_maxrss` after the warm builds too (pooled buffers that change "
+        "roles from build to build show here); time = median warm "
         "`build_seconds`; subtrees + download = median warm `phase_seconds` of the two (the "
         "nodes' compaction is in one or the other); peak device/host bytes: the build's own "
         "statistics\n"
         f"* load: start `{load_before['uptime']}`, end `{load_after['uptime']}`\n")
     body = "\n".join(f"    {c}" for c in checks)
-    report = markdown_table(["code", "triangles", "peak RSS B/triangle", "warm build ms",
+    report = markdown_table(["code", "triangles", "peak RSS B/triangle",
+                             "after warm builds B/triangle", "warm build ms",
                              "time / 1x", "subtrees + download ms", "peak_device_bytes MiB",
                              "peak_host_bytes MiB"], rows)
     args.out.mkdir(parents=True, exist_ok=True)
