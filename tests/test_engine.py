@@ -670,7 +670,7 @@ def test_statistics_left_for_later_are_the_same_statistics():
     BuildOptions(adaptive_bins=False, bins=4),
 ])
 def test_device_depths_match_the_tree_walk(options):
-    """The builder's depths (level ranges + relocate_subtrees) against their numpy twin,
+    """The builder's depths (level ranges + pack_subtrees) against their numpy twin,
     ``stats.node_depths``; the statistics use them instead of walking the tree."""
     from clbvh.service.engine import build
     from clbvh.service.engine.stats import node_depths

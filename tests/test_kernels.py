@@ -1105,7 +1105,7 @@ def test_build_subtrees_cost_matches_twin(dev: Dev, adaptive: bool) -> None:
     assert relative(cost, twin) < 1e-4, (cost, twin)
 
 
-def test_place_and_relocate_two_subtrees(dev: Dev) -> None:
+def test_place_and_pack_two_subtrees(dev: Dev) -> None:
     """Two small children of a level-built root: both subtrees are appended after the 3
     level nodes in small-list order; the assembled tree passes check_tree and each subtree
     equals the twin's tree of its own triangles."""

@@ -516,7 +516,7 @@ class LevelMethod:
         raise NotImplementedError
 
     def finish(self, with_small: bool = False) -> None:
-        """Work after the last level, before the deferred subtrees are relocated."""
+        """Work after the last level, before the deferred subtrees are numbered."""
 
 
 class BinnedLevels(LevelMethod):
