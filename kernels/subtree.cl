@@ -43,57 +43,100 @@ inline float8 pack_box(float4 lo, float4 hi) { return (float8)(lo, -hi); }
 
 inline float packed_area(float8 box, float scale) { return area_of(box.lo, -box.hi, scale); }
 
-inline void clear_packed_bins(float8 *bin_box, int *bin_n, int nb) {
-    for (int axis = 0; axis < 3; ++axis)
-        for (int k = axis * BINS; k < axis * BINS + nb; ++k) {
-            bin_box[k] = (float8)(INFINITY); bin_n[k] = 0;
-        }
+/* A bin: its packed box and its count in one 64-byte record, so that one byte offset per
+ * axis (computed for the three axes in one vector) addresses both. Bins of axis a are
+ * records [a * BINS, (a + 1) * BINS). */
+typedef struct { float8 box; int n; int pad[7]; } Bin;
+#define BIN_BYTES 64
+#define BIN_AT(bins, off) ((Bin *)((char *)(bins) + (off)))
+
+inline void clear_packed_bins(Bin *bins, int count) {
+    for (int k = 0; k < count; ++k) { bins[k].box = (float8)(INFINITY); bins[k].n = 0; }
 }
 
-/* bins.h accumulate_bins with packed boxes (a min/max union: order-independent). */
+inline void add_to_bin(Bin *bins, uint off, float8 box) {
+    Bin *bin = BIN_AT(bins, off);
+    bin->box = min8(bin->box, box);
+    bin->n += 1;
+}
+
+/* bins.h accumulate_bins with packed boxes (a min/max union: order-independent), two
+ * primitives per step: their centroids and bin offsets as the halves of one float8/int8. */
 inline void accumulate_packed_bins(int begin, int end, __global const float4 *pos_lo,
                                    __global const float4 *pos_hi, float4 c_lo, float4 scale,
-                                   int nb, float8 *bin_box, int *bin_n) {
-    for (int j = begin; j < end; ++j) {
-        float4 lo = pos_lo[j], hi = pos_hi[j];
-        float4 c = box_centroid(lo, hi);
-        int4 k = convert_int4((c - c_lo) * scale), top = (int4)(nb - 1);
+                                   int nb, Bin *bins) {
+    float8 c_lo2 = (float8)(c_lo, c_lo), scale2 = (float8)(scale, scale);
+    int8 top = (int8)(nb - 1);
+    int8 axis_at = (int8)(0, BINS, 2 * BINS, 0, 0, BINS, 2 * BINS, 0) * BIN_BYTES;
+    int j = begin;
+    for (; j + 1 < end; j += 2) {
+        float8 lo = (float8)(pos_lo[j], pos_lo[j + 1]), hi = (float8)(pos_hi[j], pos_hi[j + 1]);
+        float8 c = 0.5f * lo + 0.5f * hi;  // box_centroid of both
+        int8 k = convert_int8((c - c_lo2) * scale2);
         k = k < top ? k : top;
+        uint8 off = as_uint8(k * BIN_BYTES + axis_at);
+        float8 neg_hi = -hi;
+        float8 box0 = (float8)(lo.lo, neg_hi.lo), box1 = (float8)(lo.hi, neg_hi.hi);
+        add_to_bin(bins, off.s0, box0);
+        add_to_bin(bins, off.s1, box0);
+        add_to_bin(bins, off.s2, box0);
+        add_to_bin(bins, off.s4, box1);
+        add_to_bin(bins, off.s5, box1);
+        add_to_bin(bins, off.s6, box1);
+    }
+    if (j < end) {
+        float4 lo = pos_lo[j], hi = pos_hi[j];
+        int4 k = convert_int4((box_centroid(lo, hi) - c_lo) * scale);
+        k = k < top.lo ? k : top.lo;
+        uint4 off = as_uint4(k * BIN_BYTES + axis_at.lo);
         float8 box = pack_box(lo, hi);
-        int kx = k.x, ky = BINS + k.y, kz = 2 * BINS + k.z;
-        bin_box[kx] = min8(bin_box[kx], box); bin_n[kx] += 1;
-        bin_box[ky] = min8(bin_box[ky], box); bin_n[ky] += 1;
-        bin_box[kz] = min8(bin_box[kz], box); bin_n[kz] += 1;
+        add_to_bin(bins, off.s0, box);
+        add_to_bin(bins, off.s1, box);
+        add_to_bin(bins, off.s2, box);
     }
 }
 
-/* Half areas of three packed boxes, one per lane: per lane, half_area's float32 operations. */
-inline float4 packed_areas3(float8 b0, float8 b1, float8 b2, float scale) {
-    float4 d0 = (-b0.hi - b0.lo) * scale, d1 = (-b1.hi - b1.lo) * scale;
-    float4 d2 = (-b2.hi - b2.lo) * scale;
-    d0 = d0 > 0.0f ? d0 : (float4)(0.0f);
-    d1 = d1 > 0.0f ? d1 : (float4)(0.0f);
-    d2 = d2 > 0.0f ? d2 : (float4)(0.0f);
-    float4 x = (float4)(d0.x, d1.x, d2.x, 0.0f);
-    float4 y = (float4)(d0.y, d1.y, d2.y, 0.0f);
-    float4 z = (float4)(d0.z, d1.z, d2.z, 0.0f);
+/* Half areas of six packed boxes (three axes' left sides a*, right sides b*), one per lane
+ * (left of axis 0..2, -, right of axis 0..2, -): per lane, half_area's float32 operations. */
+inline float8 packed_areas6(float8 a0, float8 a1, float8 a2, float8 b0, float8 b1, float8 b2,
+                            float scale) {
+    float8 d0 = (-(float8)(a0.hi, b0.hi) - (float8)(a0.lo, b0.lo)) * scale;
+    float8 d1 = (-(float8)(a1.hi, b1.hi) - (float8)(a1.lo, b1.lo)) * scale;
+    float8 d2 = (-(float8)(a2.hi, b2.hi) - (float8)(a2.lo, b2.lo)) * scale;
+    d0 = d0 > 0.0f ? d0 : (float8)(0.0f);
+    d1 = d1 > 0.0f ? d1 : (float8)(0.0f);
+    d2 = d2 > 0.0f ? d2 : (float8)(0.0f);
+    // x = (d0.s0, d1.s0, d2.s0, 0, d0.s4, d1.s4, d2.s4, 0), y and z alike: a transpose
+    // within each 128-bit half, written as the seven shuffles it takes (clang's builtin;
+    // element-wise construction compiled to about thirty).
+    float8 zero = (float8)(0.0f);
+    float8 t0 = __builtin_shufflevector(d0, d1, 0, 8, 1, 9, 4, 12, 5, 13);
+    float8 t1 = __builtin_shufflevector(d0, d1, 2, 10, 3, 11, 6, 14, 7, 15);
+    float8 t2 = __builtin_shufflevector(d2, zero, 0, 8, 1, 9, 4, 12, 5, 13);
+    float8 t3 = __builtin_shufflevector(d2, zero, 2, 10, 3, 11, 6, 14, 7, 15);
+    float8 x = __builtin_shufflevector(t0, t2, 0, 1, 8, 9, 4, 5, 12, 13);
+    float8 y = __builtin_shufflevector(t0, t2, 2, 3, 10, 11, 6, 7, 14, 15);
+    float8 z = __builtin_shufflevector(t1, t3, 0, 1, 8, 9, 4, 5, 12, 13);
     return x * y + y * z + z * x;
 }
 
 /* bins.h best_bin_plane with the three axes as the lanes of one vector: per lane, the same
- * float32 operations in the same order, the same ties (lowest plane, then lowest axis). */
-inline float best_plane_3axes(const float8 *bin_box, const int *bin_n, int nb, float4 scale,
-                              float area_scale, int *best_axis, int *best_plane) {
-    float4 left_area[BINS];
+ * float32 operations in the same order, the same ties (lowest plane, then lowest axis).
+ * The forward scan keeps the left sides' boxes, the backward scan takes both sides' areas
+ * at once, and leaves every bin it read empty again for the next node (the kernel clears
+ * them once). *n_left: the best plane's left count. */
+inline float best_plane_3axes(Bin *bins, int nb, float4 scale, float area_scale,
+                              int *best_axis, int *best_plane, int *n_left) {
+    float8 left_box[3 * BINS];
     int4 left_n[BINS];
     float8 b0 = (float8)(INFINITY), b1 = b0, b2 = b0;
     int4 n = (int4)(0);
     for (int p = 0; p < nb - 1; ++p) {
-        b0 = min8(b0, bin_box[p]);
-        b1 = min8(b1, bin_box[BINS + p]);
-        b2 = min8(b2, bin_box[2 * BINS + p]);
-        n += (int4)(bin_n[p], bin_n[BINS + p], bin_n[2 * BINS + p], 0);
-        left_area[p] = packed_areas3(b0, b1, b2, area_scale);
+        b0 = min8(b0, bins[p].box);
+        b1 = min8(b1, bins[BINS + p].box);
+        b2 = min8(b2, bins[2 * BINS + p].box);
+        n += (int4)(bins[p].n, bins[BINS + p].n, bins[2 * BINS + p].n, 0);
+        left_box[3 * p] = b0; left_box[3 * p + 1] = b1; left_box[3 * p + 2] = b2;
         left_n[p] = n;
     }
     b0 = b1 = b2 = (float8)(INFINITY);
@@ -101,26 +144,37 @@ inline float best_plane_3axes(const float8 *bin_box, const int *bin_n, int nb, f
     float4 axis_best = (float4)(INFINITY);
     int4 axis_plane = (int4)(-1);
     for (int p = nb - 2; p >= 0; --p) {
-        b0 = min8(b0, bin_box[p + 1]);
-        b1 = min8(b1, bin_box[BINS + p + 1]);
-        b2 = min8(b2, bin_box[2 * BINS + p + 1]);
-        n += (int4)(bin_n[p + 1], bin_n[BINS + p + 1], bin_n[2 * BINS + p + 1], 0);
-        float4 metric = left_area[p] * convert_float4(left_n[p])
-                        + packed_areas3(b0, b1, b2, area_scale) * convert_float4(n);
+        Bin *r0 = &bins[p + 1], *r1 = &bins[BINS + p + 1], *r2 = &bins[2 * BINS + p + 1];
+        b0 = min8(b0, r0->box);
+        b1 = min8(b1, r1->box);
+        b2 = min8(b2, r2->box);
+        n += (int4)(r0->n, r1->n, r2->n, 0);
+        r0->box = r1->box = r2->box = (float8)(INFINITY);
+        r0->n = r1->n = r2->n = 0;
+        float8 area = packed_areas6(left_box[3 * p], left_box[3 * p + 1], left_box[3 * p + 2],
+                                    b0, b1, b2, area_scale);
+        float4 metric = area.lo * convert_float4(left_n[p]) + area.hi * convert_float4(n);
         int4 take = (n != 0) & (left_n[p] != 0) & (metric <= axis_best);  // <=: lowest plane
         axis_best = take ? metric : axis_best;
         axis_plane = take ? (int4)(p) : axis_plane;
     }
+    bins[0].box = bins[BINS].box = bins[2 * BINS].box = (float8)(INFINITY);
+    bins[0].n = bins[BINS].n = bins[2 * BINS].n = 0;
     float best = INFINITY;
-    *best_axis = -1;
-    *best_plane = -1;
-    float lane_best[3] = {axis_best.x, axis_best.y, axis_best.z};
-    int lane_plane[3] = {axis_plane.x, axis_plane.y, axis_plane.z};
-    for (int axis = 0; axis < 3; ++axis) {
-        if (!(axis_of(scale, axis) > 0.0f)) continue;  // not binnable
-        if (lane_plane[axis] >= 0 && lane_best[axis] < best) {
-            best = lane_best[axis]; *best_axis = axis; *best_plane = lane_plane[axis];
-        }
+    int axis = -1, plane = -1;
+    // Not binnable axes (scale 0) are skipped; strict <: the lowest axis on ties.
+    if (scale.x > 0.0f && axis_plane.x >= 0) { best = axis_best.x; axis = 0; plane = axis_plane.x; }
+    if (scale.y > 0.0f && axis_plane.y >= 0 && axis_best.y < best) {
+        best = axis_best.y; axis = 1; plane = axis_plane.y;
+    }
+    if (scale.z > 0.0f && axis_plane.z >= 0 && axis_best.z < best) {
+        best = axis_best.z; axis = 2; plane = axis_plane.z;
+    }
+    *best_axis = axis;
+    *best_plane = plane;
+    if (axis >= 0) {
+        int4 counts = left_n[plane];
+        *n_left = axis == 0 ? counts.x : (axis == 1 ? counts.y : counts.z);
     }
     return best;
 }
@@ -156,8 +210,8 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
     int top = 0, used = 1;
     stack_node[top] = 0; stack_depth[top] = small_depth[k]; stack_odd[top] = node_odd[root];
     stack_clo[top] = node_clo[root]; stack_chi[top++] = node_chi[root];
-    float8 bin_box[3 * BINS];
-    int bin_n[3 * BINS];
+    Bin bins[3 * BINS];  // empty between nodes: best_plane_3axes empties what it read
+    clear_packed_bins(bins, 3 * BINS);
     while (top > 0) {
         --top;
         int here = stack_node[top], depth = stack_depth[top], odd = stack_odd[top];
@@ -199,16 +253,12 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         } else {
             nb = subtree_bins(n, adaptive);
             scale = bin_scales(extent, nb);
-            clear_packed_bins(bin_box, bin_n, nb);
-            accumulate_packed_bins(first, first + n, pos_lo, pos_hi, c_lo, scale, nb, bin_box,
-                                   bin_n);
-            float best = best_plane_3axes(bin_box, bin_n, nb, scale, area_scale, &axis, &plane);
+            accumulate_packed_bins(first, first + n, pos_lo, pos_hi, c_lo, scale, nb, bins);
+            int bin_left = n / 2;
+            float best = best_plane_3axes(bins, nb, scale, area_scale, &axis, &plane, &bin_left);
             mode = split_decision(n, axis, best, area_of(t_lo[slot], t_hi[slot], area_scale),
                                   c_trav, c_isect, max_leaf);
-            if (mode == MODE_SPLIT_BIN) {  // the left count, read off the bins
-                n_left = 0;
-                for (int b = 0; b <= plane; ++b) n_left += bin_n[axis * BINS + b];
-            }
+            if (mode == MODE_SPLIT_BIN) n_left = bin_left;  // read off the bins
         }
         if (mode == MODE_LEAF) {
             // The download reads buffer 0: a leaf in buffer 1 sends its indices home.
