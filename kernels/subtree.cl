@@ -43,6 +43,12 @@ inline float8 pack_box(float4 lo, float4 hi) { return (float8)(lo, -hi); }
 
 inline float packed_area(float8 box, float scale) { return area_of(box.lo, -box.hi, scale); }
 
+/* Half area of a node: the small node's from the node arrays (the level's box), a
+ * descendant's from the box its own pass took. */
+inline float node_area(int here, float8 box, float4 root_lo, float4 root_hi, float scale) {
+    return here ? packed_area(box, scale) : area_of(root_lo, root_hi, scale);
+}
+
 /* A bin: its packed box and its count in one 64-byte record, so that one byte offset per
  * axis (computed for the three axes in one vector) addresses both. Bins of axis a are
  * records [a * BINS, (a + 1) * BINS). */
@@ -61,13 +67,16 @@ inline void add_to_bin(Bin *bins, uint off, float8 box) {
 }
 
 /* bins.h accumulate_bins with packed boxes (a min/max union: order-independent), two
- * primitives per step: their centroids and bin offsets as the halves of one float8/int8. */
-inline void accumulate_packed_bins(int begin, int end, __global const float4 *pos_lo,
+ * primitives per step: their centroids and bin offsets as the halves of one float8/int8.
+ * Returns the node's packed box: the minimum over its primitives in position order, the
+ * one the parent's partition pass would have accumulated (same operands, same order). */
+inline float8 accumulate_packed_bins(int begin, int end, __global const float4 *pos_lo,
                                    __global const float4 *pos_hi, float4 c_lo, float4 scale,
                                    int nb, Bin *bins) {
     float8 c_lo2 = (float8)(c_lo, c_lo), scale2 = (float8)(scale, scale);
     int8 top = (int8)(nb - 1);
     int8 axis_at = (int8)(0, BINS, 2 * BINS, 0, 0, BINS, 2 * BINS, 0) * BIN_BYTES;
+    float8 node_box = (float8)(INFINITY);
     int j = begin;
     for (; j + 1 < end; j += 2) {
         float8 lo = (float8)(pos_lo[j], pos_lo[j + 1]), hi = (float8)(pos_hi[j], pos_hi[j + 1]);
@@ -83,6 +92,7 @@ inline void accumulate_packed_bins(int begin, int end, __global const float4 *po
         add_to_bin(bins, off.s4, box1);
         add_to_bin(bins, off.s5, box1);
         add_to_bin(bins, off.s6, box1);
+        node_box = min8(min8(node_box, box0), box1);
     }
     if (j < end) {
         float4 lo = pos_lo[j], hi = pos_hi[j];
@@ -93,7 +103,9 @@ inline void accumulate_packed_bins(int begin, int end, __global const float4 *po
         add_to_bin(bins, off.s0, box);
         add_to_bin(bins, off.s1, box);
         add_to_bin(bins, off.s2, box);
+        node_box = min8(node_box, box);
     }
+    return node_box;
 }
 
 /* Half areas of six packed boxes (three axes' left sides a*, right sides b*), one per lane
@@ -224,11 +236,17 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         float4 extent = c_hi - c_lo;
         int mode = MODE_LEAF, axis = -1, plane = -1, nb = BINS, n_left = n / 2;
         float4 scale = (float4)(0.0f);
+        // The node's box (packed) is taken here, from the pass that reads its primitives
+        // anyway, not by the parent's partition; the small node's own box is the level's.
+        float8 box = (float8)(INFINITY);
         if (n == 1) {
             mode = MODE_LEAF;
+            box = pack_box(pos_lo[first], pos_hi[first]);
         } else if (depth >= SAH_DEPTH_LIMIT ||
                    !(extent.x > 0.0f || extent.y > 0.0f || extent.z > 0.0f)) {
             mode = n <= max_leaf ? MODE_LEAF : MODE_MEDIAN;
+            for (int j = first; j < first + n; ++j)
+                box = min8(box, pack_box(pos_lo[j], pos_hi[j]));
         } else if (n == 2) {
             // Two primitives: every plane between them splits {a} | {b}, so the bins' answer
             // is known without binning (same float32 operations, same result): the first
@@ -237,6 +255,8 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
             nb = subtree_bins(n, adaptive);
             scale = bin_scales(extent, nb);
             axis = scale.x > 0.0f ? 0 : (scale.y > 0.0f ? 1 : (scale.z > 0.0f ? 2 : -1));
+            box = min8(pack_box(pos_lo[first], pos_hi[first]),
+                       pack_box(pos_lo[first + 1], pos_hi[first + 1]));
             float best = INFINITY;
             if (axis >= 0) {
                 plane = 0;
@@ -247,19 +267,22 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                 float area_b = area_of(lo_b, hi_b, area_scale);
                 best = a_left ? area_a * 1.0f + area_b * 1.0f : area_b * 1.0f + area_a * 1.0f;
             }
-            mode = split_decision(n, axis, best, area_of(t_lo[slot], t_hi[slot], area_scale),
+            mode = split_decision(n, axis, best, node_area(here, box, t_lo[slot], t_hi[slot],
+                                                           area_scale),
                                   c_trav, c_isect, max_leaf);
             n_left = 1;
         } else {
             nb = subtree_bins(n, adaptive);
             scale = bin_scales(extent, nb);
-            accumulate_packed_bins(first, first + n, pos_lo, pos_hi, c_lo, scale, nb, bins);
+            box = accumulate_packed_bins(first, first + n, pos_lo, pos_hi, c_lo, scale, nb, bins);
             int bin_left = n / 2;
             float best = best_plane_3axes(bins, nb, scale, area_scale, &axis, &plane, &bin_left);
-            mode = split_decision(n, axis, best, area_of(t_lo[slot], t_hi[slot], area_scale),
+            mode = split_decision(n, axis, best, node_area(here, box, t_lo[slot], t_hi[slot],
+                                                           area_scale),
                                   c_trav, c_isect, max_leaf);
             if (mode == MODE_SPLIT_BIN) n_left = bin_left;  // read off the bins
         }
+        if (here) { t_lo[slot] = box.lo; t_hi[slot] = -box.hi; }
         if (mode == MODE_LEAF) {
             // The download reads buffer 0: a leaf in buffer 1 sends its indices home.
             if (odd)
@@ -273,7 +296,6 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         // No branch on the side: per side (0 left, 1 right) the packed box, the packed
         // centroid box and the next output position. The bin test runs on all lanes
         // (subtree_bin's operations) and keeps the split axis's.
-        float8 side_box[2] = {(float8)(INFINITY), (float8)(INFINITY)};
         float8 side_cen[2] = {(float8)(INFINITY), (float8)(INFINITY)};
         int side_at[2] = {first, first + n_left};
         int median = mode == MODE_MEDIAN;
@@ -288,19 +310,18 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
             int side = !left;
             int out = side_at[side]++;
             to_idx[out] = idx[j]; to_lo[out] = lo; to_hi[out] = hi;
-            side_box[side] = min8(side_box[side], pack_box(lo, hi));
             side_cen[side] = min8(side_cen[side], pack_box(cen, cen));
         }
-        float4 llo = side_box[0].lo, lhi = -side_box[0].hi, lclo = side_cen[0].lo, lchi = -side_cen[0].hi;
-        float4 rlo = side_box[1].lo, rhi = -side_box[1].hi, rclo = side_cen[1].lo, rchi = -side_cen[1].hi;
+        float4 lclo = side_cen[0].lo, lchi = -side_cen[0].hi;
+        float4 rclo = side_cen[1].lo, rchi = -side_cen[1].hi;
         // Children: adjacent local slots; push the right one first so the left is next.
         int child = used;
         used += 2;
         t_left[slot] = base + child;
         t_count[slot] = 0;
         int ls = base + child, rs = ls + 1;
-        t_lo[ls] = llo; t_hi[ls] = lhi; t_first[ls] = first; t_count[ls] = n_left;
-        t_lo[rs] = rlo; t_hi[rs] = rhi; t_first[rs] = first + n_left; t_count[rs] = n - n_left;
+        t_first[ls] = first; t_count[ls] = n_left;  // boxes: when the children are taken
+        t_first[rs] = first + n_left; t_count[rs] = n - n_left;
         stack_node[top] = child + 1; stack_depth[top] = depth + 1; stack_odd[top] = !odd;
         stack_clo[top] = rclo; stack_chi[top++] = rchi;
         stack_node[top] = child; stack_depth[top] = depth + 1; stack_odd[top] = !odd;
