@@ -293,9 +293,9 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
         // both sides are written forward in order.
         __global int *to_idx = idx_of[!odd];
         __global float4 *to_lo = lo_of[!odd], *to_hi = hi_of[!odd];
-        // No branch on the side: per side (0 left, 1 right) the packed box, the packed
-        // centroid box and the next output position. The bin test runs on all lanes
-        // (subtree_bin's operations) and keeps the split axis's.
+        // No branch on the side: per side (0 left, 1 right) the packed centroid box and the
+        // next output position (the children's boxes are taken when they are). The bin
+        // test runs on all lanes (subtree_bin's operations) and keeps the split axis's.
         float8 side_cen[2] = {(float8)(INFINITY), (float8)(INFINITY)};
         int side_at[2] = {first, first + n_left};
         int median = mode == MODE_MEDIAN;
