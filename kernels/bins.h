@@ -154,6 +154,13 @@ inline int split_decision(int n, int best_axis, float best_metric, float node_ar
  * one primitive: a leaf; at most subtree_threshold: deferred; no extent or too deep: split
  * by index (or a leaf); otherwise binned. The partition asks it of the children it is about
  * to bin, so both always agree. */
+/* Binned level nodes of at most this many primitives are binned from their primitives by
+ * evaluate_splits (chunk_runs = DIRECT_RUNS), not from runs their parent's partition wrote:
+ * a run's bins cost more than reading so few primitives again. Above every default
+ * subtree_threshold, so the default build never takes this path. */
+#define DIRECT_BIN_MAX 256
+#define DIRECT_RUNS (-2)
+
 inline int plan_mode(int n, float4 extent, int depth, int subtree_threshold, int max_leaf) {
     if (n == 1) return MODE_LEAF;
     if (n <= subtree_threshold) return MODE_SMALL;

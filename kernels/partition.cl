@@ -135,7 +135,7 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
     for (int s = 0; s < 2; ++s) {
         int child = left + s, cn = node_count[child];
         float4 clo = node_clo[child], extent = node_chi[child] - clo;
-        int binned = !median &&
+        int binned = !median && cn > DIRECT_BIN_MAX &&
                      plan_mode(cn, extent, depth + 1, subtree_threshold, max_leaf) == MODE_BIN;
         int cnb = bins_for(cn, adaptive);
         frame_binned[s] = binned;
@@ -183,10 +183,13 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
     out[2] = side_cen[0].lo; out[3] = -side_cen[0].hi;
     out[4] = side_box[1].lo; out[5] = -side_box[1].hi;
     out[6] = side_cen[1].lo; out[7] = -side_cen[1].hi;
+    // Only run-binned children read their runs (plan_binned_level); they exist only under
+    // the level's first level[7] chunks, for which the slots are sized.
     for (int s = 0; s < 2; ++s) {
         int count = side_count[s], slot = 2 * c + s;
+        if (!frame_binned[s]) continue;
         runs[slot] = count;
-        if (frame_binned[s] && count > 0)
+        if (count > 0)
             store_level_bins(run_bins + (size_t)slot * BIN_RECORDS, bins + s * BIN_RECORDS,
                              bin_n + s * BIN_RECORDS, frame_nb[s]);
     }

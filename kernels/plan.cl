@@ -74,7 +74,9 @@ __kernel void plan_binned_level(__global int *level, int depth, int odd,
                                 __global const int *runs, __global int *small_nodes,
                                 __global int *small_depth, __global uchar *node_odd) {
     int begin = level[1], end = level[4];
-    int fresh = 2 * level[2];
+    // Slots: the previous level's partition wrote 2 per chunk of its first level[7] chunks
+    // (the run-binned ones); fresh slots follow them.
+    int fresh = 2 * level[7];
     level[0] = begin;
     level[1] = end;
     int n_chunks = 0, n_small = level[3], n_fresh = 0;
@@ -89,6 +91,7 @@ __kernel void plan_binned_level(__global int *level, int depth, int odd,
         node_odd[i] = odd;
         int run_first = first_level ? -1 : node_chunk_begin[i];  // read before overwriting
         int run_end = node_chunk_end[i];
+        if (mode == MODE_BIN && n <= DIRECT_BIN_MAX) continue;  // chunks after the others
         node_chunk_begin[i] = n_chunks;
         int first = node_first[i];
         if (mode == MODE_BIN && run_first >= 0) {
@@ -111,6 +114,20 @@ __kernel void plan_binned_level(__global int *level, int depth, int odd,
                 chunks[n_chunks++] = (int4)(i, first + b, first + min(b + CHUNK, n), slot);
             }
         }
+        node_chunk_end[i] = n_chunks;
+    }
+    // Nodes of at most DIRECT_BIN_MAX primitives: one chunk each, binned by evaluate_splits
+    // from their primitives. Their children are never run-binned, so their chunks come last
+    // and the partition's slots scale with the first level[7] chunks only: a build of many
+    // small level nodes (a low subtree_threshold) holds no bins per node.
+    level[7] = n_chunks;
+    for (int i = begin; i < end; ++i) {
+        int n = node_count[i];
+        if (node_mode[i] != MODE_BIN || n > DIRECT_BIN_MAX) continue;
+        int first = node_first[i];
+        node_chunk_begin[i] = n_chunks;
+        chunk_runs[n_chunks] = (int2)(DIRECT_RUNS, DIRECT_RUNS);
+        chunks[n_chunks++] = (int4)(i, first, first + n, -1);
         node_chunk_end[i] = n_chunks;
     }
     level[2] = n_chunks;

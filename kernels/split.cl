@@ -19,7 +19,8 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
                               __global const float4 *node_clo, __global const float4 *node_chi,
                               __global const int2 *chunk_runs, __global const int *runs,
                               __global const float16 *run_bins, __global int *node_n_left,
-                              __global float4 *split_cen) {
+                              __global float4 *split_cen, __global const int4 *chunks,
+                              __global const float4 *pos_lo, __global const float4 *pos_hi) {
     int i = level[0] + get_global_id(0);
     if (i >= level[1] || node_mode[i] != MODE_BIN) return;
     float16 bins[BIN_RECORDS];
@@ -28,13 +29,17 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
     int nb = bins_for(n, adaptive);
     clear_level_bins(bins, bin_n, nb);
     int c_begin = node_chunk_begin[i], c_end = node_chunk_end[i];
+    float4 c_lo = node_clo[i];
+    float4 scale = bin_scales(node_chi[i] - c_lo, nb);
+    if (chunk_runs[c_begin].x == DIRECT_RUNS) {  // a small node: one chunk, its primitives
+        int4 chunk = chunks[c_begin];
+        accumulate_level_bins(chunk.y, chunk.z, pos_lo, pos_hi, c_lo, scale, nb, bins, bin_n);
+    }
     for (int c = c_begin; c < c_end; ++c) {
         int2 slots = chunk_runs[c];
         for (int r = slots.x; r < slots.y; r += 2)
             if (runs[r] > 0) merge_level_bins(run_bins + (size_t)r * BIN_RECORDS, nb, bins, bin_n);
     }
-    float4 c_lo = node_clo[i];
-    float4 scale = bin_scales(node_chi[i] - c_lo, nb);
     int best_axis, best_plane;
     float best = level_best_plane(bins, bin_n, nb, scale, area_scale, &best_axis, &best_plane);
     int mode = split_decision(n, best_axis, best, half_area(node_lo[i], node_hi[i], area_scale),

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from clbvh.service.engine import build, errors
-from clbvh.service.engine.builder import CHUNK
+from clbvh.service.engine.builder import CHUNK, build_on_device
+from clbvh.service.engine.device import default_device
 from clbvh.service.engine.geometry import bin_scale, bins_for
 from clbvh.service.engine.options import MAX_DEPTH, SAH_DEPTH_LIMIT, BuildOptions
 from clbvh.service.engine.result import ARRAY_NAMES, BuildResult
@@ -548,6 +549,20 @@ def test_sweep_is_not_worse_than_two_bins() -> None:
     binned = build(tri, BuildOptions(bins=2))
     check_tree(sweep, tri, BuildOptions(method="sweep"))
     assert sweep.stats["sah_cost"] < binned.stats["sah_cost"]
+
+
+def test_level_by_level_to_the_leaves_holds_no_bins_per_node() -> None:
+    # subtree_threshold=0 puts every small node on a level: they are binned from their
+    # primitives, so the device memory stays a small multiple of the default build's
+    # (a run of bins per child, 3 KB each, made it 22x on 40k triangles).
+    triangles = random_soup(40_000, seed=5)
+    device = default_device()
+    default = build_on_device(triangles, BuildOptions(), device)
+    level_by_level = build_on_device(triangles, BuildOptions(subtree_threshold=0), device)
+    assert (level_by_level.stats["peak_device_bytes"]
+            < 3 * default.stats["peak_device_bytes"])
+    assert level_by_level.stats["small_subtrees"] == 0
+    check_tree(level_by_level, triangles)
 
 
 def test_dropped_triangles_are_reported() -> None:

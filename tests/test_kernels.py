@@ -47,6 +47,9 @@ from invariants import check_tree
 
 F32, I32 = np.float32, np.int32
 MODE_LEAF, MODE_BIN, MODE_MEDIAN, MODE_SMALL, MODE_SPLIT_BIN = 0, 1, 2, 3, 4
+#: kernels/bins.h: binned nodes of at most DIRECT_BIN_MAX primitives are binned from their
+#: primitives (chunk_runs = DIRECT_RUNS).
+DIRECT_BIN_MAX, DIRECT_RUNS = 256, -2
 SENTINEL_INT = -777
 SENTINEL_FLOAT = F32(-12345.0)
 
@@ -517,9 +520,11 @@ def overlapping(n: int) -> np.ndarray:
     return (tri + (np.arange(n, dtype=F32) * F32(1e-3))[:, None, None]).astype(F32)
 
 
-@pytest.mark.parametrize(("bins", "adaptive"), [(4, False), (16, False), (16, True),
-                                                (64, True)])
-def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> None:
+@pytest.mark.parametrize(("bins", "adaptive", "direct"), [
+    (4, False, False), (16, False, False), (16, True, False), (64, True, False),
+    (16, True, True), (64, False, True)])
+def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool,
+                                      direct: bool) -> None:
     """A level of one-chunk nodes and a multi-chunk node whose first chunk holds three runs
     (one empty, with garbage bins), merged from run_bins prepared here from numpy
     histograms, against
@@ -545,6 +550,13 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
     binned = [k for k in range(n_nodes) if modes[k] == MODE_BIN]
     layout = lev.runs(binned, binned, bins, adaptive)
     assert layout.n_runs == len(layout.chunks) + 2  # the multi-chunk node's first has 3
+    if direct:  # small nodes binned from their primitives; their runs' bins made garbage
+        for k in binned:
+            if lev.count[k] <= DIRECT_BIN_MAX:
+                c = layout.c_begin[k]
+                first_slot = layout.chunk_runs[c, 0]
+                layout.run_bins[first_slot * 3 * bins:(first_slot + 1) * 3 * bins] = 7.0
+                layout.chunk_runs[c] = DIRECT_RUNS
     scale = area_scale(lev.lo.min(0).astype(np.float64), lev.hi.max(0).astype(np.float64))
     level = ints([0, n_nodes, len(layout.chunks), 0, n_nodes, 0, 0, 0])
     mode_buf = dev.buf(modes)
@@ -559,7 +571,8 @@ def test_evaluate_splits_matches_twin(dev: Dev, bins: int, adaptive: bool) -> No
              node_axis=axis_buf, node_plane=plane_buf, node_count=dev.buf(lev.count),
              node_lo=dev.buf(float4(lev.node_lo)), node_hi=dev.buf(float4(lev.node_hi)),
              node_clo=dev.buf(float4(lev.node_clo)), node_chi=dev.buf(float4(lev.node_chi)),
-             node_n_left=n_left_buf, split_cen=split_cen, **layout.buffers(dev))
+             node_n_left=n_left_buf, split_cen=split_cen, pos_lo=dev.buf(float4(lev.lo)),
+             pos_hi=dev.buf(float4(lev.hi)), **layout.buffers(dev))
     got_cen = dev.read(split_cen, split_cen_host).reshape(-1, 4, 4)[:, :, :3]
     got_mode = dev.read(mode_buf, modes)
     got_axis = dev.read(axis_buf, modes)
@@ -880,11 +893,17 @@ def test_partition_scatter(dev: Dev, partition_case: PartitionCase) -> None:
             continue
         for side, m in enumerate((mask, ~mask)):
             slot, child = 2 * c + side, case.node_left[node] + side
-            assert got_runs[slot] == m.sum(), (c, side)
             n_child = int(count[child])
+            # Run-binned: the next level bins the child from runs (larger ones than
+            # DIRECT_BIN_MAX); only those runs are written.
             binned = (case.modes[node] == MODE_SPLIT_BIN and n_child > SCATTER_THRESHOLD
-                      and np.any(chi[child] > clo[child]))
-            if not binned or not m.any():
+                      and n_child > DIRECT_BIN_MAX and np.any(chi[child] > clo[child]))
+            if not binned:
+                assert got_runs[slot] == SENTINEL_INT, (c, side)
+                assert np.all(got_bins[slot] == SENTINEL_FLOAT), (c, side)
+                continue
+            assert got_runs[slot] == m.sum(), (c, side)
+            if not m.any():
                 assert np.all(got_bins[slot] == SENTINEL_FLOAT), (c, side)
                 continue
             binned_runs += 1
@@ -1056,12 +1075,14 @@ def test_plan_binned_level_groups_runs(dev: Dev, first_level: int) -> None:
     """plan_binned_level: a binned node with runs gets chunks of consecutive runs up to
     CHUNK primitives (a run never split, empty runs carried along) named by chunk_runs; a
     binned node without runs (node_chunk_begin -1, or every node on the first level) gets
-    CHUNK chunks with fresh slots from 2 * the previous level's chunk count (level[6]
-    counts them); an index split plain chunks; leaves and small nodes none."""
+    CHUNK chunks with fresh slots from 2 * the previous level's run-binned chunk count
+    (level[7]; level[6] counts them); an index split plain chunks; leaves and small nodes
+    none; a binned node of at most DIRECT_BIN_MAX primitives one chunk marked DIRECT_RUNS,
+    after all the others (level[7] counts the others)."""
     threshold, max_leaf, prev_chunks = 100, 4, 7
     run_counts = [600, 500, 0, 300, 1024, 10]
-    counts = ints([sum(run_counts), 2 * CHUNK + 5, 1, 50, 3000])
-    flat = [False, False, False, False, True]
+    counts = ints([sum(run_counts), 2 * CHUNK + 5, 1, 50, 3000, 200])
+    flat = [False, False, False, False, True, False]
     n_level, begin = len(counts), 3
     n_nodes = begin + 3 * n_level
     first = np.zeros(n_nodes, I32)
@@ -1077,7 +1098,8 @@ def test_plan_binned_level_groups_runs(dev: Dev, first_level: int) -> None:
     node_end = np.full(n_nodes, SENTINEL_INT, I32)
     node_begin[begin], node_end[begin] = run_first, run_first + 2 * len(run_counts)
     c_begin, c_end = dev.buf(node_begin), dev.buf(node_end)
-    level = dev.buf(ints([0, begin, prev_chunks, 5, begin + n_level, 0, SENTINEL_INT, 0]))
+    level = dev.buf(ints([0, begin, SENTINEL_INT, 5, begin + n_level, 0, SENTINEL_INT,
+                          prev_chunks]))
     chunks = dev.buf(np.full((64, 4), SENTINEL_INT, I32))
     chunk_runs = dev.buf(np.full((64, 2), SENTINEL_INT, I32))
     small_nodes, small_depth = (dev.buf(np.full(16, SENTINEL_INT, I32)) for _ in range(2))
@@ -1113,11 +1135,16 @@ def test_plan_binned_level_groups_runs(dev: Dev, first_level: int) -> None:
             at += size
     plain(begin + 1, True)
     plain(begin + 4, False)  # flat: an index split
+    n_run_binned = len(want_rows)
+    want_rows.append([begin + 5, int(first[begin + 5]), int(first[begin + 5]) + 200, -1])
+    want_runs.append([DIRECT_RUNS, DIRECT_RUNS])  # binned from its primitives
     got_level = dev.read(level, np.zeros(8, I32))
     assert got_level[:4].tolist() == [begin, begin + n_level, len(want_rows), 6]
     assert got_level[6] == fresh - 2 * prev_chunks
+    assert got_level[7] == n_run_binned
     got_mode = dev.read(mode, np.zeros(n_nodes, I32))[begin:begin + n_level]
-    assert got_mode.tolist() == [MODE_BIN, MODE_BIN, MODE_LEAF, MODE_SMALL, MODE_MEDIAN]
+    assert got_mode.tolist() == [MODE_BIN, MODE_BIN, MODE_LEAF, MODE_SMALL, MODE_MEDIAN,
+                                 MODE_BIN]
     got_rows = dev.read(chunks, np.zeros((64, 4), I32))[:len(want_rows)]
     assert got_rows.tolist() == want_rows
     assert dev.read(chunk_runs, np.zeros((64, 2), I32))[:len(want_rows)].tolist() == want_runs

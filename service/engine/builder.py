@@ -594,9 +594,11 @@ class BinnedLevels(LevelMethod):
         n_fresh = int(b.level_host[6])
         runs = {"runs": self.runs, "run_bins": self.run_bins}
         if n_chunks:
-            # Slots: this level's runs (below 2 * the previous chunk count), its fresh
-            # slots after them, and the 2 per chunk its partition writes.
-            need = max(2 * self.prev_chunks + n_fresh, 2 * n_chunks)
+            # Slots: this level's runs (below 2 * the previous level's run-binned chunk
+            # count), its fresh slots after them, and the 2 per run-binned chunk its
+            # partition writes (the level's first level[7] chunks, plan_binned_level).
+            n_binned = int(b.level_host[7])
+            need = max(2 * self.prev_chunks + n_fresh, 2 * n_binned)
             if need > self.slot_capacity:
                 self._grow_slots(max(need, 2 * self.slot_capacity), keep=2 * self.prev_chunks)
                 runs = {"runs": self.runs, "run_bins": self.run_bins}
@@ -615,7 +617,8 @@ class BinnedLevels(LevelMethod):
                                  node_chunk_end=b.node_chunk_end, node_count=b.node_count,
                                  node_lo=b.node_lo, node_hi=b.node_hi, node_clo=b.node_clo,
                                  node_chi=b.node_chi, chunk_runs=self.chunk_runs,
-                                 node_n_left=b.node_n_left, split_cen=self.split_cen, **runs)
+                                 node_n_left=b.node_n_left, split_cen=self.split_cen,
+                                 chunks=b.chunks, pos_lo=lo, pos_hi=hi, **runs)
         # allocate_children: children numbered in level order.
         kern.allocate_children(queue, 1, level=b.level, node_mode=b.node_mode,
                                node_left=b.node_left)
@@ -647,7 +650,7 @@ class BinnedLevels(LevelMethod):
                                  node_chunk_end=b.node_chunk_end, node_lo=b.node_lo,
                                  node_hi=b.node_hi, node_clo=b.node_clo, node_chi=b.node_chi,
                                  chunk_boxes=self.chunk_boxes)
-        self.prev_chunks = n_chunks
+        self.prev_chunks = int(b.level_host[7])
 
     def finish(self, with_small: bool = False) -> None:
         """Bring the indices of leaves made at odd levels (and, ``with_small``, of deferred
