@@ -120,6 +120,9 @@ LEVELS_ONLY = Config("subtree_threshold=0", DEFAULT.replace(subtree_threshold=0)
 DEFAULT_KEY = bins_key(DEFAULT.bins)
 #: The default options built by the ``--base`` revision.
 BASE_KEY = "before"
+#: The code under test in a worker process like the base's, for the before/after table: a
+#: build in this process shares it with Embree's threads, which the worker does not.
+AFTER_KEY = "after"
 
 
 def base_configs() -> list[Config]:
@@ -180,12 +183,14 @@ class BaseWorker:
     one mesh with the default options per request (a JSON line: mesh path) and answers a
     JSON line (build_seconds and the statistics)."""
 
-    def __init__(self, rev: str) -> None:
+    def __init__(self, rev: str | None) -> None:
+        """``rev``: a git revision, or None for the working tree."""
         import subprocess
 
         self.rev = rev
+        code = ["--code", rev] if rev else []
         self.process = subprocess.Popen(
-            [sys.executable, str(Path(__file__).resolve()), "--code", rev, "--serve"],
+            [sys.executable, str(Path(__file__).resolve()), *code, "--serve"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         hello = self.process.stdout.readline()  # type: ignore[union-attr]
         self.sha = json.loads(hello)["sha"]
@@ -222,7 +227,8 @@ def serve() -> int:
 
 
 def bench_mesh(path: Path, repeats: int, twin_max: int,
-               base: BaseWorker | None = None) -> dict[str, Any]:
+               base: BaseWorker | None = None,
+               after: BaseWorker | None = None) -> dict[str, Any]:
     load_before = machine_load()
     mesh = load_mesh(path)
     triangles = mesh.triangles
@@ -257,17 +263,18 @@ def bench_mesh(path: Path, repeats: int, twin_max: int,
     live = [o for o in outcomes.values() if o.error is None]
     items: list[tuple[str, Callable[[], None]]] = [
         ("Embree", lambda: embree.add(embree_once(mesh)))]
-    before = Outcome(Config(BASE_KEY, DEFAULT))
-    if base is not None:
+    workers = {key: (worker, Outcome(Config(key, DEFAULT)))
+               for key, worker in ((BASE_KEY, base), (AFTER_KEY, after)) if worker is not None}
+    for key, (worker, outcome) in workers.items():
         try:
-            base.build(path)  # warm-up
+            worker.build(path)  # warm-up
         except Exception as exc:
-            before.error = _error_text(exc)
+            outcome.error = _error_text(exc)
 
-        def measure_base() -> None:
-            if before.error is None:
-                before.timing.add(*base.build(path))
-        items.append((BASE_KEY, measure_base))
+        def measure_worker(worker: BaseWorker = worker, outcome: Outcome = outcome) -> None:
+            if outcome.error is None:
+                outcome.timing.add(*worker.build(path))
+        items.append((key, measure_worker))
     for outcome in live:
         def measure(outcome: Outcome = outcome) -> None:
             if outcome.error is not None:
@@ -285,9 +292,10 @@ def bench_mesh(path: Path, repeats: int, twin_max: int,
             action()
         log(f"  round {r + 1}/{repeats}: Embree {embree.samples[-1] * 1e3:.1f} ms, "
             + ", ".join(f"{o.config.key} {o.timing.samples[-1] * 1e3:.1f}"
-                        for o in [*live, before] if o.ok) + " ms")
-    if base is not None:
-        outcomes[BASE_KEY] = before
+                        for o in [*live, *(w[1] for w in workers.values())] if o.ok)
+            + " ms")
+    for key, (_, outcome) in workers.items():
+        outcomes[key] = outcome
 
     floors = level_floors(triangles) if mesh.name == TIME_TARGET_MESH else None
     sweep = outcomes[SWEEP.key]
@@ -586,20 +594,23 @@ def before_after(meta: dict[str, Any], meshes: list[dict[str, Any]]) -> str:
               *(f"{p} before → after" for p in [*PHASES, "other"])]
     rows = []
     for m in meshes:
-        b, a = median_seconds(m, BASE_KEY), median_seconds(m, DEFAULT_KEY)
+        after = AFTER_KEY if run(m, AFTER_KEY) else DEFAULT_KEY
+        b, a = median_seconds(m, BASE_KEY), median_seconds(m, after)
         e = float(m["embree_seconds"]["median"])
         cells = []
-        if run(m, BASE_KEY) and run(m, DEFAULT_KEY):
+        if run(m, BASE_KEY) and run(m, after):
             pb = phase_seconds(run(m, BASE_KEY)["stats"])
-            pa = phase_seconds(run(m, DEFAULT_KEY)["stats"])
+            pa = phase_seconds(run(m, after)["stats"])
             cells = [f"{fmt_ms(pb[p])} → {fmt_ms(pa[p])}" for p in [*PHASES, "other"]]
         rows.append([m["name"], fmt_ms(b), fmt_ms(a), fmt(a / b, ".2f") + "×", fmt_ms(e),
                      fmt(b / e, ".2f") + "×", fmt(a / e, ".2f") + "×", *cells])
     base = meta["base"]
     return (f"Default options, before = commit `{base['sha'][:12]}` (`--base {base['rev']}`, a "
             "git archive snapshot in a worker process asked for one build at a time inside "
-            "the same interleaved rounds), after = the code under test. Times are medians of "
-            "the rounds; phases (ms) are those of each one's fastest build.\n\n"
+            "the same interleaved rounds), after = the code under test in a worker process of "
+            "its own, asked the same way (so neither shares its process with Embree's "
+            "threads). Times are medians of the rounds; phases (ms) are those of each one's "
+            "fastest build.\n\n"
             + markdown_table(header, rows))
 
 
@@ -935,12 +946,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     log(f"load: {meta['load_start']['uptime']}")
 
     base = BaseWorker(args.base) if args.base else None
+    after = BaseWorker(args.code) if args.base else None
     meta["base"] = {"rev": args.base, "sha": base.sha if base else None}
     try:
-        meshes = [bench_mesh(path, repeats, twin_max, base) for path in paths]
+        meshes = [bench_mesh(path, repeats, twin_max, base, after) for path in paths]
     finally:
-        if base is not None:
-            base.close()
+        for worker in (base, after):
+            if worker is not None:
+                worker.close()
     meta["load_end"] = machine_load()
     notes = {m["sweep_note"] for m in meshes if m["sweep_note"]}
     meta["sweep_available"] = not notes
