@@ -449,18 +449,26 @@ def verdict(ok: bool, provisional: bool = False) -> str:
     return f"{status}*" if provisional else status
 
 
+def isolated_key(mesh: dict[str, Any]) -> str:
+    """The default build measured in a worker process of its own (``AFTER_KEY``, with
+    ``--base``), else in this one: a launch-bound phase (a tiny level) measured beside
+    Embree's idle threads takes several times its real latency."""
+    return AFTER_KEY if run(mesh, AFTER_KEY) else DEFAULT_KEY
+
+
 def check_targets(meshes: list[dict[str, Any]]) -> list[Check]:
     checks: list[Check] = []
     by_name = {m["name"]: m for m in meshes}
 
     # 1. Build time on igea_loop1, default options, vs Embree in the same run.
-    target = f"{TIME_TARGET_MESH} default build_seconds <= {TIME_TARGET:g}x Embree commit"
+    target = (f"{TIME_TARGET_MESH} default build_seconds <= {TIME_TARGET:g}x Embree commit"
+              " (clbvh in a worker process of its own with --base)")
     mesh = by_name.get(TIME_TARGET_MESH)
     if mesh is None or not math.isfinite(best_seconds(mesh, DEFAULT_KEY)):
         checks.append(Check("N/A", target, "mesh not in this run" if mesh is None
                             else "default build failed"))
     else:
-        clbvh_s = median_seconds(mesh, DEFAULT_KEY)
+        clbvh_s = median_seconds(mesh, isolated_key(mesh))
         embree_s = float(mesh["embree_seconds"]["median"])
         ratio = clbvh_s / embree_s
         checks.append(Check(verdict(ratio <= TIME_TARGET), target,
@@ -617,7 +625,7 @@ def before_after(meta: dict[str, Any], meshes: list[dict[str, Any]]) -> str:
 def level_floor_rows(mesh: dict[str, Any]) -> list[tuple[int, int, float, float]]:
     """(depth, primitives split, floor s, measured s) per level of the fastest default
     build; a level's kernels are timed in the next level's clock (see the notes)."""
-    floors, entry = mesh.get("level_floors"), run(mesh, DEFAULT_KEY)
+    floors, entry = mesh.get("level_floors"), run(mesh, isolated_key(mesh))
     if not floors or entry is None:
         return []
     times = entry["stats"].get("phase_seconds", {}).get("levels", [])
@@ -642,7 +650,8 @@ def level_floor_table(meshes: list[dict[str, Any]]) -> str:
             f"{ROOT_LEVEL_EXTRA_BYTES} more: it bins the root) "
             f"at {bandwidth / 1e9:.1f} GB/s (a two-thread numpy copy, read + write, best of "
             "4, measured in this run); measured = the level's kernels in the fastest default "
-            "build (timed in the next level's clock).\n\n"
+            "build (timed in the next level's clock), in a worker process of its own when the "
+            "run has one (`--base`).\n\n"
             + markdown_table(["depth", "primitives split", "floor ms", "measured ms",
                               "measured / floor"],
                              [[d, f"{p:,}", fmt_ms(f), fmt_ms(t), f"{t / f:.1f}×"]
