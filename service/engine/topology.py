@@ -23,19 +23,6 @@ class RefitPlan:
     order: np.ndarray  # (I,) int32 interior node indices, deepest level first
     levels: np.ndarray  # (levels + 1,) int64 offsets into ``order``
 
-    def blank_unreferenced(self, triangles: np.ndarray) -> np.ndarray:
-        """``triangles`` as a refit reads them: a tree built with ``drop_invalid`` does not
-        refer to the triangles it dropped, so their positions (often invalid in every frame)
-        are not read; zeros take their place in a copy, and the check before the device
-        sees only the triangles the tree refers to."""
-        if self.prim_index.shape[0] >= self.triangle_count:
-            return triangles
-        blanked = np.array(triangles, dtype=np.float32)
-        unreferenced = np.ones(blanked.shape[0], dtype=bool)
-        unreferenced[self.prim_index] = False
-        blanked[unreferenced] = 0.0
-        return blanked
-
     @property
     def nbytes(self) -> int:
         return int(self.leaves.nbytes + self.order.nbytes + self.levels.nbytes)
