@@ -17,6 +17,21 @@
 #include "common.h"
 #include "bins.h"
 
+/* A node's plan (bins.h plan_mode), recorded with the buffer its data is in (node_odd); a
+ * deferred node joins the small list, in node order. */
+inline int decide_node(int i, int n, float4 extent, int depth, int odd, int subtree_threshold,
+                       int max_leaf, __global int *node_mode, __global uchar *node_odd,
+                       __global int *small_nodes, __global int *small_depth, int *n_small) {
+    int mode = plan_mode(n, extent, depth, subtree_threshold, max_leaf);
+    if (mode == MODE_SMALL) {
+        small_depth[*n_small] = depth;
+        small_nodes[(*n_small)++] = i;
+    }
+    node_mode[i] = mode;
+    node_odd[i] = odd;
+    return mode;
+}
+
 /* The sweep's plan: ceil(n / CHUNK) chunks (node, begin, end, -1) per partitioned node. */
 __kernel void plan_level(__global int *level, int depth, int odd, int subtree_threshold,
                          int max_leaf,
@@ -32,13 +47,9 @@ __kernel void plan_level(__global int *level, int depth, int odd, int subtree_th
     int n_chunks = 0, n_small = level[3];
     for (int i = begin; i < end; ++i) {
         int n = node_count[i];
-        int mode = plan_mode(n, node_chi[i] - node_clo[i], depth, subtree_threshold, max_leaf);
-        if (mode == MODE_SMALL) {
-            small_depth[n_small] = depth;
-            small_nodes[n_small++] = i;
-        }
-        node_mode[i] = mode;
-        node_odd[i] = odd;  // which of the two position buffers holds the node's data
+        int mode = decide_node(i, n, node_chi[i] - node_clo[i], depth, odd, subtree_threshold,
+                               max_leaf, node_mode, node_odd, small_nodes, small_depth,
+                               &n_small);
         node_chunk_begin[i] = n_chunks;
         if (mode == MODE_BIN || mode == MODE_MEDIAN) {
             int first = node_first[i];
@@ -82,13 +93,9 @@ __kernel void plan_binned_level(__global int *level, int depth, int odd,
     int n_chunks = 0, n_small = level[3], n_fresh = 0;
     for (int i = begin; i < end; ++i) {
         int n = node_count[i];
-        int mode = plan_mode(n, node_chi[i] - node_clo[i], depth, subtree_threshold, max_leaf);
-        if (mode == MODE_SMALL) {
-            small_depth[n_small] = depth;
-            small_nodes[n_small++] = i;
-        }
-        node_mode[i] = mode;
-        node_odd[i] = odd;
+        int mode = decide_node(i, n, node_chi[i] - node_clo[i], depth, odd, subtree_threshold,
+                               max_leaf, node_mode, node_odd, small_nodes, small_depth,
+                               &n_small);
         int run_first = first_level ? -1 : node_chunk_begin[i];  // read before overwriting
         int run_end = node_chunk_end[i];
         if (mode == MODE_BIN && n <= DIRECT_BIN_MAX) continue;  // chunks after the others
