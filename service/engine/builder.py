@@ -549,7 +549,7 @@ class BinnedLevels(LevelMethod):
         # Two slots per chunk; a level has at most about 2 n / CHUNK chunks until its nodes
         # get small, so this rarely grows (a grown buffer's predecessor stays held).
         self._grow_slots(2 * (2 * build.n_bound_chunks + build.n_roots), keep=0)
-        self.prev_chunks = 0
+        self.prev_binned = 0  # the previous level's run-binned chunks (level[7])
         self.depth = 0
         self.threshold = self.max_leaf = _I32(0)
 
@@ -598,9 +598,9 @@ class BinnedLevels(LevelMethod):
             # count), its fresh slots after them, and the 2 per run-binned chunk its
             # partition writes (the level's first level[7] chunks, plan_binned_level).
             n_binned = int(b.level_host[7])
-            need = max(2 * self.prev_chunks + n_fresh, 2 * n_binned)
+            need = max(2 * self.prev_binned + n_fresh, 2 * n_binned)
             if need > self.slot_capacity:
-                self._grow_slots(max(need, 2 * self.slot_capacity), keep=2 * self.prev_chunks)
+                self._grow_slots(max(need, 2 * self.slot_capacity), keep=2 * self.prev_binned)
                 runs = {"runs": self.runs, "run_bins": self.run_bins}
             if n_fresh:
                 # bin_chunks: the bins of the nodes no partition binned (roots and children
@@ -650,7 +650,7 @@ class BinnedLevels(LevelMethod):
                                  node_chunk_end=b.node_chunk_end, node_lo=b.node_lo,
                                  node_hi=b.node_hi, node_clo=b.node_clo, node_chi=b.node_chi,
                                  chunk_boxes=self.chunk_boxes)
-        self.prev_chunks = int(b.level_host[7])
+        self.prev_binned = int(b.level_host[7])
 
     def finish(self, with_small: bool = False) -> None:
         """Bring the indices of leaves made at odd levels (and, ``with_small``, of deferred

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .coordinates import MAX_ABS_COORDINATE
 from .result import BuildResult
 
 _I32 = np.int32
@@ -92,13 +93,17 @@ class Topology:
     def blank_unreferenced(self, triangles: np.ndarray) -> np.ndarray:
         """``triangles`` as a refit reads them: a tree built with ``drop_invalid`` does not
         refer to the triangles it dropped, so their positions (often invalid in every frame)
-        are not read; zeros take their place in a copy, and the check before the device
-        sees only the triangles the tree refers to."""
+        are not read. When some of them are invalid, zeros take their place in a copy, so the
+        check before the device sees only the triangles the tree refers to; otherwise (or
+        once blanked) ``triangles`` is returned as it is."""
         if self.prim_index.shape[0] >= self.triangle_count:
             return triangles
-        blanked = np.array(triangles, dtype=np.float32)
-        unreferenced = np.ones(blanked.shape[0], dtype=bool)
+        unreferenced = np.ones(triangles.shape[0], dtype=bool)
         unreferenced[self.prim_index] = False
+        dropped = np.asarray(triangles[unreferenced], dtype=np.float64)
+        if np.all(np.abs(dropped) <= MAX_ABS_COORDINATE):  # NaN compares false: invalid
+            return triangles
+        blanked = np.array(triangles, dtype=np.float32)
         blanked[unreferenced] = 0.0
         return blanked
 
