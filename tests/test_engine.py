@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from clbvh.service.engine import build, errors
+import trimesh
+from clbvh.service.engine import build, build_batch, errors
 from clbvh.service.engine.builder import CHUNK, build_on_device
 from clbvh.service.engine.device import default_device
 from clbvh.service.engine.geometry import bin_scale, bins_for
@@ -607,6 +608,13 @@ def test_invalid_options_raise_option_error(option: str, value: object) -> None:
 def test_bad_triangle_arrays_raise_mesh_error(bad: np.ndarray) -> None:
     with pytest.raises(errors.MeshError):
         build(bad)
+
+
+def test_a_mesh_object_is_refused_with_a_typed_error_naming_load_triangles() -> None:
+    with pytest.raises(errors.MeshError, match=r"not Trimesh.*load_triangles"):
+        build(trimesh.creation.icosphere(subdivisions=1))
+    with pytest.raises(errors.MeshError, match="not list"):
+        build_batch([[[0, 0, 0], [1, 0]]])
 
 
 # -- check_tree itself catches broken trees -----------------------------------------------

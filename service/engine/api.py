@@ -25,8 +25,13 @@ def as_triangle_array(triangles: object) -> np.ndarray:
     checked as the devices need it: every coordinate finite and within the range (the last
     check before any upload; ~2 ms of two reductions for 1M triangles)."""
     array = getattr(triangles, "array", triangles)
-    with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf: refused below
-        array = np.ascontiguousarray(array, dtype=np.float32)
+    try:
+        with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf: refused below
+            array = np.ascontiguousarray(array, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"triangles must be a (T, 3, 3) array or load_triangles' result, "
+                        f"not {type(triangles).__name__} (meshio.load_triangles reads files "
+                        f"and meshes)") from exc
     if array.ndim != 3 or array.shape[1:] != (3, 3):
         raise MeshError(f"triangles must have shape (T, 3, 3), got {array.shape}")
     if array.shape[0] == 0:
