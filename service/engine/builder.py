@@ -219,6 +219,11 @@ class DeviceBuild:
         self.chunk_capacity = 0
         self.chunks: cl.Buffer | None = None
 
+    def into_nodes(self) -> dict[str, cl.Buffer]:
+        """The node arrays as the subtree kernels' outputs (``t_*``)."""
+        return {"t_lo": self.node_lo, "t_hi": self.node_hi, "t_first": self.node_first,
+                "t_count": self.node_count, "t_left": self.node_left}
+
     def position_buffers(self, odd: int) -> tuple[tuple[cl.Buffer, ...], tuple[cl.Buffer, ...]]:
         """((idx, lo, hi) of position buffer ``odd``, those of the other one)."""
         even_set = (self.idx, self.prim_lo, self.prim_hi)
@@ -352,7 +357,6 @@ class DeviceBuild:
         nodes' ids (in plan order) for whoever splits a forest into its trees;
         ``self.outputs`` the downloaded arrays' buffers (``download.py``)."""
         kern, queue = self.kern, self.queue
-        options, scale = self.options, self.scale
         n_level_nodes = int(self.level_host[1])  # the last (empty) level starts at the count
         n_small = int(self.level_host[3])
         self.n_level_nodes = n_level_nodes
@@ -368,20 +372,7 @@ class DeviceBuild:
             kern.allot_subtrees(queue, 1, small_nodes=self.small_nodes, n_small=n_small,
                                 n_level_nodes=n_level_nodes, node_count=self.node_count,
                                 subtree_slot=slot)
-            into_nodes = {"t_lo": self.node_lo, "t_hi": self.node_hi,
-                          "t_first": self.node_first, "t_count": self.node_count,
-                          "t_left": self.node_left}
-            kern.build_subtrees(queue, n_small, small_nodes=self.small_nodes,
-                                small_depth=self.small_depth, node_odd=self.node_odd,
-                                n_small=n_small, area_scale=scale, c_trav=options.c_trav,
-                                c_isect=options.c_isect, max_leaf=options.max_leaf_size,
-                                adaptive=options.adaptive_bins, node_first=self.node_first,
-                                node_count=self.node_count, node_lo=self.node_lo,
-                                node_hi=self.node_hi, node_clo=self.node_clo,
-                                node_chi=self.node_chi, idx_even=self.idx, idx_odd=self.idx_tmp,
-                                lo_even=self.prim_lo, hi_even=self.prim_hi, lo_odd=self.tmp_lo,
-                                hi_odd=self.tmp_hi, **into_nodes, subtree_slot=slot,
-                                subtree_size=size)
+            self.method.build_subtrees(n_small, slot, size)
             self.method.finish()
             kern.place_subtrees(queue, 1, level=self.level, n_small=n_small,
                                 n_level_nodes=n_level_nodes, subtree_size=size,
@@ -529,6 +520,11 @@ class LevelMethod:
         """Split the planned level; its data is in position buffer ``odd`` (0 or 1)."""
         raise NotImplementedError
 
+    def build_subtrees(self, n_small: int, slot: cl.Buffer, size: cl.Buffer) -> None:
+        """Finish every deferred node's subtree in one launch, writing the node arrays at
+        ``slot`` (``allot_subtrees``), each subtree's descendant count into ``size``."""
+        raise NotImplementedError
+
     def finish(self, with_small: bool = False) -> None:
         """Work after the last level, before the deferred subtrees are numbered."""
 
@@ -651,6 +647,19 @@ class BinnedLevels(LevelMethod):
                                  node_hi=b.node_hi, node_clo=b.node_clo, node_chi=b.node_chi,
                                  chunk_boxes=self.chunk_boxes)
         self.prev_binned = int(b.level_host[7])
+
+    def build_subtrees(self, n_small: int, slot: cl.Buffer, size: cl.Buffer) -> None:
+        b, o = self.b, self.b.options
+        b.kern.build_subtrees(b.queue, n_small, small_nodes=b.small_nodes,
+                              small_depth=b.small_depth, node_odd=b.node_odd,
+                              n_small=n_small, area_scale=b.scale, c_trav=o.c_trav,
+                              c_isect=o.c_isect, max_leaf=o.max_leaf_size,
+                              adaptive=o.adaptive_bins, node_first=b.node_first,
+                              node_count=b.node_count, node_lo=b.node_lo, node_hi=b.node_hi,
+                              node_clo=b.node_clo, node_chi=b.node_chi, idx_even=b.idx,
+                              idx_odd=b.idx_tmp, lo_even=b.prim_lo, hi_even=b.prim_hi,
+                              lo_odd=b.tmp_lo, hi_odd=b.tmp_hi, **b.into_nodes(),
+                              subtree_slot=slot, subtree_size=size)
 
     def finish(self, with_small: bool = False) -> None:
         """Bring the indices of leaves made at odd levels (and, ``with_small``, of deferred

@@ -33,7 +33,7 @@ _KERNEL_PACKAGE = "clbvh.kernels"
 
 #: The binned and sweep builds' kernel files, compiled together as one program.
 BUILD_SOURCES = ("bounds.cl", "plan.cl", "binning.cl", "split.cl", "partition.cl",
-                 "subtree.cl", "stats.cl", "sweep.cl", "download.cl")
+                 "subtree.cl", "stats.cl", "sweep.cl", "sweep_subtree.cl", "download.cl")
 
 #: Work-group size of every launch. PoCL compiles a kernel once per local size, so a fixed
 #: size compiles each kernel once instead of once per level shape.
