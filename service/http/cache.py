@@ -39,7 +39,9 @@ if TYPE_CHECKING:  # pragma: no cover
 #: Bytes of bookkeeping charged per entry on top of its blob and statistics.
 ENTRY_OVERHEAD = 512
 DIGEST_SIZE = 32
-_VERSION = b"clbvh-cache-2"
+#: Part of every key: bumped whenever the bytes a key names change (3: the sweep's small
+#: subtrees are numbered depth first), so a shared store never serves another version's.
+_VERSION = b"clbvh-cache-3"
 
 
 def hasher() -> Any:
