@@ -20,12 +20,12 @@ __kernel void primitive_bounds(__global const float *tri, __global const int *or
         float4 a = (float4)(v[0], v[1], v[2], 0.0f);
         float4 b = (float4)(v[3], v[4], v[5], 0.0f);
         float4 c = (float4)(v[6], v[7], v[8], 0.0f);
-        float4 plo = fmin(fmin(a, b), c), phi = fmax(fmax(a, b), c);
+        float4 plo = min4(min4(a, b), c), phi = max4(max4(a, b), c);
         prim_lo[t] = plo;
         prim_hi[t] = phi;
         float4 cen = box_centroid(plo, phi);
-        lo = fmin(lo, plo); hi = fmax(hi, phi);
-        clo = fmin(clo, cen); chi = fmax(chi, cen);
+        lo = min4(lo, plo); hi = max4(hi, phi);
+        clo = min4(clo, cen); chi = max4(chi, cen);
     }
     part[4 * chunk + 0] = lo; part[4 * chunk + 1] = hi;
     part[4 * chunk + 2] = clo; part[4 * chunk + 3] = chi;
@@ -38,8 +38,8 @@ __kernel void root_bounds(__global const float4 *part, int n_chunks, int n_tri,
                           __global int *node_left) {
     float4 lo = empty_lo(), hi = empty_hi(), clo = empty_lo(), chi = empty_hi();
     for (int c = 0; c < n_chunks; ++c) {
-        lo = fmin(lo, part[4 * c]); hi = fmax(hi, part[4 * c + 1]);
-        clo = fmin(clo, part[4 * c + 2]); chi = fmax(chi, part[4 * c + 3]);
+        lo = min4(lo, part[4 * c]); hi = max4(hi, part[4 * c + 1]);
+        clo = min4(clo, part[4 * c + 2]); chi = max4(chi, part[4 * c + 3]);
     }
     node_lo[0] = lo; node_hi[0] = hi; node_clo[0] = clo; node_chi[0] = chi;
     node_first[0] = 0; node_count[0] = n_tri; node_left[0] = -1;
@@ -57,7 +57,7 @@ __kernel void forest_roots(__global const int2 *roots, int n_roots,
     float4 lo = empty_lo(), hi = empty_hi(), clo = empty_lo(), chi = empty_hi();
     for (int j = range.x; j < range.x + range.y; ++j) {
         float4 plo = pos_lo[j], phi = pos_hi[j], cen = box_centroid(plo, phi);
-        lo = fmin(lo, plo); hi = fmax(hi, phi); clo = fmin(clo, cen); chi = fmax(chi, cen);
+        lo = min4(lo, plo); hi = max4(hi, phi); clo = min4(clo, cen); chi = max4(chi, cen);
     }
     node_lo[r] = lo; node_hi[r] = hi; node_clo[r] = clo; node_chi[r] = chi;
     node_first[r] = range.x; node_count[r] = range.y; node_left[r] = -1;

@@ -27,9 +27,15 @@ inline int is_split(int mode) { return mode == MODE_SPLIT_BIN || mode == MODE_ME
 /* Centroid of a primitive box: the box centre, halves first so 1e38 never overflows. */
 inline float4 box_centroid(float4 lo, float4 hi) { return 0.5f * lo + 0.5f * hi; }
 
+/* a < b ? a : b and a > b ? a : b per lane: PoCL's fmin and fmax bit for bit on non-NaN
+ * operands (zero signs included; the device refuses NaN), but always inlined, where PoCL
+ * leaves its builtins as out-of-line calls in all but the smallest kernels. */
+inline float4 min4(float4 a, float4 b) { return a < b ? a : b; }
+inline float4 max4(float4 a, float4 b) { return a > b ? a : b; }
+
 /* Half surface area of a box after scaling by the power of two `scale`; empty boxes give 0. */
 inline float half_area(float4 lo, float4 hi, float scale) {
-    float4 d = fmax((hi - lo) * scale, (float4)(0.0f));
+    float4 d = max4((hi - lo) * scale, (float4)(0.0f));
     return d.x * d.y + d.y * d.z + d.z * d.x;
 }
 

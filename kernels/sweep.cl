@@ -32,7 +32,7 @@ __kernel void sweep_chunk_boxes(__global const int4 *chunks, int n_chunks, int n
         float4 lo = empty_lo(), hi = empty_hi();
         for (int j = chunk.y; j < chunk.z; ++j) {
             int p = list[j];
-            lo = fmin(lo, prim_lo[p]); hi = fmax(hi, prim_hi[p]);
+            lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
         }
         chunk_box[6 * c + 2 * axis] = lo;
         chunk_box[6 * c + 2 * axis + 1] = hi;
@@ -52,13 +52,13 @@ __kernel void sweep_node_scan(__global const int *level, __global const int *nod
         float4 lo = empty_lo(), hi = empty_hi();
         for (int c = begin; c < end; ++c) {
             chunk_before[6 * c + 2 * axis] = lo; chunk_before[6 * c + 2 * axis + 1] = hi;
-            lo = fmin(lo, chunk_box[6 * c + 2 * axis]); hi = fmax(hi, chunk_box[6 * c + 2 * axis + 1]);
+            lo = min4(lo, chunk_box[6 * c + 2 * axis]); hi = max4(hi, chunk_box[6 * c + 2 * axis + 1]);
         }
         // Backward scan: boxes of the chunks after each chunk.
         lo = empty_lo(); hi = empty_hi();
         for (int c = end - 1; c >= begin; --c) {
             chunk_after[6 * c + 2 * axis] = lo; chunk_after[6 * c + 2 * axis + 1] = hi;
-            lo = fmin(lo, chunk_box[6 * c + 2 * axis]); hi = fmax(hi, chunk_box[6 * c + 2 * axis + 1]);
+            lo = min4(lo, chunk_box[6 * c + 2 * axis]); hi = max4(hi, chunk_box[6 * c + 2 * axis + 1]);
         }
     }
 }
@@ -83,7 +83,7 @@ __kernel void sweep_chunk_eval(__global const int4 *chunks, int n_chunks, int n_
         float4 lo = chunk_before[6 * c + 2 * axis], hi = chunk_before[6 * c + 2 * axis + 1];
         for (int j = chunk.y; j < chunk.z; ++j) {
             int p = list[j];
-            lo = fmin(lo, prim_lo[p]); hi = fmax(hi, prim_hi[p]);
+            lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
             left_area[j] = half_area(lo, hi, area_scale);
         }
         // Backward scan: right side holds (j, first + n).
@@ -97,7 +97,7 @@ __kernel void sweep_chunk_eval(__global const int4 *chunks, int n_chunks, int n_
                 if (metric <= best) { best = metric; best_k = k; }  // <=: lowest position
             }
             int p = list[j];
-            lo = fmin(lo, prim_lo[p]); hi = fmax(hi, prim_hi[p]);
+            lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
         }
         chunk_best[3 * c + axis] = (float2)(best, as_float(best_k));
     }
@@ -171,8 +171,8 @@ __kernel void sweep_count(__global const int4 *chunks, int n_chunks, int n_tri,
             if (axis == 0) {
                 float4 lo = prim_lo[p], hi = prim_hi[p], cen = box_centroid(lo, hi);
                 int o = s ? 0 : 4;
-                b[o] = fmin(b[o], lo); b[o + 1] = fmax(b[o + 1], hi);
-                b[o + 2] = fmin(b[o + 2], cen); b[o + 3] = fmax(b[o + 3], cen);
+                b[o] = min4(b[o], lo); b[o + 1] = max4(b[o + 1], hi);
+                b[o + 2] = min4(b[o + 2], cen); b[o + 3] = max4(b[o + 3], cen);
             }
         }
         chunk_left[3 * c + axis] = n_left;
@@ -199,7 +199,7 @@ __kernel void sweep_emit(__global const int *level, __global const int *node_mod
             n_left[axis] += here;
         }
         __global const float4 *in = chunk_boxes + 8 * c;
-        for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? fmin(b[k], in[k]) : fmax(b[k], in[k]);
+        for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? min4(b[k], in[k]) : max4(b[k], in[k]);
     }
     int first = node_first[i], n = node_count[i], left = node_left[i], nl = n_left[0];
     node_n_left[i] = nl;

@@ -27,7 +27,7 @@ inline float sweep_axis(__global const int *list, int first, int n, float area_s
     float4 lo = empty_lo(), hi = empty_hi();
     for (int j = first; j < first + n - 1; ++j) {
         int p = list[j];
-        lo = fmin(lo, prim_lo[p]); hi = fmax(hi, prim_hi[p]);
+        lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
         left_area[j] = half_area(lo, hi, area_scale);
     }
     // Backward scan: right side holds (j, first + n).
@@ -36,7 +36,7 @@ inline float sweep_axis(__global const int *list, int first, int n, float area_s
     int k_best = -1;
     for (int j = first + n - 1; j > first; --j) {
         int p = list[j];
-        lo = fmin(lo, prim_lo[p]); hi = fmax(hi, prim_hi[p]);
+        lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
         int k = j - first;  // primitives on the left of the plane before position j
         float metric = left_area[j - 1] * (float)k + half_area(lo, hi, area_scale) * (float)(n - k);
         if (metric <= best) { best = metric; k_best = k; }  // <=: lowest position
@@ -114,8 +114,8 @@ __kernel void sweep_subtrees(__global const int *small_nodes, __global const int
                 out[offset + at[s]++] = p;
                 if (a == 0) {
                     float4 lo = prim_lo[p], hi = prim_hi[p], cen = box_centroid(lo, hi);
-                    box_lo[s] = fmin(box_lo[s], lo); box_hi[s] = fmax(box_hi[s], hi);
-                    cen_lo[s] = fmin(cen_lo[s], cen); cen_hi[s] = fmax(cen_hi[s], cen);
+                    box_lo[s] = min4(box_lo[s], lo); box_hi[s] = max4(box_hi[s], hi);
+                    cen_lo[s] = min4(cen_lo[s], cen); cen_hi[s] = max4(cen_hi[s], cen);
                 }
             }
         }

@@ -99,6 +99,11 @@ class BuildOptions:
         return dataclasses.asdict(self)
 
 
+#: The sweep's fastest ``subtree_threshold`` (bench/results/build.md): its level kernels
+#: scan every plane of three lists, so its subtree kernel pays off on larger nodes than the
+#: binned build's.
+SWEEP_SUBTREE_THRESHOLD = 2048
+
 #: Quality presets: what each sets, and the worst SAH cost above the exact sweep measured on
 #: the corpus (bench/results/build.md: bins=8 peaks at +3.9% on sponza, bins=16 at +1.7% on
 #: fandisk). Build time barely depends on the bin count; the exact sweep takes about twice
@@ -106,8 +111,8 @@ class BuildOptions:
 QUALITY_PRESETS: dict[str, dict[str, object]] = {
     "fast": {"bins": 8, "method": "binned"},
     "balanced": {"bins": 16, "method": "binned"},
-    "high": {"method": "sweep"},
-    "max": {"method": "sweep", "optimize": "auto"},
+    "high": {"method": "sweep", "subtree_threshold": SWEEP_SUBTREE_THRESHOLD},
+    "max": {"method": "sweep", "subtree_threshold": SWEEP_SUBTREE_THRESHOLD, "optimize": "auto"},
 }
 #: ``max``: the least gain of the optimiser over the sweep on the corpus, -0.12 % on igea_loop1
 #: (docs/ACCURACY.md, bench/results/optimize.md), so a negative ``max_cost_overhead`` down to
