@@ -99,7 +99,7 @@ class BuildOptions:
         return dataclasses.asdict(self)
 
 
-#: The sweep's fastest ``subtree_threshold`` (bench/results/build.md): its level kernels
+#: The sweep's fastest ``subtree_threshold`` (bench/results/sweep.md): its level kernels
 #: scan every plane of three lists, so its subtree kernel pays off on larger nodes than the
 #: binned build's.
 SWEEP_SUBTREE_THRESHOLD = 2048
