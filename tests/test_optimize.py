@@ -13,6 +13,7 @@ from clbvh.service.engine.errors import OptionError
 from clbvh.service.engine.optimize_twin import optimize_numpy
 from clbvh.service.engine.options import (
     QUALITY_WORST_OVERHEAD,
+    SWEEP_SUBTREE_THRESHOLD,
     BuildOptions,
     parse_optimize,
     resolve_options,
@@ -163,7 +164,8 @@ def test_optimize_option_validation() -> None:
 
 
 def test_quality_max_and_negative_overheads() -> None:
-    assert resolve_options("max") == BuildOptions(method="sweep", optimize="auto")
+    assert resolve_options("max") == BuildOptions(
+        method="sweep", subtree_threshold=SWEEP_SUBTREE_THRESHOLD, optimize="auto")
     assert resolve_options(max_cost_overhead=QUALITY_WORST_OVERHEAD["max"]).optimize == "auto"
     assert resolve_options(max_cost_overhead=0.0).optimize == 0
     with pytest.raises(OptionError):
