@@ -17,7 +17,11 @@ primitives' float32 boxes, so the tree is exactly conservative.
 Why treelets and not reinsertion: conflict-free by construction (reinsertion's parallel
 moves need a lock-and-retry scheme whose winners depend on timing unless serialised), and the
 per-root programme fits one work-item. A pass that would deepen the tree past ``MAX_DEPTH``
-(the ray query's stack) is undone and ends the optimisation.
+(the ray query's stack) ends the optimisation with the tree of the passes before it.
+
+On a device that computes on the host's memory the passes work on the host's arrays in
+place (no copies in or out); the host steps run their independent halves (the low and the
+high box corners, the primitive slots and the layout) on two threads.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -33,11 +38,15 @@ from .errors import DeviceError
 from .geometry import area_scale, half_area32
 from .options import MAX_DEPTH, MAX_OPTIMIZE_PASSES, BuildOptions
 from .pointer_tree import (
+    XYZ_ITEM,
     collapse_and_lay_out,
     dirty_roots,
     interior_levels,
+    rows,
+    side_by_side,
     split_leaves,
     treelet_roots,
+    xyz_rows,
 )
 from .result import BuildResult
 
@@ -71,28 +80,61 @@ def node_cost(count: np.ndarray, area: np.ndarray, children: np.ndarray,
     return np.where(as_leaf, leaf, interior).astype(F32), as_leaf
 
 
+def half_area4(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.ndarray:
+    """``geometry.half_area32`` of (n, 4) float4 rows, bit for bit: the same float32
+    operations in the same order, on whole rows (numpy runs them as one long loop each)."""
+    d = np.subtract(hi, lo)
+    d *= scale
+    np.maximum(d, F32(0), out=d)
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    area = x * y
+    area += y * z
+    area += z * x
+    return area
+
+
 def subtree_costs(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
-                  prim: np.ndarray, options: BuildOptions,
-                  scale: np.float32) -> tuple[np.ndarray, np.ndarray]:
-    """Bottom-up over a tree of one-primitive leaves: every node's primitive count and
-    optimal cost (``node_cost``)."""
-    count = (prim >= 0).astype(np.int32)
-    area = half_area32(lo[:, :3], hi[:, :3], scale)
-    cost = np.where(prim >= 0, F32(options.c_isect) * area, F32(0)).astype(F32)
-    for level in reversed(interior_levels(left, right)):
-        count[level] = count[left[level]] + count[right[level]]
+                  prim: np.ndarray, options: BuildOptions, scale: np.float32,
+                  levels: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bottom-up over a tree of one-primitive leaves (``levels`` its ``interior_levels``):
+    every node's primitive count and optimal cost (``node_cost``). The counts and the
+    areas are found side by side, then the costs."""
+    levels = interior_levels(left, right) if levels is None else levels
+    leaf = prim >= 0
+
+    def counts() -> np.ndarray:
+        count = leaf.astype(np.int32)
+        for level in reversed(levels):
+            count[level] = count[left[level]] + count[right[level]]
+        return count
+
+    count, area = side_by_side(counts, lambda: half_area4(lo, hi, scale))
+    cost = np.where(leaf, F32(options.c_isect) * area, F32(0)).astype(F32)
+    for level in reversed(levels):
         cost[level] = node_cost(count[level], area[level],
                                 cost[left[level]] + cost[right[level]], options)[0]
     return count, cost
 
 
 def prim_boxes(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every triangle's float32 box as float4 rows (w = 0)."""
-    tri = np.asarray(triangles, dtype=np.float32)
-    lo = np.zeros((tri.shape[0], 4), dtype=np.float32)
-    hi = np.zeros_like(lo)
-    np.minimum(np.minimum(tri[:, 0], tri[:, 1], out=lo[:, :3]), tri[:, 2], out=lo[:, :3])
-    np.maximum(np.maximum(tri[:, 0], tri[:, 1], out=hi[:, :3]), tri[:, 2], out=hi[:, :3])
+    """Every triangle's float32 box as float4 rows (w = 0): min(min(v0, v1), v2), and max
+    alike, on each corner's coordinates copied out as one contiguous run (the low and the
+    high corners side by side)."""
+    tri = np.ascontiguousarray(triangles, dtype=np.float32)
+    n = tri.shape[0]
+    if n == 0:
+        return np.zeros((0, 4), dtype=np.float32), np.zeros((0, 4), dtype=np.float32)
+    v0, v1, v2 = (np.ndarray((n,), dtype=XYZ_ITEM, buffer=tri, offset=12 * k, strides=(36,))
+                  .copy().view(F32) for k in range(3))
+
+    def corner(union: np.ufunc) -> np.ndarray:
+        extreme = union(v0, v1)
+        union(extreme, v2, out=extreme)
+        box = np.zeros((n, 4), dtype=np.float32)
+        xyz_rows(box)[:] = extreme.view(XYZ_ITEM)
+        return box
+
+    lo, hi = side_by_side(lambda: corner(np.minimum), lambda: corner(np.maximum))
     return lo, hi
 
 
@@ -100,42 +142,69 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
                   run_pass: PassRunner,
                   cancel: threading.Event | None = None) -> tuple[BuildResult, dict[str, object]]:
     """Run the passes the options ask for with ``run_pass``; the collapsed, laid-out tree
-    and the optimiser's statistics (passes run, treelets rewritten per pass)."""
+    and the optimiser's statistics (passes run, treelets rewritten per pass).
+
+    A pass that would deepen the tree past ``MAX_DEPTH`` ends the optimisation without it:
+    rather than keep a copy of the whole tree before every pass, the passes before it are
+    run again (the same passes, the same tree), which is rare."""
+    passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
+    tree, rewritten = _run_passes(result, triangles, options, run_pass, cancel, passes)
+    if tree is None:
+        tree, rewritten = _run_passes(result, triangles, options, run_pass, cancel,
+                                      len(rewritten))
+        assert tree is not None  # these passes stayed within MAX_DEPTH the first time
+    return tree, {"optimize_passes": len(rewritten), "optimize_treelets": rewritten}
+
+
+def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
+                run_pass: PassRunner, cancel: threading.Event | None,
+                passes: int) -> tuple[BuildResult | None, list[int]]:
+    """``optimize_tree`` with at most ``passes`` passes: the tree and the treelets each
+    pass rewrote, or None for the tree when a pass went deeper than ``MAX_DEPTH`` (the
+    list then holds the passes before it)."""
     from .builder import BuildCancelled
 
-    passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
     scale = tree_scale(result)
     lo, hi, left, right, prim = split_leaves(result, *prim_boxes(triangles))
-    count, node_costs = subtree_costs(lo, hi, left, right, prim, options, scale)
+    levels = interior_levels(left, right)
+    count, node_costs = subtree_costs(lo, hi, left, right, prim, options, scale, levels)
     cost = float(node_costs[0])
     rewritten: list[int] = []
-    levels = interior_levels(left, right)
     selected: np.ndarray | None = None  # every root on the first pass
+    leaves: np.ndarray | None = None
     while len(rewritten) < passes and cost > 0.0:
         if cancel is not None and cancel.is_set():
             raise BuildCancelled()
-        saved = (lo.copy(), hi.copy(), left.copy(), right.copy(), count.copy(),
-                 node_costs.copy())
-        roots = treelet_roots(left, right, levels, count, TREELET_LEAVES)
+        # The children before the pass (for its dirty roots) unless it is the last one.
+        kept = (left.copy, right.copy) if len(rewritten) + 1 < passes else ()
+        roots, *before = side_by_side(
+            partial(treelet_roots, left, right, levels, count, TREELET_LEAVES), *kept)
         if selected is not None:
             roots = [level[selected[level]] for level in roots]
         changed = run_pass(roots, lo, hi, left, right, count, node_costs)
-        new_levels = interior_levels(left, right)
-        if len(new_levels) > MAX_DEPTH:  # deeper than the ray stack: undo, stop
-            lo, hi, left, right, count, node_costs = saved
-            break
-        levels = new_levels
-        rewritten.append(changed)
         new_cost = float(node_costs[0])
         gain = (cost - new_cost) / cost
+        last = (changed == 0 or len(rewritten) + 1 == passes or new_cost <= 0.0
+                or (options.optimize == "auto" and gain < AUTO_MIN_GAIN))
+        if not changed:
+            new_levels = levels
+        elif last:  # the final collapse needs no depths: find it meanwhile
+            new_levels, leaves = side_by_side(
+                partial(interior_levels, left, right),
+                partial(collapsed, lo, hi, left, right, count, node_costs, options, scale))
+        else:
+            new_levels = interior_levels(left, right)
+        if len(new_levels) > MAX_DEPTH:  # deeper than the ray stack
+            return None, rewritten
+        levels = new_levels
+        rewritten.append(changed)
         cost = new_cost
-        if changed == 0 or (options.optimize == "auto" and gain < AUTO_MIN_GAIN):
+        if last:
             break
-        selected = dirty_roots(levels, left, right,
-                               (left != saved[2]) | (right != saved[3]))
-    leaves = collapsed(lo, hi, left, right, count, node_costs, options, scale)
-    tree = collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels)
-    return tree, {"optimize_passes": len(rewritten), "optimize_treelets": rewritten}
+        selected = dirty_roots(levels, left, right, (left != before[0]) | (right != before[1]))
+    if leaves is None:
+        leaves = collapsed(lo, hi, left, right, count, node_costs, options, scale)
+    return collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels), rewritten
 
 
 def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
@@ -145,8 +214,8 @@ def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarra
     (every node's is ``node_cost`` of its children's; tests check it against
     ``subtree_costs``)."""
     interior = np.flatnonzero(left >= 0)
-    area = half_area32(np.take(lo, interior, axis=0)[:, :3],
-                       np.take(hi, interior, axis=0)[:, :3], scale)
+    area = half_area4(rows(lo)[interior].view(F32).reshape(-1, 4),
+                      rows(hi)[interior].view(F32).reshape(-1, 4), scale)
     children = node_costs[left[interior]] + node_costs[right[interior]]
     leaf = left < 0
     leaf[interior] = node_cost(count[interior], area, children, options)[1]
@@ -154,24 +223,30 @@ def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarra
 
 
 def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> PassRunner:
-    """The optimiser's pass on ``device``: the tree uploaded once, one launch per depth."""
+    """The optimiser's pass on ``device``, one launch per depth. A device that computes on
+    the host's memory works on the tree's arrays in place; another gets them uploaded and
+    downloaded once a pass."""
     from .builder import compile_options
     from .programs import kernels_of
 
     kernels = kernels_of(device, "optimize.cl",  # common.h needs a BINS
                          f"{compile_options(2)} -DTREELET_LEAVES={TREELET_LEAVES}")
+    mf, ctx, queue = cl.mem_flags, device.context, device.queue
+    in_place = device.host_cores
+
+    def buffer(array: np.ndarray, flags: int) -> cl.Buffer:
+        where = mf.USE_HOST_PTR if in_place else mf.COPY_HOST_PTR
+        return cl.Buffer(ctx, flags | where, hostbuf=array)
 
     def run(roots: list[np.ndarray], *tree: np.ndarray) -> int:
         all_roots = np.concatenate(roots) if roots else np.zeros(0, np.int32)
         if all_roots.size == 0:
             return 0
-        mf, ctx, queue = cl.mem_flags, device.context, device.queue
-        buffers = [cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=array)
-                   for array in tree]
-        root_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=all_roots)
         changed = np.zeros(all_roots.size, dtype=np.int32)
-        changed_buf = cl.Buffer(ctx, mf.WRITE_ONLY, changed.nbytes)
         try:
+            buffers = [buffer(array, mf.READ_WRITE) for array in tree]
+            root_buf = buffer(all_roots, mf.READ_ONLY)
+            changed_buf = buffer(changed, mf.READ_WRITE)
             offset = 0
             for level in roots:
                 if level.size:
@@ -182,9 +257,13 @@ def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> Pas
                         lo=buffers[0], hi=buffers[1], left=buffers[2], right=buffers[3],
                         count=buffers[4], cost_of=buffers[5], changed=changed_buf)
                 offset += level.size
-            for host, buffer in zip(tree, buffers, strict=True):
-                cl.enqueue_copy(queue, host, buffer)
-            cl.enqueue_copy(queue, changed, changed_buf)
+            for host, buf in zip((*tree, changed), (*buffers, changed_buf), strict=True):
+                if in_place:  # a map makes the host's array coherent by the spec (no copy)
+                    mapped = cl.enqueue_map_buffer(queue, buf, cl.map_flags.READ, 0,
+                                                   host.shape, host.dtype, is_blocking=True)[0]
+                    mapped.base.release(queue)
+                else:
+                    cl.enqueue_copy(queue, host, buf)
             queue.finish()
         except cl.Error as exc:
             raise DeviceError(f"optimize kernel failed: {exc}", device=device.name) from exc

@@ -8,11 +8,29 @@ restructuring reused (nor on the node order of the tree it started from).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 from .result import BuildResult
+from .threads import run_pieces
 
 _ROW = np.dtype((np.void, 16))
+#: The x, y, z of a float4 row or of a triangle corner.
+XYZ_ITEM = np.dtype((np.void, 12))
+
+
+def side_by_side(*tasks: Callable[[], Any]) -> list[Any]:
+    """Every task's result, the tasks run on this thread and the helper (``threads``; numpy
+    releases the GIL in its array loops). Each task must only write its own arrays."""
+    results: list[Any] = [None] * len(tasks)
+
+    def run(k: int) -> None:
+        results[k] = tasks[k]()
+
+    run_pieces(len(tasks), run)
+    return results
 
 
 def rows(boxes: np.ndarray) -> np.ndarray:
@@ -21,25 +39,55 @@ def rows(boxes: np.ndarray) -> np.ndarray:
     return boxes.view(_ROW)[:, 0]
 
 
-def union_up(lo: np.ndarray, hi: np.ndarray, nodes: np.ndarray, left: np.ndarray,
-             right: np.ndarray) -> None:
-    """The boxes of ``nodes`` as the unions of their children's, in place."""
-    kids_l, kids_r = left[nodes], right[nodes]
-    rows(lo)[nodes] = rows(np.minimum(np.take(lo, kids_l, axis=0), np.take(lo, kids_r, axis=0)))
-    rows(hi)[nodes] = rows(np.maximum(np.take(hi, kids_l, axis=0), np.take(hi, kids_r, axis=0)))
+def xyz_rows(boxes: np.ndarray) -> np.ndarray:
+    """The x, y, z of a C-contiguous (n, 4) or (n, 3) float32 array as n 12-byte items (a
+    view): numpy copies them as one strided run, not as n rows of 3 floats."""
+    return np.ndarray((boxes.shape[0],), dtype=XYZ_ITEM, buffer=boxes, strides=(boxes.strides[0],))
+
+
+def xyz(boxes: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Rows ``nodes`` of (n, 4) float4 ``boxes`` as a contiguous (m, 3): gathered as whole
+    16-byte rows, which numpy does several times faster than 12-byte items."""
+    picked = rows(boxes)[nodes].view(np.float32).reshape(-1, 4)
+    return xyz_rows(picked).copy().view(np.float32).reshape(-1, 3)
+
+
+def union_up(boxes: np.ndarray, nodes: np.ndarray, left: np.ndarray, right: np.ndarray,
+             union: np.ufunc) -> None:
+    """The boxes' corners of ``nodes`` as ``union`` (np.minimum for the low corners,
+    np.maximum for the high) of their children's, in place."""
+    items = rows(boxes)
+    items[nodes] = rows(union(items[left[nodes]].view(np.float32),
+                              items[right[nodes]].view(np.float32)).reshape(-1, 4))
+
+
+def children_of(nodes: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The children of ``nodes`` in (left, right) order, node by node."""
+    kids = np.empty(2 * nodes.shape[0], dtype=left.dtype)
+    np.take(left, nodes, out=kids[0::2])
+    np.take(right, nodes, out=kids[1::2])
+    return kids
 
 
 def interior_levels(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
     """Interior nodes of each depth (root 0), each level in breadth-first order."""
+    return breadth_first(left, right, left >= 0)[1]
+
+
+def breadth_first(left: np.ndarray, right: np.ndarray,
+                  interior: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The breadth-first walk of the tree whose ``interior`` nodes have children: every
+    depth's nodes, and every depth's interior nodes (each in breadth-first order)."""
+    depths: list[np.ndarray] = []
     levels: list[np.ndarray] = []
-    frontier = np.zeros(1, dtype=np.int64)
-    while frontier.size:
-        interior = frontier[left[frontier] >= 0]
-        if interior.size == 0:
-            break
-        levels.append(interior)
-        frontier = np.stack([left[interior], right[interior]], axis=1).reshape(-1)
-    return levels
+    frontier = np.zeros(1, dtype=left.dtype)
+    while True:
+        depths.append(frontier)
+        inner = frontier[interior[frontier]]
+        if inner.size == 0:
+            return depths, levels
+        levels.append(inner)
+        frontier = children_of(inner, left, right)
 
 
 def treelet_roots(left: np.ndarray, right: np.ndarray, levels: list[np.ndarray],
@@ -48,66 +96,19 @@ def treelet_roots(left: np.ndarray, right: np.ndarray, levels: list[np.ndarray],
     child (a node whose two children are leaves has one topology only) that hold at least
     ``treelet_leaves`` primitives or are the largest subtree under one that does (Karras and
     Aila's gamma: such a treelet spans its whole subtree, so roots inside it would redo it)."""
-    parent_count = np.zeros(left.shape[0], dtype=np.int64)
-    parent_count[0] = treelet_leaves
-    for level in levels:
-        parent_count[left[level]] = count[level]
-        parent_count[right[level]] = count[level]
+    big_parent = np.zeros(left.shape[0], dtype=bool)
+    big_parent[0] = True
+    interior = left >= 0
     roots = []
     for level in reversed(levels):
-        deep = (left[left[level]] >= 0) | (left[right[level]] >= 0)
-        big = (count[level] >= treelet_leaves) | (parent_count[level] >= treelet_leaves)
-        roots.append(level[deep & big].astype(np.int32))
-    return roots
-
-
-def lay_out(node_lo: np.ndarray, node_hi: np.ndarray, left: np.ndarray, right: np.ndarray,
-            first: np.ndarray, count: np.ndarray, prim_index: np.ndarray) -> BuildResult:
-    """The pointer tree (leaves' ``first``/``count`` into ``prim_index``) as a BuildResult in
-    the canonical layout, with its depths."""
-    order_parts = [np.zeros(1, dtype=np.int64)]
-    levels = interior_levels(left, right)
-    for level in levels:
-        order_parts.append(np.stack([left[level], right[level]], axis=1).reshape(-1))
-    order = np.concatenate(order_parts)  # old index of every new slot
-    n = order.shape[0]
-    depth = np.repeat(np.arange(len(order_parts), dtype=np.int32),
-                      [part.shape[0] for part in order_parts])
-    new_of_old = np.empty(left.shape[0], dtype=np.int64)
-    new_of_old[order] = np.arange(n)
-    old_left = left[order]
-    interior = old_left >= 0
-    new_left = np.full(n, -1, dtype=np.int32)
-    new_left[interior] = new_of_old[old_left[interior]]
-    new_right = np.where(interior, new_left + 1, -1).astype(np.int32)
-
-    # Primitive slots under each node, bottom-up; then each subtree's first slot, top-down.
-    new_count = np.where(interior, 0, count[order]).astype(np.int32)
-    size = new_count.astype(np.int64)
-    starts = np.cumsum([0] + [part.shape[0] for part in order_parts])
-    for d in range(len(order_parts) - 2, -1, -1):
-        nodes = np.arange(starts[d], starts[d + 1])
-        nodes = nodes[interior[nodes]]
-        kids = new_left[nodes].astype(np.int64)
-        size[nodes] = size[kids] + size[kids + 1]
-    new_first = np.zeros(n, dtype=np.int64)
-    for d in range(len(order_parts) - 1):
-        nodes = np.arange(starts[d], starts[d + 1])
-        nodes = nodes[interior[nodes]]
-        kids = new_left[nodes].astype(np.int64)
-        new_first[kids] = new_first[nodes]
-        new_first[kids + 1] = new_first[nodes] + size[kids]
-
-    leaves = np.flatnonzero(~interior)
-    leaves = leaves[np.argsort(new_first[leaves], kind="stable")]
-    old_first = first[order[leaves]].astype(np.int64)
-    offsets = np.repeat(old_first - new_first[leaves], new_count[leaves])
-    new_prims = prim_index[np.arange(prim_index.shape[0]) + offsets]
-    return BuildResult(
-        node_min=np.ascontiguousarray(np.take(node_lo, order, axis=0)[:, :3], dtype=np.float32),
-        node_max=np.ascontiguousarray(np.take(node_hi, order, axis=0)[:, :3], dtype=np.float32),
-        left=new_left, right=new_right, first=new_first.astype(np.int32), count=new_count,
-        prim_index=np.ascontiguousarray(new_prims, dtype=np.int32), depth=depth)
+        kids_l, kids_r = left[level], right[level]
+        deep = interior[kids_l] | interior[kids_r]
+        big = count[level] >= treelet_leaves
+        big_parent[kids_l] = big
+        big_parent[kids_r] = big
+        roots.append((level, deep, big))
+    return [level[deep & (big | big_parent[level])].astype(np.int32)
+            for level, deep, big in roots]
 
 
 def split_leaves(result: BuildResult, prim_lo: np.ndarray,
@@ -116,38 +117,51 @@ def split_leaves(result: BuildResult, prim_lo: np.ndarray,
     ``prim_index`` range, the first half left), in pointer form: ``(lo, hi, left, right,
     prim)`` with float4 boxes (the new nodes' the unions of the primitives' boxes
     ``prim_lo``/``prim_hi`` (n, 4); the build's boxes are already tight) and ``prim`` the
-    primitive of each leaf (-1 elsewhere)."""
+    primitive of each leaf (-1 elsewhere). The low and the high corners are filled side by
+    side."""
     n_old = result.node_count
-    n_new = n_old + 2 * int(np.sum(np.maximum(result.count[result.left < 0] - 1, 0)))
-    left = np.full(n_new, -1, dtype=np.int32)
-    right = np.full(n_new, -1, dtype=np.int32)
+    slot = np.flatnonzero(result.left < 0).astype(np.int32)
+    count = result.count[slot]
+    n_new = n_old + 2 * int(np.sum(np.maximum(count.astype(np.int64) - 1, 0)))
+    left = np.empty(n_new, dtype=np.int32)
+    right = np.empty(n_new, dtype=np.int32)
     left[:n_old], right[:n_old] = result.left, result.right
-    lo = np.zeros((n_new, 4), dtype=np.float32)
-    hi = np.zeros((n_new, 4), dtype=np.float32)
-    lo[:n_old, :3], hi[:n_old, :3] = result.node_min, result.node_max
+    left[n_old:] = -1
+    right[n_old:] = -1
     prim = np.full(n_new, -1, dtype=np.int32)
-    slot = np.flatnonzero(result.left < 0)
-    first = result.first[slot].astype(np.int64)
-    count = result.count[slot].astype(np.int64)
+    first = result.first[slot]
     free = n_old
-    split_rounds = []
+    split_rounds, singles = [], []
     while slot.size:
         single = count == 1
-        ones = result.prim_index[first[single]]
-        prim[slot[single]] = ones
-        rows(lo)[slot[single]] = rows(prim_lo)[ones]
-        rows(hi)[slot[single]] = rows(prim_hi)[ones]
-        slot, first, count = slot[~single], first[~single], count[~single]
-        kids = free + 2 * np.arange(slot.size)
-        free += 2 * slot.size
-        left[slot], right[slot] = kids, kids + 1
+        if single.any():
+            leaves = slot[single]
+            ones = result.prim_index[first[single]]
+            prim[leaves] = ones
+            singles.append((leaves, ones))
+            keep = ~single
+            slot, first, count = slot[keep], first[keep], count[keep]
+        start, free = free, free + 2 * slot.size
+        kids = np.arange(start, free, 2, dtype=np.int32)
+        left[slot] = kids
+        right[slot] = kids + 1
         split_rounds.append(slot)
         half = (count + 1) // 2
-        slot = np.stack([kids, kids + 1], axis=1).reshape(-1)
+        slot = np.arange(start, free, dtype=np.int32)  # the kids, left and right in turn
         first = np.stack([first, first + half], axis=1).reshape(-1)
         count = np.stack([half, count - half], axis=1).reshape(-1)
-    for level in reversed(split_rounds):
-        union_up(lo, hi, level, left, right)
+
+    def corners(node_box: np.ndarray, prim_box: np.ndarray, union: np.ufunc) -> np.ndarray:
+        boxes = np.zeros((n_new, 4), dtype=np.float32)
+        xyz_rows(boxes[:n_old])[:] = xyz_rows(np.ascontiguousarray(node_box, np.float32))
+        for leaves, ones in singles:
+            rows(boxes)[leaves] = rows(prim_box)[ones]
+        for level in reversed(split_rounds):
+            union_up(boxes, level, left, right, union)
+        return boxes
+
+    lo, hi = side_by_side(lambda: corners(result.node_min, prim_lo, np.minimum),
+                          lambda: corners(result.node_max, prim_hi, np.maximum))
     return lo, hi, left, right, prim
 
 
@@ -172,14 +186,51 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
                          levels: list[np.ndarray]) -> BuildResult:
     """The pointer tree of one-primitive leaves (``prim``; ``size`` primitives under each
     node, ``levels`` its ``interior_levels``) with every ``collapse`` node made one leaf of
-    the primitives under it (left to right), laid out canonically."""
-    first = np.zeros(left.shape[0], dtype=np.int64)
-    for level in levels:
-        first[left[level]] = first[level]
-        first[right[level]] = first[level] + size[left[level]]
-    leaves = prim >= 0
-    order = np.empty(int(size[0]), dtype=np.int32)
-    order[first[leaves]] = prim[leaves]
-    cut_left = np.where(collapse, -1, left).astype(np.int32)
-    cut_right = np.where(collapse, -1, right).astype(np.int32)
-    return lay_out(lo, hi, cut_left, cut_right, first, size.astype(np.int32), order)
+    the primitives under it (left to right), laid out canonically with its depths.
+
+    Collapsing keeps the primitives' left-to-right order, so every node's first primitive
+    slot is the one it has in the uncollapsed tree and ``prim_index`` is that order. The
+    slots (top-down over ``levels``) and the layout (breadth first over the collapsed
+    tree) are found side by side, then the boxes' two corners."""
+
+    def primitive_slots() -> tuple[np.ndarray, np.ndarray]:
+        first = np.zeros(left.shape[0], dtype=np.int32)
+        for level in levels:
+            kids_l = left[level]
+            starts = first[level]
+            first[kids_l] = starts
+            first[right[level]] = starts + size[kids_l]
+        leaves = prim >= 0
+        prim_index = np.empty(int(size[0]), dtype=np.int32)
+        prim_index[first[leaves]] = prim[leaves]
+        return first, prim_index
+
+    def layout() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        interior = (left >= 0) & ~collapse
+        depths: list[np.ndarray] = []
+        links: list[tuple[np.ndarray, np.ndarray]] = []  # (new slots, their left children's)
+        frontier, start = np.zeros(1, dtype=left.dtype), 0
+        while True:
+            depths.append(frontier)
+            inner = np.flatnonzero(interior[frontier])
+            if inner.size == 0:
+                break
+            below = start + frontier.shape[0]  # the next depth's first slot
+            links.append((start + inner, np.arange(below, below + 2 * inner.size, 2)))
+            frontier, start = children_of(frontier[inner], left, right), below
+        order = np.concatenate(depths)  # old index of every new slot
+        new_left = np.full(order.shape[0], -1, dtype=np.int32)
+        for slots, kids in links:
+            new_left[slots] = kids
+        depth = np.repeat(np.arange(len(depths), dtype=np.int32),
+                          [d.shape[0] for d in depths])
+        return order, new_left, depth
+
+    (first, prim_index), (order, new_left, depth) = side_by_side(primitive_slots, layout)
+    interior = new_left >= 0
+    new_right = np.where(interior, new_left + 1, -1).astype(np.int32)
+    new_count = size[order].astype(np.int32)
+    new_count[interior] = 0
+    node_min, node_max = side_by_side(lambda: xyz(lo, order), lambda: xyz(hi, order))
+    return BuildResult(node_min=node_min, node_max=node_max, left=new_left, right=new_right,
+                       first=first[order], count=new_count, prim_index=prim_index, depth=depth)
