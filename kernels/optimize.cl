@@ -18,10 +18,11 @@
  * by dynamic programming over subsets of its leaves.
  *
  * Arithmetic contract (the numpy twin, service/engine/optimize_twin.py, repeats it): float32,
- * FP_CONTRACT off, areas by common.h half_area, node_cost as written, partitions tried in one
- * fixed order with strict <, and a treelet is rewritten only when the optimum beats its
- * current topology, costed the same way, by the factor ACCEPT: the float32 costs are within
- * ~1e-6 of their exact values, so every accepted change lowers the exact cost.
+ * FP_CONTRACT off, areas by common.h half_area (inlined here as area_of), node_cost as
+ * written, partitions tried in one fixed order with strict <, and a treelet is rewritten
+ * only when the optimum beats its current topology, costed the same way, by the factor
+ * ACCEPT: the float32 costs are within ~1e-6 of their exact values, so every accepted change
+ * lowers the exact cost.
  */
 #include "common.h"
 
@@ -30,6 +31,18 @@
 #define ACCEPT (1.0f - 0x1p-16f)
 
 inline int leaf_position(int mask) { return 31 - clz(mask); } /* mask has one bit */
+
+/* fmin and fmax per lane, bit for bit on non-NaN operands (zero signs included; meshes hold
+ * no NaN), but inlined: PoCL leaves its builtins as out-of-line calls in a kernel this
+ * large, which the subset loop below would pay ~120 times per treelet. */
+inline float4 lane_min(float4 a, float4 b) { return a < b ? a : b; }
+inline float4 lane_max(float4 a, float4 b) { return a > b ? a : b; }
+
+/* common.h half_area with the inlined lane_max. */
+inline float area_of(float4 lo, float4 hi, float scale) {
+    float4 d = lane_max((hi - lo) * scale, (float4)(0.0f));
+    return d.x * d.y + d.y * d.z + d.z * d.x;
+}
 
 /* A node's optimal cost: one leaf of its n primitives, or an interior node over children
  * of summed cost `children`, whichever is cheaper (the leaf on ties). */
@@ -64,7 +77,7 @@ __kernel void restructure_treelets(int n_roots, int root_offset, float scale, fl
         float best_area = -1.0f;
         for (int i = 0; i < k; ++i) {
             if (left[leaf[i]] < 0) continue;
-            float a = half_area(lo[leaf[i]], hi[leaf[i]], scale);
+            float a = area_of(lo[leaf[i]], hi[leaf[i]], scale);
             if (a > best_area) { best_area = a; best = i; }
         }
         if (best < 0) break;
@@ -92,9 +105,9 @@ __kernel void restructure_treelets(int n_roots, int root_offset, float scale, fl
             part[s] = 0;
             continue;
         }
-        box_lo[s] = fmin(box_lo[s ^ low], box_lo[low]);
-        box_hi[s] = fmax(box_hi[s ^ low], box_hi[low]);
-        area[s] = half_area(box_lo[s], box_hi[s], scale);
+        box_lo[s] = lane_min(box_lo[s ^ low], box_lo[low]);
+        box_hi[s] = lane_max(box_hi[s ^ low], box_hi[low]);
+        area[s] = area_of(box_lo[s], box_hi[s], scale);
         prims[s] = prims[s ^ low] + prims[low];
         /* Partitions {P, S\P} with the lowest leaf in P, P from the largest down. */
         int rest = s ^ low, sub = rest, best_p = 0;
@@ -164,4 +177,58 @@ __kernel void restructure_treelets(int n_roots, int root_offset, float scale, fl
         right[node] = kid[1];
     }
     changed[root_offset + gid] = 1;
+}
+
+/* The optimiser's bottom-up costs and its final collapse, over a tree of one-primitive
+ * leaves, CHUNK nodes a work-item (service/engine/optimize.py subtree_costs and collapsed
+ * are their numpy twins, operation for operation). */
+
+/* Leaves: count 1 and cost c_isect * area; interior nodes 0 until their level sets them. */
+__kernel void leaf_costs(int n_nodes, float scale, float c_isect,
+                         __global const float4 *lo, __global const float4 *hi,
+                         __global const int *left, __global int *count,
+                         __global float *cost_of) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int i = begin; i < end; ++i) {
+        int leaf = left[i] < 0;
+        count[i] = leaf;
+        cost_of[i] = leaf ? c_isect * area_of(lo[i], hi[i], scale) : 0.0f;
+    }
+}
+
+/* One depth's interior nodes (nodes[node_offset ...]), whose children are final. */
+__kernel void interior_costs(int n_nodes, int node_offset, float scale, float c_trav,
+                             float c_isect, int max_leaf, __global const int *nodes,
+                             __global const float4 *lo, __global const float4 *hi,
+                             __global const int *left, __global const int *right,
+                             __global int *count, __global float *cost_of) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int j = begin; j < end; ++j) {
+        int node = nodes[node_offset + j];
+        int l = left[node], r = right[node];
+        int n = count[l] + count[r];
+        count[node] = n;
+        cost_of[node] = node_cost(n, area_of(lo[node], hi[node], scale),
+                                  cost_of[l] + cost_of[r], c_trav, c_isect, max_leaf);
+    }
+}
+
+/* Whether each node is cheaper as one leaf (leaves are). */
+__kernel void leaf_choices(int n_nodes, float scale, float c_trav, float c_isect,
+                           int max_leaf, __global const float4 *lo, __global const float4 *hi,
+                           __global const int *left, __global const int *right,
+                           __global const int *count, __global const float *cost_of,
+                           __global uchar *as_leaf) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int i = begin; i < end; ++i) {
+        int l = left[i];
+        if (l < 0) {
+            as_leaf[i] = 1;
+            continue;
+        }
+        float area = area_of(lo[i], hi[i], scale);
+        float interior = c_trav * area + (cost_of[l] + cost_of[right[i]]);
+        float leaf = count[i] <= max_leaf ? (c_isect * area) * (float)count[i] : INFINITY;
+        as_leaf[i] = leaf <= interior;
+    }
 }

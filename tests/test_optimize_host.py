@@ -246,3 +246,30 @@ def test_a_pass_past_max_depth_leaves_the_passes_before_it(
                                                  plain)
     assert stats == expected
     assert_same_arrays(capped, reference)
+
+
+@pytest.mark.parametrize("scene", sorted(SCENES))
+@pytest.mark.parametrize("options", OPTIONS, ids=["sweep-3", "binned-2-leaf3"])
+def test_device_costs_and_leaf_choices_are_the_twins(scene: str, options: BuildOptions) -> None:
+    """optimize.cl leaf_costs/interior_costs and leaf_choices against ``subtree_costs`` and
+    ``collapsed``, on the split greedy tree and on it after two restructuring passes."""
+    from clbvh.service.engine.device import default_device
+
+    tri = SCENES[scene]
+    greedy = build(tri, options.replace(optimize=0), statistics=False)
+    scale = optimize.tree_scale(greedy)
+    steps = optimize.DeviceSteps(default_device(), scale, options)
+    lo, hi, left, right, prim = pointer_tree.split_leaves(greedy, *optimize.prim_boxes(tri))
+    plain = numpy_pass(scale, options)
+    for restructured in (False, True):
+        levels = pointer_tree.interior_levels(left, right)
+        count, cost = optimize.subtree_costs(lo, hi, left, right, prim, options, scale, levels)
+        on_device = steps.subtree_costs(lo, hi, left, right, prim, options, scale, levels)
+        for fast, twin in zip(on_device, (count, cost), strict=True):
+            _same(fast, twin)
+        twin_leaves = optimize.collapsed(lo, hi, left, right, count, cost, options, scale)
+        assert 0 < np.count_nonzero(twin_leaves & (left >= 0)) < np.count_nonzero(left >= 0)
+        _same(steps.collapsed(lo, hi, left, right, count, cost, options, scale), twin_leaves)
+        if not restructured:
+            roots = pointer_tree.treelet_roots(left, right, levels, count, 7)
+            assert plain(roots, lo, hi, left, right, count, cost) > 0

@@ -9,10 +9,12 @@ collapses are re-solved optimally by dynamic programming over subsets
 launch each: the roots of one depth have disjoint subtrees, so there is nothing to resolve
 between work-items, and the tree is the same on every run, device and device count. Passes
 repeat ``options.optimize`` times, or with ``"auto"`` until one gains under
-``AUTO_MIN_GAIN`` of the cost (at most ``MAX_OPTIMIZE_PASSES``). The host then collapses
-every node that is cheaper as a leaf, so primitives regroup across the greedy leaves, and
+``AUTO_MIN_GAIN`` of the cost (at most ``MAX_OPTIMIZE_PASSES``). Every node that is cheaper
+as a leaf is then collapsed, so primitives regroup across the greedy leaves, and the host
 lays the tree out again (``pointer_tree.collapse_and_lay_out``). Boxes are unions of the
-primitives' float32 boxes, so the tree is exactly conservative.
+primitives' float32 boxes, so the tree is exactly conservative. The first counts and costs
+(bottom-up, one launch per depth) and the final choice of leaves are device kernels too
+(``DeviceSteps``), with ``subtree_costs`` and ``collapsed`` their numpy twins.
 
 Why treelets and not reinsertion: conflict-free by construction (reinsertion's parallel
 moves need a lock-and-retry scheme whose winners depend on timing unless serialised), and the
@@ -139,35 +141,41 @@ def prim_boxes(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
-                  run_pass: PassRunner,
-                  cancel: threading.Event | None = None) -> tuple[BuildResult, dict[str, object]]:
+                  run_pass: PassRunner, cancel: threading.Event | None = None, *,
+                  costs: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
+                  leaf_choices: Callable[..., np.ndarray] | None = None,
+                  ) -> tuple[BuildResult, dict[str, object]]:
     """Run the passes the options ask for with ``run_pass``; the collapsed, laid-out tree
-    and the optimiser's statistics (passes run, treelets rewritten per pass).
+    and the optimiser's statistics (passes run, treelets rewritten per pass). ``costs`` and
+    ``leaf_choices`` stand in for ``subtree_costs`` and ``collapsed`` (the device's).
 
     A pass that would deepen the tree past ``MAX_DEPTH`` ends the optimisation without it:
     rather than keep a copy of the whole tree before every pass, the passes before it are
     run again (the same passes, the same tree), which is rare."""
     passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
-    tree, rewritten = _run_passes(result, triangles, options, run_pass, cancel, passes)
+    steps = (run_pass, costs or subtree_costs, leaf_choices or collapsed)
+    tree, rewritten = _run_passes(result, triangles, options, steps, cancel, passes)
     if tree is None:
-        tree, rewritten = _run_passes(result, triangles, options, run_pass, cancel,
+        tree, rewritten = _run_passes(result, triangles, options, steps, cancel,
                                       len(rewritten))
         assert tree is not None  # these passes stayed within MAX_DEPTH the first time
     return tree, {"optimize_passes": len(rewritten), "optimize_treelets": rewritten}
 
 
 def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
-                run_pass: PassRunner, cancel: threading.Event | None,
+                steps: tuple[Callable, ...], cancel: threading.Event | None,
                 passes: int) -> tuple[BuildResult | None, list[int]]:
     """``optimize_tree`` with at most ``passes`` passes: the tree and the treelets each
     pass rewrote, or None for the tree when a pass went deeper than ``MAX_DEPTH`` (the
     list then holds the passes before it)."""
     from .builder import BuildCancelled
 
+    run_pass, find_costs, find_leaves = steps
+
     scale = tree_scale(result)
     lo, hi, left, right, prim = split_leaves(result, *prim_boxes(triangles))
     levels = interior_levels(left, right)
-    count, node_costs = subtree_costs(lo, hi, left, right, prim, options, scale, levels)
+    count, node_costs = find_costs(lo, hi, left, right, prim, options, scale, levels)
     cost = float(node_costs[0])
     rewritten: list[int] = []
     selected: np.ndarray | None = None  # every root on the first pass
@@ -191,7 +199,7 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
         elif last:  # the final collapse needs no depths: find it meanwhile
             new_levels, leaves = side_by_side(
                 partial(interior_levels, left, right),
-                partial(collapsed, lo, hi, left, right, count, node_costs, options, scale))
+                partial(find_leaves, lo, hi, left, right, count, node_costs, options, scale))
         else:
             new_levels = interior_levels(left, right)
         if len(new_levels) > MAX_DEPTH:  # deeper than the ray stack
@@ -203,7 +211,7 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
             break
         selected = dirty_roots(levels, left, right, (left != before[0]) | (right != before[1]))
     if leaves is None:
-        leaves = collapsed(lo, hi, left, right, count, node_costs, options, scale)
+        leaves = find_leaves(lo, hi, left, right, count, node_costs, options, scale)
     return collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels), rewritten
 
 
@@ -222,43 +230,38 @@ def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarra
     return leaf
 
 
-def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> PassRunner:
-    """The optimiser's pass on ``device``, one launch per depth. A device that computes on
-    the host's memory works on the tree's arrays in place; another gets them uploaded and
-    downloaded once a pass."""
-    from .builder import compile_options
-    from .programs import kernels_of
+class DeviceSteps:
+    """The optimiser's device steps on ``device``: the pass (``restructure``, one launch per
+    depth), the bottom-up costs (``subtree_costs``) and the final leaf choices
+    (``collapsed``), the latter two with the signatures of their numpy twins here. A device
+    that computes on the host's memory works on the tree's arrays in place; another gets
+    them uploaded and downloaded once a step."""
 
-    kernels = kernels_of(device, "optimize.cl",  # common.h needs a BINS
-                         f"{compile_options(2)} -DTREELET_LEAVES={TREELET_LEAVES}")
-    mf, ctx, queue = cl.mem_flags, device.context, device.queue
-    in_place = device.host_cores
+    def __init__(self, device: Device, scale: np.float32, options: BuildOptions) -> None:
+        from .builder import compile_options
+        from .programs import kernels_of
 
-    def buffer(array: np.ndarray, flags: int) -> cl.Buffer:
-        where = mf.USE_HOST_PTR if in_place else mf.COPY_HOST_PTR
-        return cl.Buffer(ctx, flags | where, hostbuf=array)
+        self.device, self.scale, self.options = device, scale, options
+        self.kernels = kernels_of(device, "optimize.cl",  # common.h needs a BINS
+                                  f"{compile_options(2)} -DTREELET_LEAVES={TREELET_LEAVES}")
+        self.in_place = device.host_cores
+        self.constants = {"scale": scale, "c_trav": F32(options.c_trav),
+                          "c_isect": F32(options.c_isect),
+                          "max_leaf": np.int32(options.max_leaf_size)}
 
-    def run(roots: list[np.ndarray], *tree: np.ndarray) -> int:
-        all_roots = np.concatenate(roots) if roots else np.zeros(0, np.int32)
-        if all_roots.size == 0:
-            return 0
-        changed = np.zeros(all_roots.size, dtype=np.int32)
+    def _run(self, arrays: dict[str, np.ndarray], launch: Callable[[dict], None],
+             results: tuple[str, ...]) -> None:
+        """``launch(buffers)`` over buffers of ``arrays``; then ``results`` are in the
+        host's arrays (a map makes them coherent by the spec, with no copy, in place)."""
+        mf, queue = cl.mem_flags, self.device.queue
+        where = mf.USE_HOST_PTR if self.in_place else mf.COPY_HOST_PTR
         try:
-            buffers = [buffer(array, mf.READ_WRITE) for array in tree]
-            root_buf = buffer(all_roots, mf.READ_ONLY)
-            changed_buf = buffer(changed, mf.READ_WRITE)
-            offset = 0
-            for level in roots:
-                if level.size:
-                    kernels.restructure_treelets(
-                        queue, level.size, n_roots=level.size, root_offset=offset,
-                        scale=scale, c_trav=F32(options.c_trav), c_isect=F32(options.c_isect),
-                        max_leaf=np.int32(options.max_leaf_size), roots=root_buf,
-                        lo=buffers[0], hi=buffers[1], left=buffers[2], right=buffers[3],
-                        count=buffers[4], cost_of=buffers[5], changed=changed_buf)
-                offset += level.size
-            for host, buf in zip((*tree, changed), (*buffers, changed_buf), strict=True):
-                if in_place:  # a map makes the host's array coherent by the spec (no copy)
+            buffers = {name: cl.Buffer(self.device.context, mf.READ_WRITE | where,
+                                       hostbuf=array) for name, array in arrays.items()}
+            launch(buffers)
+            for name in results:
+                host, buf = arrays[name], buffers[name]
+                if self.in_place:
                     mapped = cl.enqueue_map_buffer(queue, buf, cl.map_flags.READ, 0,
                                                    host.shape, host.dtype, is_blocking=True)[0]
                     mapped.base.release(queue)
@@ -266,10 +269,88 @@ def device_pass(device: Device, scale: np.float32, options: BuildOptions) -> Pas
                     cl.enqueue_copy(queue, host, buf)
             queue.finish()
         except cl.Error as exc:
-            raise DeviceError(f"optimize kernel failed: {exc}", device=device.name) from exc
+            raise DeviceError(f"optimize kernel failed: {exc}",
+                              device=self.device.name) from exc
+
+    @staticmethod
+    def _tree(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
+              count: np.ndarray, cost_of: np.ndarray) -> dict[str, np.ndarray]:
+        return {"lo": lo, "hi": hi, "left": left, "right": right, "count": count,
+                "cost_of": cost_of}
+
+    def restructure(self, roots: list[np.ndarray], *tree: np.ndarray) -> int:
+        """A ``PassRunner``: the treelets of ``roots`` restructured, deepest depth first."""
+        all_roots = np.concatenate(roots) if roots else np.zeros(0, np.int32)
+        if all_roots.size == 0:
+            return 0
+        changed = np.zeros(all_roots.size, dtype=np.int32)
+        arrays = {**self._tree(*tree), "roots": all_roots, "changed": changed}
+
+        def launch(buffers: dict) -> None:
+            offset = 0
+            for level in roots:
+                if level.size:
+                    self.kernels.restructure_treelets(
+                        self.device.queue, level.size, n_roots=level.size,
+                        root_offset=offset, **self.constants, **buffers)
+                offset += level.size
+
+        self._run(arrays, launch, ("lo", "hi", "left", "right", "count", "cost_of",
+                                   "changed"))
         return int(changed.sum())
 
-    return run
+    def subtree_costs(self, lo: np.ndarray, hi: np.ndarray, left: np.ndarray,
+                      right: np.ndarray, prim: np.ndarray, options: BuildOptions,
+                      scale: np.float32, levels: list[np.ndarray] | None = None,
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """``subtree_costs`` on the device (``prim`` unused: the leaves are ``left < 0``)."""
+        levels = interior_levels(left, right) if levels is None else levels
+        n = left.shape[0]
+        count = np.empty(n, dtype=np.int32)
+        cost_of = np.empty(n, dtype=F32)
+        nodes = np.concatenate(levels) if levels else np.zeros(1, np.int32)
+        arrays = {"lo": lo, "hi": hi, "left": left, "right": right, "count": count,
+                  "cost_of": cost_of, "nodes": nodes.astype(np.int32, copy=False)}
+        queue, constants = self.device.queue, self.constants
+
+        def launch(buffers: dict) -> None:
+            self.kernels.leaf_costs(queue, _chunks(n), n_nodes=n, scale=scale,
+                                    c_isect=constants["c_isect"], lo=buffers["lo"],
+                                    hi=buffers["hi"], left=buffers["left"],
+                                    count=buffers["count"], cost_of=buffers["cost_of"])
+            ends = np.cumsum([level.shape[0] for level in levels])
+            for end, level in zip(ends[::-1], levels[::-1], strict=True):
+                size = level.shape[0]
+                self.kernels.interior_costs(
+                    queue, _chunks(size), n_nodes=size, node_offset=int(end) - size,
+                    **constants, nodes=buffers["nodes"], lo=buffers["lo"], hi=buffers["hi"],
+                    left=buffers["left"], right=buffers["right"], count=buffers["count"],
+                    cost_of=buffers["cost_of"])
+
+        self._run(arrays, launch, ("count", "cost_of"))
+        return count, cost_of
+
+    def collapsed(self, lo: np.ndarray, hi: np.ndarray, left: np.ndarray,
+                  right: np.ndarray, count: np.ndarray, node_costs: np.ndarray,
+                  options: BuildOptions, scale: np.float32) -> np.ndarray:
+        """``collapsed`` on the device."""
+        n = left.shape[0]
+        as_leaf = np.empty(n, dtype=bool)
+        arrays = {**self._tree(lo, hi, left, right, count, node_costs), "as_leaf": as_leaf}
+
+        def launch(buffers: dict) -> None:
+            self.kernels.leaf_choices(self.device.queue, _chunks(n), n_nodes=n,
+                                      **self.constants, **buffers)
+
+        self._run(arrays, launch, ("as_leaf",))
+        return as_leaf
+
+
+def _chunks(n: int) -> int:
+    """Work-items of a launch over ``n`` nodes, ``CHUNK`` nodes each."""
+    from .builder import CHUNK
+
+    return max(1, (n + CHUNK - 1) // CHUNK)
 
 
 def optimize_on_device(result: BuildResult, triangles: np.ndarray, options: BuildOptions,
@@ -281,8 +362,9 @@ def optimize_on_device(result: BuildResult, triangles: np.ndarray, options: Buil
 
     start = time.perf_counter()
     scale = tree_scale(result)
-    tree, extra = optimize_tree(result, triangles, options, device_pass(device, scale, options),
-                                cancel)
+    steps = DeviceSteps(device, scale, options)
+    tree, extra = optimize_tree(result, triangles, options, steps.restructure, cancel,
+                                costs=steps.subtree_costs, leaf_choices=steps.collapsed)
     root_area = float(half_area32(tree.node_min[0], tree.node_max[0], scale))
     stats = {key: value for key, value in result.stats.items() if key != "device_sums"}
     stats["device_sums"] = device_cost_sums(tree, device, options, float(scale), root_area)
