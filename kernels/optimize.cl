@@ -232,3 +232,25 @@ __kernel void leaf_choices(int n_nodes, float scale, float c_trav, float c_isect
         as_leaf[i] = leaf <= interior;
     }
 }
+
+/* The layout's primitive slots (pointer_tree.primitive_slots is the twin): one depth's
+ * interior nodes pass their first slot down, the right child after the left's count. */
+__kernel void pass_slots_down(int n_nodes, int node_offset, __global const int *nodes,
+                              __global const int *left, __global const int *right,
+                              __global const int *count, __global int *first) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int j = begin; j < end; ++j) {
+        int node = nodes[node_offset + j];
+        int l = left[node], start = first[node];
+        first[l] = start;
+        first[right[node]] = start + count[l];
+    }
+}
+
+/* Every one-primitive leaf's primitive into its slot. */
+__kernel void place_primitives(int n_nodes, __global const int *prim,
+                               __global const int *first, __global int *prim_index) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int i = begin; i < end; ++i)
+        if (prim[i] >= 0) prim_index[first[i]] = prim[i];
+}

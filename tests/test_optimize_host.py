@@ -208,7 +208,7 @@ def test_host_steps_are_the_plain_ones(scene: str, options: BuildOptions,
 
     monkeypatch.setattr(optimize, "collapse_and_lay_out", keep)
     optimize.optimize_tree(greedy, tri, options, numpy_pass(scale, options))
-    lo, hi, left, right, prim, size, collapse, levels = final[0]
+    lo, hi, left, right, prim, size, collapse, levels = final[0][:8]
     rng = np.random.default_rng(3)
     for cut in (collapse, rng.random(left.shape[0]) < 0.3, np.ones_like(collapse),
                 np.zeros_like(collapse)):
@@ -250,9 +250,10 @@ def test_a_pass_past_max_depth_leaves_the_passes_before_it(
 
 @pytest.mark.parametrize("scene", sorted(SCENES))
 @pytest.mark.parametrize("options", OPTIONS, ids=["sweep-3", "binned-2-leaf3"])
-def test_device_costs_and_leaf_choices_are_the_twins(scene: str, options: BuildOptions) -> None:
-    """optimize.cl leaf_costs/interior_costs and leaf_choices against ``subtree_costs`` and
-    ``collapsed``, on the split greedy tree and on it after two restructuring passes."""
+def test_device_steps_are_the_twins(scene: str, options: BuildOptions) -> None:
+    """optimize.cl leaf_costs/interior_costs, leaf_choices and pass_slots_down/
+    place_primitives against ``subtree_costs``, ``collapsed`` and ``primitive_slots``, on
+    the split greedy tree and on it after a restructuring pass."""
     from clbvh.service.engine.device import default_device
 
     tri = SCENES[scene]
@@ -270,6 +271,10 @@ def test_device_costs_and_leaf_choices_are_the_twins(scene: str, options: BuildO
         twin_leaves = optimize.collapsed(lo, hi, left, right, count, cost, options, scale)
         assert 0 < np.count_nonzero(twin_leaves & (left >= 0)) < np.count_nonzero(left >= 0)
         _same(steps.collapsed(lo, hi, left, right, count, cost, options, scale), twin_leaves)
+        for fast, twin in zip(steps.primitive_slots(left, right, prim, count, levels),
+                              pointer_tree.primitive_slots(left, right, prim, count, levels),
+                              strict=True):
+            _same(fast, twin)
         if not restructured:
             roots = pointer_tree.treelet_roots(left, right, levels, count, 7)
             assert plain(roots, lo, hi, left, right, count, cost) > 0

@@ -144,16 +144,18 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
                   run_pass: PassRunner, cancel: threading.Event | None = None, *,
                   costs: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
                   leaf_choices: Callable[..., np.ndarray] | None = None,
+                  slots: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
                   ) -> tuple[BuildResult, dict[str, object]]:
     """Run the passes the options ask for with ``run_pass``; the collapsed, laid-out tree
-    and the optimiser's statistics (passes run, treelets rewritten per pass). ``costs`` and
-    ``leaf_choices`` stand in for ``subtree_costs`` and ``collapsed`` (the device's).
+    and the optimiser's statistics (passes run, treelets rewritten per pass). ``costs``,
+    ``leaf_choices`` and ``slots`` stand in for ``subtree_costs``, ``collapsed`` and
+    ``pointer_tree.primitive_slots`` (the device's).
 
     A pass that would deepen the tree past ``MAX_DEPTH`` ends the optimisation without it:
     rather than keep a copy of the whole tree before every pass, the passes before it are
     run again (the same passes, the same tree), which is rare."""
     passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
-    steps = (run_pass, costs or subtree_costs, leaf_choices or collapsed)
+    steps = (run_pass, costs or subtree_costs, leaf_choices or collapsed, slots)
     tree, rewritten = _run_passes(result, triangles, options, steps, cancel, passes)
     if tree is None:
         tree, rewritten = _run_passes(result, triangles, options, steps, cancel,
@@ -170,7 +172,7 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
     list then holds the passes before it)."""
     from .builder import BuildCancelled
 
-    run_pass, find_costs, find_leaves = steps
+    run_pass, find_costs, find_leaves, find_slots = steps
 
     scale = tree_scale(result)
     lo, hi, left, right, prim = split_leaves(result, *prim_boxes(triangles))
@@ -212,7 +214,8 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
         selected = dirty_roots(levels, left, right, (left != before[0]) | (right != before[1]))
     if leaves is None:
         leaves = find_leaves(lo, hi, left, right, count, node_costs, options, scale)
-    return collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels), rewritten
+    return (collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels, find_slots),
+            rewritten)
 
 
 def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
@@ -346,6 +349,35 @@ class DeviceSteps:
         return as_leaf
 
 
+    def primitive_slots(self, left: np.ndarray, right: np.ndarray, prim: np.ndarray,
+                        size: np.ndarray, levels: list[np.ndarray],
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """``pointer_tree.primitive_slots`` on the device."""
+        n = left.shape[0]
+        first = np.zeros(n, dtype=np.int32)
+        prim_index = np.empty(int(size[0]), dtype=np.int32)
+        nodes = np.concatenate(levels) if levels else np.zeros(1, np.int32)
+        arrays = {"left": left, "right": right, "prim": prim, "count": size, "first": first,
+                  "prim_index": prim_index, "nodes": nodes.astype(np.int32, copy=False)}
+        queue = self.device.queue
+
+        def launch(buffers: dict) -> None:
+            start = 0
+            for level in levels:
+                size_of = level.shape[0]
+                self.kernels.pass_slots_down(
+                    queue, _chunks(size_of), n_nodes=size_of, node_offset=start,
+                    nodes=buffers["nodes"], left=buffers["left"], right=buffers["right"],
+                    count=buffers["count"], first=buffers["first"])
+                start += size_of
+            self.kernels.place_primitives(queue, _chunks(n), n_nodes=n, prim=buffers["prim"],
+                                          first=buffers["first"],
+                                          prim_index=buffers["prim_index"])
+
+        self._run(arrays, launch, ("first", "prim_index"))
+        return first, prim_index
+
+
 def _chunks(n: int) -> int:
     """Work-items of a launch over ``n`` nodes, ``CHUNK`` nodes each."""
     from .builder import CHUNK
@@ -364,7 +396,8 @@ def optimize_on_device(result: BuildResult, triangles: np.ndarray, options: Buil
     scale = tree_scale(result)
     steps = DeviceSteps(device, scale, options)
     tree, extra = optimize_tree(result, triangles, options, steps.restructure, cancel,
-                                costs=steps.subtree_costs, leaf_choices=steps.collapsed)
+                                costs=steps.subtree_costs, leaf_choices=steps.collapsed,
+                                slots=steps.primitive_slots)
     root_area = float(half_area32(tree.node_min[0], tree.node_max[0], scale))
     stats = {key: value for key, value in result.stats.items() if key != "device_sums"}
     stats["device_sums"] = device_cost_sums(tree, device, options, float(scale), root_area)

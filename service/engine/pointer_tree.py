@@ -181,9 +181,28 @@ def dirty_roots(levels: list[np.ndarray], left: np.ndarray, right: np.ndarray,
     return dirty
 
 
+def primitive_slots(left: np.ndarray, right: np.ndarray, prim: np.ndarray, size: np.ndarray,
+                    levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Every node's first primitive slot in left-to-right order (top-down over ``levels``,
+    ``size`` primitives under each node) and the one-primitive leaves' ``prim`` in that
+    order."""
+    first = np.zeros(left.shape[0], dtype=np.int32)
+    for level in levels:
+        kids_l = left[level]
+        starts = first[level]
+        first[kids_l] = starts
+        first[right[level]] = starts + size[kids_l]
+    leaves = prim >= 0
+    prim_index = np.empty(int(size[0]), dtype=np.int32)
+    prim_index[first[leaves]] = prim[leaves]
+    return first, prim_index
+
+
 def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
                          prim: np.ndarray, size: np.ndarray, collapse: np.ndarray,
-                         levels: list[np.ndarray]) -> BuildResult:
+                         levels: list[np.ndarray],
+                         slots: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
+                         ) -> BuildResult:
     """The pointer tree of one-primitive leaves (``prim``; ``size`` primitives under each
     node, ``levels`` its ``interior_levels``) with every ``collapse`` node made one leaf of
     the primitives under it (left to right), laid out canonically with its depths.
@@ -191,19 +210,8 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
     Collapsing keeps the primitives' left-to-right order, so every node's first primitive
     slot is the one it has in the uncollapsed tree and ``prim_index`` is that order. The
     slots (top-down over ``levels``) and the layout (breadth first over the collapsed
-    tree) are found side by side, then the boxes' two corners."""
-
-    def primitive_slots() -> tuple[np.ndarray, np.ndarray]:
-        first = np.zeros(left.shape[0], dtype=np.int32)
-        for level in levels:
-            kids_l = left[level]
-            starts = first[level]
-            first[kids_l] = starts
-            first[right[level]] = starts + size[kids_l]
-        leaves = prim >= 0
-        prim_index = np.empty(int(size[0]), dtype=np.int32)
-        prim_index[first[leaves]] = prim[leaves]
-        return first, prim_index
+    tree) are found side by side, then the boxes' two corners; ``slots`` stands in for
+    ``primitive_slots`` (the device's)."""
 
     def layout() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         interior = (left >= 0) & ~collapse
@@ -220,13 +228,14 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
             frontier, start = children_of(frontier[inner], left, right), below
         order = np.concatenate(depths)  # old index of every new slot
         new_left = np.full(order.shape[0], -1, dtype=np.int32)
-        for slots, kids in links:
-            new_left[slots] = kids
+        for at, kids in links:
+            new_left[at] = kids
         depth = np.repeat(np.arange(len(depths), dtype=np.int32),
                           [d.shape[0] for d in depths])
         return order, new_left, depth
 
-    (first, prim_index), (order, new_left, depth) = side_by_side(primitive_slots, layout)
+    (first, prim_index), (order, new_left, depth) = side_by_side(
+        lambda: (slots or primitive_slots)(left, right, prim, size, levels), layout)
     interior = new_left >= 0
     new_right = np.where(interior, new_left + 1, -1).astype(np.int32)
     new_count = size[order].astype(np.int32)
