@@ -254,3 +254,79 @@ __kernel void place_primitives(int n_nodes, __global const int *prim,
     for (int i = begin; i < end; ++i)
         if (prim[i] >= 0) prim_index[first[i]] = prim[i];
 }
+
+/* The greedy tree's leaves split into leaves of one primitive (pointer_tree.split_leaves
+ * is the twin, slot for slot): the greedy nodes keep their boxes (w = 0); each greedy leaf,
+ * one after another in a work-item, is halved round by round, its first half left, its
+ * split nodes' children numbered where the twin's rounds put them (round r's first free
+ * slot plus twice the splits of round r before this leaf's, from the host), and the boxes
+ * are the primitives' (min and max of the three corners, in corner order) and their
+ * unions, children bottom-up (left operand first, as np.minimum). MAX_SPLIT bounds a leaf's
+ * count (options.py: max_leaf_size <= 255). */
+#define MAX_SPLIT 256
+
+__kernel void greedy_boxes(int n_nodes, __global const float *node_min,
+                           __global const float *node_max, __global float4 *lo,
+                           __global float4 *hi) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int i = begin; i < end; ++i) {
+        lo[i] = (float4)(node_min[3 * i], node_min[3 * i + 1], node_min[3 * i + 2], 0.0f);
+        hi[i] = (float4)(node_max[3 * i], node_max[3 * i + 1], node_max[3 * i + 2], 0.0f);
+    }
+}
+
+__kernel void split_greedy_leaves(int n_leaves, int n_rounds, __global const int *slots,
+                                  __global const int *greedy_first,
+                                  __global const int *greedy_count,
+                                  __global const int *prim_index, __global const float *tri,
+                                  __global const int *round_free,
+                                  __global const int *split_offset,
+                                  __global float4 *lo, __global float4 *hi,
+                                  __global int *left, __global int *right,
+                                  __global int *prim) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_leaves);
+    int node_of[2][MAX_SPLIT], first_of[2][MAX_SPLIT], count_of[2][MAX_SPLIT];
+    int split[MAX_SPLIT];
+    for (int i = begin; i < end; ++i) {
+        int cur = 0, n_cur = 1, n_split = 0;
+        node_of[0][0] = slots[i];
+        first_of[0][0] = greedy_first[i];
+        count_of[0][0] = greedy_count[i];
+        for (int r = 0; n_cur > 0 && r < n_rounds + 1; ++r) {
+            int n_next = 0, j = 0;
+            for (int q = 0; q < n_cur; ++q) {
+                int node = node_of[cur][q], f = first_of[cur][q], n = count_of[cur][q];
+                if (n == 1) {
+                    int p = prim_index[f];
+                    __global const float *t = tri + 9 * p;
+                    float4 v0 = (float4)(t[0], t[1], t[2], 0.0f);
+                    float4 v1 = (float4)(t[3], t[4], t[5], 0.0f);
+                    float4 v2 = (float4)(t[6], t[7], t[8], 0.0f);
+                    prim[node] = p;
+                    lo[node] = lane_min(lane_min(v0, v1), v2);
+                    hi[node] = lane_max(lane_max(v0, v1), v2);
+                    continue;
+                }
+                int kid = round_free[r] + 2 * (split_offset[r * n_leaves + i] + j);
+                ++j;
+                left[node] = kid;
+                right[node] = kid + 1;
+                split[n_split++] = node;
+                int larger = (n + 1) / 2;
+                node_of[1 - cur][n_next] = kid;
+                first_of[1 - cur][n_next] = f;
+                count_of[1 - cur][n_next++] = larger;
+                node_of[1 - cur][n_next] = kid + 1;
+                first_of[1 - cur][n_next] = f + larger;
+                count_of[1 - cur][n_next++] = n - larger;
+            }
+            cur = 1 - cur;
+            n_cur = n_next;
+        }
+        for (int q = n_split - 1; q >= 0; --q) {
+            int node = split[q];
+            lo[node] = lane_min(lo[left[node]], lo[right[node]]);
+            hi[node] = lane_max(hi[left[node]], hi[right[node]]);
+        }
+    }
+}

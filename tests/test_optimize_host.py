@@ -251,16 +251,20 @@ def test_a_pass_past_max_depth_leaves_the_passes_before_it(
 @pytest.mark.parametrize("scene", sorted(SCENES))
 @pytest.mark.parametrize("options", OPTIONS, ids=["sweep-3", "binned-2-leaf3"])
 def test_device_steps_are_the_twins(scene: str, options: BuildOptions) -> None:
-    """optimize.cl leaf_costs/interior_costs, leaf_choices and pass_slots_down/
-    place_primitives against ``subtree_costs``, ``collapsed`` and ``primitive_slots``, on
-    the split greedy tree and on it after a restructuring pass."""
+    """optimize.cl greedy_boxes/split_greedy_leaves, leaf_costs/interior_costs, leaf_choices
+    and pass_slots_down/place_primitives against ``split_leaves``, ``subtree_costs``,
+    ``collapsed`` and ``primitive_slots``, on the split greedy tree and on it after a
+    restructuring pass."""
     from clbvh.service.engine.device import default_device
 
     tri = SCENES[scene]
     greedy = build(tri, options.replace(optimize=0), statistics=False)
     scale = optimize.tree_scale(greedy)
     steps = optimize.DeviceSteps(default_device(), scale, options)
-    lo, hi, left, right, prim = pointer_tree.split_leaves(greedy, *optimize.prim_boxes(tri))
+    split = pointer_tree.split_leaves(greedy, *optimize.prim_boxes(tri))
+    for fast, twin in zip(steps.split_leaves(greedy, tri), split, strict=True):
+        _same(fast, twin)
+    lo, hi, left, right, prim = split
     plain = numpy_pass(scale, options)
     for restructured in (False, True):
         levels = pointer_tree.interior_levels(left, right)
@@ -278,3 +282,19 @@ def test_device_steps_are_the_twins(scene: str, options: BuildOptions) -> None:
         if not restructured:
             roots = pointer_tree.treelet_roots(left, right, levels, count, 7)
             assert plain(roots, lo, hi, left, right, count, cost) > 0
+
+
+@pytest.mark.parametrize("leaf_size", [1, 2, 13, 255])
+def test_device_split_of_large_and_small_leaves_is_the_twin(leaf_size: int) -> None:
+    """Greedy leaves of up to 255 primitives (the most ``max_leaf_size`` allows) split on
+    the device slot for slot as ``split_leaves`` splits them."""
+    from clbvh.service.engine.device import default_device
+
+    tri = SCENES["sphere"]
+    options = BuildOptions(max_leaf_size=leaf_size, c_trav=100.0)  # dear steps: big leaves
+    greedy = build(tri, options, statistics=False)
+    assert int(greedy.count.max()) >= min(leaf_size, 150)
+    steps = optimize.DeviceSteps(default_device(), optimize.tree_scale(greedy), options)
+    twin = pointer_tree.split_leaves(greedy, *optimize.prim_boxes(tri))
+    for fast, plain in zip(steps.split_leaves(greedy, tri), twin, strict=True):
+        _same(fast, plain)

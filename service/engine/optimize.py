@@ -12,18 +12,20 @@ repeat ``options.optimize`` times, or with ``"auto"`` until one gains under
 ``AUTO_MIN_GAIN`` of the cost (at most ``MAX_OPTIMIZE_PASSES``). Every node that is cheaper
 as a leaf is then collapsed, so primitives regroup across the greedy leaves, and the host
 lays the tree out again (``pointer_tree.collapse_and_lay_out``). Boxes are unions of the
-primitives' float32 boxes, so the tree is exactly conservative. The first counts and costs
-(bottom-up, one launch per depth) and the final choice of leaves are device kernels too
-(``DeviceSteps``), with ``subtree_costs`` and ``collapsed`` their numpy twins.
+primitives' float32 boxes, so the tree is exactly conservative. The split of the greedy
+leaves, the first counts and costs (bottom-up, one launch per depth), the final choice of
+leaves and the layout's primitive slots are device kernels too (``DeviceSteps``), with
+``pointer_tree.split_leaves`` of ``prim_boxes``, ``subtree_costs``, ``collapsed`` and
+``pointer_tree.primitive_slots`` their numpy twins.
 
 Why treelets and not reinsertion: conflict-free by construction (reinsertion's parallel
 moves need a lock-and-retry scheme whose winners depend on timing unless serialised), and the
 per-root programme fits one work-item. A pass that would deepen the tree past ``MAX_DEPTH``
 (the ray query's stack) ends the optimisation with the tree of the passes before it.
 
-On a device that computes on the host's memory the passes work on the host's arrays in
-place (no copies in or out); the host steps run their independent halves (the low and the
-high box corners, the primitive slots and the layout) on two threads.
+On a device that computes on the host's memory the device steps work on the host's arrays
+in place (no copies in or out); the host steps run their independent halves (the low and
+the high box corners, the primitive slots and the layout) on two threads.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from functools import partial
+from functools import cache, partial
 
 import numpy as np
 
@@ -145,17 +147,20 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
                   costs: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
                   leaf_choices: Callable[..., np.ndarray] | None = None,
                   slots: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
+                  split: Callable[..., tuple[np.ndarray, ...]] | None = None,
                   ) -> tuple[BuildResult, dict[str, object]]:
     """Run the passes the options ask for with ``run_pass``; the collapsed, laid-out tree
-    and the optimiser's statistics (passes run, treelets rewritten per pass). ``costs``,
-    ``leaf_choices`` and ``slots`` stand in for ``subtree_costs``, ``collapsed`` and
-    ``pointer_tree.primitive_slots`` (the device's).
+    and the optimiser's statistics (passes run, treelets rewritten per pass). ``split``,
+    ``costs``, ``leaf_choices`` and ``slots`` stand in for ``split_leaves`` of
+    ``prim_boxes``, ``subtree_costs``, ``collapsed`` and ``pointer_tree.primitive_slots``
+    (the device's).
 
     A pass that would deepen the tree past ``MAX_DEPTH`` ends the optimisation without it:
     rather than keep a copy of the whole tree before every pass, the passes before it are
     run again (the same passes, the same tree), which is rare."""
     passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
-    steps = (run_pass, costs or subtree_costs, leaf_choices or collapsed, slots)
+    steps = (run_pass, costs or subtree_costs, leaf_choices or collapsed, slots,
+             split or (lambda tree, tri: split_leaves(tree, *prim_boxes(tri))))
     tree, rewritten = _run_passes(result, triangles, options, steps, cancel, passes)
     if tree is None:
         tree, rewritten = _run_passes(result, triangles, options, steps, cancel,
@@ -172,10 +177,10 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
     list then holds the passes before it)."""
     from .builder import BuildCancelled
 
-    run_pass, find_costs, find_leaves, find_slots = steps
+    run_pass, find_costs, find_leaves, find_slots, split = steps
 
     scale = tree_scale(result)
-    lo, hi, left, right, prim = split_leaves(result, *prim_boxes(triangles))
+    lo, hi, left, right, prim = split(result, triangles)
     levels = interior_levels(left, right)
     count, node_costs = find_costs(lo, hi, left, right, prim, options, scale, levels)
     cost = float(node_costs[0])
@@ -378,6 +383,74 @@ class DeviceSteps:
         return first, prim_index
 
 
+    def split_leaves(self, result: BuildResult,
+                     triangles: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``pointer_tree.split_leaves(result, *prim_boxes(triangles))`` on the device, slot
+        for slot: the host finds where each greedy leaf's splits go (``split_rounds``)."""
+        n_old = result.node_count
+        slots = np.flatnonzero(result.left < 0).astype(np.int32)
+        count = result.count[slots].astype(np.int32)
+        table = split_rounds(int(count.max()) if count.size else 1)
+        n_rounds = table.shape[1]
+        split_offset = np.empty((max(n_rounds, 1), slots.shape[0]), dtype=np.int32)
+        totals = np.zeros(n_rounds, dtype=np.int64)
+        for r in range(n_rounds):  # each leaf's splits before it in round r
+            splits = table[:, r][count]
+            np.cumsum(splits, out=split_offset[r])
+            totals[r] = split_offset[r, -1]
+            split_offset[r] -= splits
+        n_new = n_old + 2 * int(totals.sum())
+        left = np.empty(n_new, dtype=np.int32)
+        right = np.empty(n_new, dtype=np.int32)
+        left[:n_old], right[:n_old] = result.left, result.right
+        left[n_old:] = -1
+        right[n_old:] = -1
+        prim = np.full(n_new, -1, dtype=np.int32)
+        lo = np.empty((n_new, 4), dtype=np.float32)
+        hi = np.empty((n_new, 4), dtype=np.float32)
+        round_free = (n_old + 2 * (np.cumsum(totals) - totals)).astype(np.int32)
+        arrays = {
+            "node_min": np.ascontiguousarray(result.node_min, np.float32),
+            "node_max": np.ascontiguousarray(result.node_max, np.float32),
+            "slots": slots, "greedy_first": result.first[slots].astype(np.int32),
+            "greedy_count": count, "prim_index": result.prim_index.astype(np.int32, copy=False),
+            "tri": np.ascontiguousarray(triangles, np.float32),
+            "round_free": round_free if n_rounds else np.zeros(1, np.int32),
+            "split_offset": split_offset,
+            "lo": lo, "hi": hi, "left": left, "right": right, "prim": prim}
+        queue = self.device.queue
+
+        def launch(b: dict) -> None:
+            self.kernels.greedy_boxes(queue, _chunks(n_old), n_nodes=n_old,
+                                      node_min=b["node_min"], node_max=b["node_max"],
+                                      lo=b["lo"], hi=b["hi"])
+            n_leaves = slots.shape[0]
+            self.kernels.split_greedy_leaves(
+                queue, _chunks(n_leaves), n_leaves=n_leaves, n_rounds=n_rounds,
+                **{name: b[name] for name in (
+                    "slots", "greedy_first", "greedy_count", "prim_index", "tri",
+                    "round_free", "split_offset", "lo", "hi", "left", "right", "prim")})
+
+        self._run(arrays, launch, ("lo", "hi", "left", "right", "prim"))
+        return lo, hi, left, right, prim
+
+
+@cache
+def split_rounds(most: int) -> np.ndarray:
+    """(most + 1, rounds) int32: how many nodes a greedy leaf of ``c`` primitives splits in
+    each round of ``pointer_tree.split_leaves`` (halves, the first half the larger)."""
+    rounds: list[list[int]] = []
+    for c in range(most + 1):
+        counts, row = [c], []
+        while any(n > 1 for n in counts):
+            row.append(sum(n > 1 for n in counts))
+            counts = [h for n in counts if n > 1 for h in ((n + 1) // 2, n - (n + 1) // 2)]
+        rounds.append(row)
+    width = max(len(row) for row in rounds)
+    return np.array([row + [0] * (width - len(row)) for row in rounds],
+                    dtype=np.int32).reshape(most + 1, width)
+
+
 def _chunks(n: int) -> int:
     """Work-items of a launch over ``n`` nodes, ``CHUNK`` nodes each."""
     from .builder import CHUNK
@@ -397,7 +470,7 @@ def optimize_on_device(result: BuildResult, triangles: np.ndarray, options: Buil
     steps = DeviceSteps(device, scale, options)
     tree, extra = optimize_tree(result, triangles, options, steps.restructure, cancel,
                                 costs=steps.subtree_costs, leaf_choices=steps.collapsed,
-                                slots=steps.primitive_slots)
+                                slots=steps.primitive_slots, split=steps.split_leaves)
     root_area = float(half_area32(tree.node_min[0], tree.node_max[0], scale))
     stats = {key: value for key, value in result.stats.items() if key != "device_sums"}
     stats["device_sums"] = device_cost_sums(tree, device, options, float(scale), root_area)
