@@ -330,3 +330,26 @@ __kernel void split_greedy_leaves(int n_leaves, int n_rounds, __global const int
         }
     }
 }
+
+/* The laid-out tree's boxes, first slots and counts (pointer_tree.gather_layout is the
+ * twin): new slot i takes node order[i]'s, interior nodes counting 0. */
+__kernel void gather_layout(int n_nodes, __global const int *order,
+                            __global const int *new_left, __global const float4 *lo,
+                            __global const float4 *hi, __global const int *first,
+                            __global const int *count, __global float *node_min,
+                            __global float *node_max, __global int *new_first,
+                            __global int *new_count) {
+    int begin = get_global_id(0) * CHUNK, end = min(begin + CHUNK, n_nodes);
+    for (int i = begin; i < end; ++i) {
+        int old = order[i];
+        float4 a = lo[old], b = hi[old];
+        node_min[3 * i] = a.x;
+        node_min[3 * i + 1] = a.y;
+        node_min[3 * i + 2] = a.z;
+        node_max[3 * i] = b.x;
+        node_max[3 * i + 1] = b.y;
+        node_max[3 * i + 2] = b.z;
+        new_first[i] = first[old];
+        new_count[i] = new_left[i] >= 0 ? 0 : count[old];
+    }
+}

@@ -251,10 +251,10 @@ def test_a_pass_past_max_depth_leaves_the_passes_before_it(
 @pytest.mark.parametrize("scene", sorted(SCENES))
 @pytest.mark.parametrize("options", OPTIONS, ids=["sweep-3", "binned-2-leaf3"])
 def test_device_steps_are_the_twins(scene: str, options: BuildOptions) -> None:
-    """optimize.cl greedy_boxes/split_greedy_leaves, leaf_costs/interior_costs, leaf_choices
-    and pass_slots_down/place_primitives against ``split_leaves``, ``subtree_costs``,
-    ``collapsed`` and ``primitive_slots``, on the split greedy tree and on it after a
-    restructuring pass."""
+    """optimize.cl greedy_boxes/split_greedy_leaves, leaf_costs/interior_costs, leaf_choices,
+    pass_slots_down/place_primitives and gather_layout against ``split_leaves``,
+    ``subtree_costs``, ``collapsed``, ``primitive_slots`` and ``gather_layout``, on the split
+    greedy tree and on it after a restructuring pass."""
     from clbvh.service.engine.device import default_device
 
     tri = SCENES[scene]
@@ -279,6 +279,10 @@ def test_device_steps_are_the_twins(scene: str, options: BuildOptions) -> None:
                               pointer_tree.primitive_slots(left, right, prim, count, levels),
                               strict=True):
             _same(fast, twin)
+        args = (lo, hi, left, right, prim, count, twin_leaves, levels)
+        laid_out = pointer_tree.collapse_and_lay_out(*args, steps.primitive_slots,
+                                                     steps.gather_layout)
+        assert_same_arrays(laid_out, pointer_tree.collapse_and_lay_out(*args))
         if not restructured:
             roots = pointer_tree.treelet_roots(left, right, levels, count, 7)
             assert plain(roots, lo, hi, left, right, count, cost) > 0

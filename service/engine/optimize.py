@@ -14,9 +14,10 @@ as a leaf is then collapsed, so primitives regroup across the greedy leaves, and
 lays the tree out again (``pointer_tree.collapse_and_lay_out``). Boxes are unions of the
 primitives' float32 boxes, so the tree is exactly conservative. The split of the greedy
 leaves, the first counts and costs (bottom-up, one launch per depth), the final choice of
-leaves and the layout's primitive slots are device kernels too (``DeviceSteps``), with
-``pointer_tree.split_leaves`` of ``prim_boxes``, ``subtree_costs``, ``collapsed`` and
-``pointer_tree.primitive_slots`` their numpy twins.
+leaves, the layout's primitive slots and its gather of the nodes are device kernels too
+(``DeviceSteps``), with ``pointer_tree.split_leaves`` of ``prim_boxes``, ``subtree_costs``,
+``collapsed``, ``pointer_tree.primitive_slots`` and ``pointer_tree.gather_layout`` their
+numpy twins.
 
 Why treelets and not reinsertion: conflict-free by construction (reinsertion's parallel
 moves need a lock-and-retry scheme whose winners depend on timing unless serialised), and the
@@ -148,19 +149,20 @@ def optimize_tree(result: BuildResult, triangles: np.ndarray, options: BuildOpti
                   leaf_choices: Callable[..., np.ndarray] | None = None,
                   slots: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
                   split: Callable[..., tuple[np.ndarray, ...]] | None = None,
+                  gather: Callable[..., tuple[np.ndarray, ...]] | None = None,
                   ) -> tuple[BuildResult, dict[str, object]]:
     """Run the passes the options ask for with ``run_pass``; the collapsed, laid-out tree
     and the optimiser's statistics (passes run, treelets rewritten per pass). ``split``,
-    ``costs``, ``leaf_choices`` and ``slots`` stand in for ``split_leaves`` of
-    ``prim_boxes``, ``subtree_costs``, ``collapsed`` and ``pointer_tree.primitive_slots``
-    (the device's).
+    ``costs``, ``leaf_choices``, ``slots`` and ``gather`` stand in for ``split_leaves`` of
+    ``prim_boxes``, ``subtree_costs``, ``collapsed``, ``pointer_tree.primitive_slots`` and
+    ``pointer_tree.gather_layout`` (the device's).
 
     A pass that would deepen the tree past ``MAX_DEPTH`` ends the optimisation without it:
     rather than keep a copy of the whole tree before every pass, the passes before it are
     run again (the same passes, the same tree), which is rare."""
     passes = MAX_OPTIMIZE_PASSES if options.optimize == "auto" else int(options.optimize)
     steps = (run_pass, costs or subtree_costs, leaf_choices or collapsed, slots,
-             split or (lambda tree, tri: split_leaves(tree, *prim_boxes(tri))))
+             split or (lambda tree, tri: split_leaves(tree, *prim_boxes(tri))), gather)
     tree, rewritten = _run_passes(result, triangles, options, steps, cancel, passes)
     if tree is None:
         tree, rewritten = _run_passes(result, triangles, options, steps, cancel,
@@ -177,7 +179,7 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
     list then holds the passes before it)."""
     from .builder import BuildCancelled
 
-    run_pass, find_costs, find_leaves, find_slots, split = steps
+    run_pass, find_costs, find_leaves, find_slots, split, gather = steps
 
     scale = tree_scale(result)
     lo, hi, left, right, prim = split(result, triangles)
@@ -219,8 +221,8 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
         selected = dirty_roots(levels, left, right, (left != before[0]) | (right != before[1]))
     if leaves is None:
         leaves = find_leaves(lo, hi, left, right, count, node_costs, options, scale)
-    return (collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels, find_slots),
-            rewritten)
+    return (collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels, find_slots,
+                                 gather), rewritten)
 
 
 def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
@@ -383,6 +385,25 @@ class DeviceSteps:
         return first, prim_index
 
 
+    def gather_layout(self, order: np.ndarray, new_left: np.ndarray, lo: np.ndarray,
+                      hi: np.ndarray, first: np.ndarray,
+                      size: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``pointer_tree.gather_layout`` on the device."""
+        n = order.shape[0]
+        node_min = np.empty((n, 3), dtype=np.float32)
+        node_max = np.empty((n, 3), dtype=np.float32)
+        new_first = np.empty(n, dtype=np.int32)
+        new_count = np.empty(n, dtype=np.int32)
+        arrays = {"order": order.astype(np.int32, copy=False), "new_left": new_left,
+                  "lo": lo, "hi": hi, "first": first, "count": size, "node_min": node_min,
+                  "node_max": node_max, "new_first": new_first, "new_count": new_count}
+
+        def launch(buffers: dict) -> None:
+            self.kernels.gather_layout(self.device.queue, _chunks(n), n_nodes=n, **buffers)
+
+        self._run(arrays, launch, ("node_min", "node_max", "new_first", "new_count"))
+        return node_min, node_max, new_first, new_count
+
     def split_leaves(self, result: BuildResult,
                      triangles: np.ndarray) -> tuple[np.ndarray, ...]:
         """``pointer_tree.split_leaves(result, *prim_boxes(triangles))`` on the device, slot
@@ -470,7 +491,8 @@ def optimize_on_device(result: BuildResult, triangles: np.ndarray, options: Buil
     steps = DeviceSteps(device, scale, options)
     tree, extra = optimize_tree(result, triangles, options, steps.restructure, cancel,
                                 costs=steps.subtree_costs, leaf_choices=steps.collapsed,
-                                slots=steps.primitive_slots, split=steps.split_leaves)
+                                slots=steps.primitive_slots, split=steps.split_leaves,
+                                gather=steps.gather_layout)
     root_area = float(half_area32(tree.node_min[0], tree.node_max[0], scale))
     stats = {key: value for key, value in result.stats.items() if key != "device_sums"}
     stats["device_sums"] = device_cost_sums(tree, device, options, float(scale), root_area)

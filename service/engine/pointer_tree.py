@@ -202,6 +202,7 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
                          prim: np.ndarray, size: np.ndarray, collapse: np.ndarray,
                          levels: list[np.ndarray],
                          slots: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
+                         gather: Callable[..., tuple[np.ndarray, ...]] | None = None,
                          ) -> BuildResult:
     """The pointer tree of one-primitive leaves (``prim``; ``size`` primitives under each
     node, ``levels`` its ``interior_levels``) with every ``collapse`` node made one leaf of
@@ -210,8 +211,9 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
     Collapsing keeps the primitives' left-to-right order, so every node's first primitive
     slot is the one it has in the uncollapsed tree and ``prim_index`` is that order. The
     slots (top-down over ``levels``) and the layout (breadth first over the collapsed
-    tree) are found side by side, then the boxes' two corners; ``slots`` stands in for
-    ``primitive_slots`` (the device's)."""
+    tree) are found side by side, then the nodes' boxes, slots and counts gathered;
+    ``slots`` and ``gather`` stand in for ``primitive_slots`` and ``gather_layout`` (the
+    device's)."""
 
     def layout() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         interior = (left >= 0) & ~collapse
@@ -236,10 +238,19 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
 
     (first, prim_index), (order, new_left, depth) = side_by_side(
         lambda: (slots or primitive_slots)(left, right, prim, size, levels), layout)
-    interior = new_left >= 0
-    new_right = np.where(interior, new_left + 1, -1).astype(np.int32)
-    new_count = size[order].astype(np.int32)
-    new_count[interior] = 0
-    node_min, node_max = side_by_side(lambda: xyz(lo, order), lambda: xyz(hi, order))
+    new_right = np.where(new_left >= 0, new_left + 1, -1).astype(np.int32)
+    node_min, node_max, new_first, new_count = (gather or gather_layout)(
+        order, new_left, lo, hi, first, size)
     return BuildResult(node_min=node_min, node_max=node_max, left=new_left, right=new_right,
-                       first=first[order], count=new_count, prim_index=prim_index, depth=depth)
+                       first=new_first, count=new_count, prim_index=prim_index, depth=depth)
+
+
+def gather_layout(order: np.ndarray, new_left: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                  first: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The laid-out nodes' (new slot i holds node ``order[i]``) boxes as (n, 3), first
+    slots and counts (0 for interior nodes, ``new_left >= 0``); the boxes' two corners side
+    by side."""
+    node_min, node_max = side_by_side(lambda: xyz(lo, order), lambda: xyz(hi, order))
+    new_count = size[order].astype(np.int32)
+    new_count[new_left >= 0] = 0
+    return node_min, node_max, first[order].astype(np.int32), new_count
