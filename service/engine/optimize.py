@@ -45,6 +45,7 @@ from .options import MAX_DEPTH, MAX_OPTIMIZE_PASSES, BuildOptions
 from .pointer_tree import (
     XYZ_ITEM,
     collapse_and_lay_out,
+    collapsed_layout,
     dirty_roots,
     interior_levels,
     rows,
@@ -189,6 +190,7 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
     rewritten: list[int] = []
     selected: np.ndarray | None = None  # every root on the first pass
     leaves: np.ndarray | None = None
+    layout: tuple[np.ndarray, ...] | None = None
     while len(rewritten) < passes and cost > 0.0:
         if cancel is not None and cancel.is_set():
             raise BuildCancelled()
@@ -205,10 +207,11 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
                 or (options.optimize == "auto" and gain < AUTO_MIN_GAIN))
         if not changed:
             new_levels = levels
-        elif last:  # the final collapse needs no depths: find it meanwhile
-            new_levels, leaves = side_by_side(
+        elif last:  # the final collapse and its layout need no depths: find them meanwhile
+            new_levels, (leaves, layout) = side_by_side(
                 partial(interior_levels, left, right),
-                partial(find_leaves, lo, hi, left, right, count, node_costs, options, scale))
+                partial(_leaves_and_layout, find_leaves, lo, hi, left, right, count,
+                        node_costs, options, scale))
         else:
             new_levels = interior_levels(left, right)
         if len(new_levels) > MAX_DEPTH:  # deeper than the ray stack
@@ -221,8 +224,19 @@ def _run_passes(result: BuildResult, triangles: np.ndarray, options: BuildOption
         selected = dirty_roots(levels, left, right, (left != before[0]) | (right != before[1]))
     if leaves is None:
         leaves = find_leaves(lo, hi, left, right, count, node_costs, options, scale)
+        layout = None
     return (collapse_and_lay_out(lo, hi, left, right, prim, count, leaves, levels, find_slots,
-                                 gather), rewritten)
+                                 gather, layout), rewritten)
+
+
+def _leaves_and_layout(find_leaves: Callable[..., np.ndarray], lo: np.ndarray,
+                       hi: np.ndarray, left: np.ndarray, right: np.ndarray, count: np.ndarray,
+                       node_costs: np.ndarray, options: BuildOptions,
+                       scale: np.float32) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """The final leaves (``find_leaves``: ``collapsed`` or the device's) and the layout of
+    the tree collapsed to them (``pointer_tree.collapsed_layout``)."""
+    leaves = find_leaves(lo, hi, left, right, count, node_costs, options, scale)
+    return leaves, collapsed_layout(left, right, leaves)
 
 
 def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,

@@ -198,11 +198,37 @@ def primitive_slots(left: np.ndarray, right: np.ndarray, prim: np.ndarray, size:
     return first, prim_index
 
 
+def collapsed_layout(left: np.ndarray, right: np.ndarray,
+                     collapse: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The canonical layout of the tree with every ``collapse`` node made a leaf: the old
+    node of every new slot (breadth first, children in (left, right) order), the new left
+    children (-1 for leaves; the right child follows the left) and the depths."""
+    interior = (left >= 0) & ~collapse
+    depths: list[np.ndarray] = []
+    links: list[tuple[np.ndarray, np.ndarray]] = []  # (new slots, their left children's)
+    frontier, start = np.zeros(1, dtype=left.dtype), 0
+    while True:
+        depths.append(frontier)
+        inner = np.flatnonzero(interior[frontier])
+        if inner.size == 0:
+            break
+        below = start + frontier.shape[0]  # the next depth's first slot
+        links.append((start + inner, np.arange(below, below + 2 * inner.size, 2)))
+        frontier, start = children_of(frontier[inner], left, right), below
+    order = np.concatenate(depths)
+    new_left = np.full(order.shape[0], -1, dtype=np.int32)
+    for at, kids in links:
+        new_left[at] = kids
+    depth = np.repeat(np.arange(len(depths), dtype=np.int32), [d.shape[0] for d in depths])
+    return order, new_left, depth
+
+
 def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
                          prim: np.ndarray, size: np.ndarray, collapse: np.ndarray,
                          levels: list[np.ndarray],
                          slots: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
                          gather: Callable[..., tuple[np.ndarray, ...]] | None = None,
+                         layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                          ) -> BuildResult:
     """The pointer tree of one-primitive leaves (``prim``; ``size`` primitives under each
     node, ``levels`` its ``interior_levels``) with every ``collapse`` node made one leaf of
@@ -210,34 +236,17 @@ def collapse_and_lay_out(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right
 
     Collapsing keeps the primitives' left-to-right order, so every node's first primitive
     slot is the one it has in the uncollapsed tree and ``prim_index`` is that order. The
-    slots (top-down over ``levels``) and the layout (breadth first over the collapsed
-    tree) are found side by side, then the nodes' boxes, slots and counts gathered;
-    ``slots`` and ``gather`` stand in for ``primitive_slots`` and ``gather_layout`` (the
-    device's)."""
-
-    def layout() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        interior = (left >= 0) & ~collapse
-        depths: list[np.ndarray] = []
-        links: list[tuple[np.ndarray, np.ndarray]] = []  # (new slots, their left children's)
-        frontier, start = np.zeros(1, dtype=left.dtype), 0
-        while True:
-            depths.append(frontier)
-            inner = np.flatnonzero(interior[frontier])
-            if inner.size == 0:
-                break
-            below = start + frontier.shape[0]  # the next depth's first slot
-            links.append((start + inner, np.arange(below, below + 2 * inner.size, 2)))
-            frontier, start = children_of(frontier[inner], left, right), below
-        order = np.concatenate(depths)  # old index of every new slot
-        new_left = np.full(order.shape[0], -1, dtype=np.int32)
-        for at, kids in links:
-            new_left[at] = kids
-        depth = np.repeat(np.arange(len(depths), dtype=np.int32),
-                          [d.shape[0] for d in depths])
-        return order, new_left, depth
-
-    (first, prim_index), (order, new_left, depth) = side_by_side(
-        lambda: (slots or primitive_slots)(left, right, prim, size, levels), layout)
+    slots (top-down over ``levels``) and the layout (``collapsed_layout``, unless given)
+    are found side by side, then the nodes' boxes, slots and counts gathered; ``slots`` and
+    ``gather`` stand in for ``primitive_slots`` and ``gather_layout`` (the device's)."""
+    find_slots = slots or primitive_slots
+    if layout is None:
+        (first, prim_index), layout = side_by_side(
+            lambda: find_slots(left, right, prim, size, levels),
+            lambda: collapsed_layout(left, right, collapse))
+    else:
+        first, prim_index = find_slots(left, right, prim, size, levels)
+    order, new_left, depth = layout
     new_right = np.where(new_left >= 0, new_left + 1, -1).astype(np.int32)
     node_min, node_max, new_first, new_count = (gather or gather_layout)(
         order, new_left, lo, hi, first, size)
