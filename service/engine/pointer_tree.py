@@ -4,6 +4,9 @@ into the node layout of ``result.py``.
 The layout is canonical: breadth first, children in (left, right) order, leaves' primitives
 in left-to-right order, so it depends only on the topology and never on the slots a
 restructuring reused (nor on the node order of the tree it started from).
+
+``split_leaves``, ``primitive_slots`` and ``gather_layout`` are the numpy twins of device
+steps (``optimize.DeviceSteps``); the twin optimiser (``optimize_twin``) runs them.
 """
 
 from __future__ import annotations
@@ -42,7 +45,8 @@ def rows(boxes: np.ndarray) -> np.ndarray:
 def xyz_rows(boxes: np.ndarray) -> np.ndarray:
     """The x, y, z of a C-contiguous (n, 4) or (n, 3) float32 array as n 12-byte items (a
     view): numpy copies them as one strided run, not as n rows of 3 floats."""
-    return np.ndarray((boxes.shape[0],), dtype=XYZ_ITEM, buffer=boxes, strides=(boxes.strides[0],))
+    return np.ndarray((boxes.shape[0],), dtype=XYZ_ITEM, buffer=boxes,
+                      strides=(boxes.strides[0],))
 
 
 def xyz(boxes: np.ndarray, nodes: np.ndarray) -> np.ndarray:
@@ -71,21 +75,13 @@ def children_of(nodes: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.nd
 
 def interior_levels(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
     """Interior nodes of each depth (root 0), each level in breadth-first order."""
-    return breadth_first(left, right, left >= 0)[1]
-
-
-def breadth_first(left: np.ndarray, right: np.ndarray,
-                  interior: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """The breadth-first walk of the tree whose ``interior`` nodes have children: every
-    depth's nodes, and every depth's interior nodes (each in breadth-first order)."""
-    depths: list[np.ndarray] = []
+    interior = left >= 0
     levels: list[np.ndarray] = []
     frontier = np.zeros(1, dtype=left.dtype)
     while True:
-        depths.append(frontier)
         inner = frontier[interior[frontier]]
         if inner.size == 0:
-            return depths, levels
+            return levels
         levels.append(inner)
         frontier = children_of(inner, left, right)
 
