@@ -302,3 +302,24 @@ def test_device_split_of_large_and_small_leaves_is_the_twin(leaf_size: int) -> N
     twin = pointer_tree.split_leaves(greedy, *optimize.prim_boxes(tri))
     for fast, plain in zip(steps.split_leaves(greedy, tri), twin, strict=True):
         _same(fast, plain)
+
+
+def test_device_steps_through_copies_give_the_same_tree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A device that does not compute on the host's memory gets the arrays uploaded and
+    downloaded by every step (``DeviceSteps.in_place`` False): the same optimised tree."""
+    from clbvh.service.engine.device import default_device
+
+    tri = SCENES["soup"]
+    options = BuildOptions(method="sweep", optimize="auto", c_trav=1.0)
+    greedy = build(tri, options.replace(optimize=0), statistics=False)
+    in_place = optimize.optimize_on_device(greedy, tri, options, default_device())
+    real = optimize.DeviceSteps.__init__
+
+    def copying(self: optimize.DeviceSteps, *args: object) -> None:
+        real(self, *args)
+        self.in_place = False
+
+    monkeypatch.setattr(optimize.DeviceSteps, "__init__", copying)
+    copied = optimize.optimize_on_device(greedy, tri, options, default_device())
+    assert copied.stats["optimize_treelets"] == in_place.stats["optimize_treelets"]
+    assert_same_arrays(copied, in_place)
