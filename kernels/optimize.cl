@@ -18,7 +18,7 @@
  * by dynamic programming over subsets of its leaves.
  *
  * Arithmetic contract (the numpy twin, service/engine/optimize_twin.py, repeats it): float32,
- * FP_CONTRACT off, areas by common.h half_area (inlined here as area_of), node_cost as
+ * FP_CONTRACT off, areas by common.h half_area, node_cost as
  * written, partitions tried in one fixed order with strict <, and a treelet is rewritten
  * only when the optimum beats its current topology, costed the same way, by the factor
  * ACCEPT: the float32 costs are within ~1e-6 of their exact values, so every accepted change
@@ -31,18 +31,6 @@
 #define ACCEPT (1.0f - 0x1p-16f)
 
 inline int leaf_position(int mask) { return 31 - clz(mask); } /* mask has one bit */
-
-/* fmin and fmax per lane, bit for bit on non-NaN operands (zero signs included; meshes hold
- * no NaN), but inlined: PoCL leaves its builtins as out-of-line calls in a kernel this
- * large, which the subset loop below would pay ~120 times per treelet. */
-inline float4 lane_min(float4 a, float4 b) { return a < b ? a : b; }
-inline float4 lane_max(float4 a, float4 b) { return a > b ? a : b; }
-
-/* common.h half_area with the inlined lane_max. */
-inline float area_of(float4 lo, float4 hi, float scale) {
-    float4 d = lane_max((hi - lo) * scale, (float4)(0.0f));
-    return d.x * d.y + d.y * d.z + d.z * d.x;
-}
 
 /* A node's optimal cost: one leaf of its n primitives, or an interior node over children
  * of summed cost `children`, whichever is cheaper (the leaf on ties). */
@@ -77,7 +65,7 @@ __kernel void restructure_treelets(int n_roots, int root_offset, float scale, fl
         float best_area = -1.0f;
         for (int i = 0; i < k; ++i) {
             if (left[leaf[i]] < 0) continue;
-            float a = area_of(lo[leaf[i]], hi[leaf[i]], scale);
+            float a = half_area(lo[leaf[i]], hi[leaf[i]], scale);
             if (a > best_area) { best_area = a; best = i; }
         }
         if (best < 0) break;
@@ -105,9 +93,9 @@ __kernel void restructure_treelets(int n_roots, int root_offset, float scale, fl
             part[s] = 0;
             continue;
         }
-        box_lo[s] = lane_min(box_lo[s ^ low], box_lo[low]);
-        box_hi[s] = lane_max(box_hi[s ^ low], box_hi[low]);
-        area[s] = area_of(box_lo[s], box_hi[s], scale);
+        box_lo[s] = min4(box_lo[s ^ low], box_lo[low]);
+        box_hi[s] = max4(box_hi[s ^ low], box_hi[low]);
+        area[s] = half_area(box_lo[s], box_hi[s], scale);
         prims[s] = prims[s ^ low] + prims[low];
         /* Partitions {P, S\P} with the lowest leaf in P, P from the largest down. */
         int rest = s ^ low, sub = rest, best_p = 0;
@@ -192,7 +180,7 @@ __kernel void leaf_costs(int n_nodes, float scale, float c_isect,
     for (int i = begin; i < end; ++i) {
         int leaf = left[i] < 0;
         count[i] = leaf;
-        cost_of[i] = leaf ? c_isect * area_of(lo[i], hi[i], scale) : 0.0f;
+        cost_of[i] = leaf ? c_isect * half_area(lo[i], hi[i], scale) : 0.0f;
     }
 }
 
@@ -208,7 +196,7 @@ __kernel void interior_costs(int n_nodes, int node_offset, float scale, float c_
         int l = left[node], r = right[node];
         int n = count[l] + count[r];
         count[node] = n;
-        cost_of[node] = node_cost(n, area_of(lo[node], hi[node], scale),
+        cost_of[node] = node_cost(n, half_area(lo[node], hi[node], scale),
                                   cost_of[l] + cost_of[r], c_trav, c_isect, max_leaf);
     }
 }
@@ -226,7 +214,7 @@ __kernel void leaf_choices(int n_nodes, float scale, float c_trav, float c_isect
             as_leaf[i] = 1;
             continue;
         }
-        float area = area_of(lo[i], hi[i], scale);
+        float area = half_area(lo[i], hi[i], scale);
         float interior = c_trav * area + (cost_of[l] + cost_of[right[i]]);
         float leaf = count[i] <= max_leaf ? (c_isect * area) * (float)count[i] : INFINITY;
         as_leaf[i] = leaf <= interior;
@@ -303,8 +291,8 @@ __kernel void split_greedy_leaves(int n_leaves, int n_rounds, __global const int
                     float4 v1 = (float4)(t[3], t[4], t[5], 0.0f);
                     float4 v2 = (float4)(t[6], t[7], t[8], 0.0f);
                     prim[node] = p;
-                    lo[node] = lane_min(lane_min(v0, v1), v2);
-                    hi[node] = lane_max(lane_max(v0, v1), v2);
+                    lo[node] = min4(min4(v0, v1), v2);
+                    hi[node] = max4(max4(v0, v1), v2);
                     continue;
                 }
                 int kid = round_free[r] + 2 * (split_offset[r * n_leaves + i] + j);
@@ -325,8 +313,8 @@ __kernel void split_greedy_leaves(int n_leaves, int n_rounds, __global const int
         }
         for (int q = n_split - 1; q >= 0; --q) {
             int node = split[q];
-            lo[node] = lane_min(lo[left[node]], lo[right[node]]);
-            hi[node] = lane_max(hi[left[node]], hi[right[node]]);
+            lo[node] = min4(lo[left[node]], lo[right[node]]);
+            hi[node] = max4(hi[left[node]], hi[right[node]]);
         }
     }
 }
