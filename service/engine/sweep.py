@@ -54,8 +54,8 @@ def _sort_axis(centroids: np.ndarray, out: np.ndarray) -> None:
 
 
 class SweepLevels(LevelMethod):
-    """Exact-sweep SAH over presorted lists; level by level down to the leaves."""
-
+    """Exact-sweep SAH over presorted lists: level by level, then the small nodes' subtrees
+    in one launch."""
 
     def __init__(self, build: DeviceBuild, triangles: np.ndarray,
                  forest: Forest | None = None) -> None:
