@@ -460,7 +460,9 @@ def test_api_keys(guarded: Server) -> None:
 #: A build that keeps the single device busy for a second or more, whatever the engine's
 #: speed: the exact sweep (several times slower than binning) over half a million triangles.
 BLOCKER_TRIANGLES = 500_000
-BLOCKER_PARAMS = {"stats_only": "true", "method": "sweep"}
+#: A build that keeps the device busy for a few seconds (the exact sweep level by level, its
+#: slowest form), so the tests' steps fit inside it.
+BLOCKER_PARAMS = {"stats_only": "true", "method": "sweep", "subtree_threshold": "0"}
 
 
 def test_overfull_queue_gets_503_and_client_retries_absorb_them(tiny_queue: Server) -> None:
@@ -509,7 +511,7 @@ def test_disconnected_client_cancels_its_queued_build(tiny_queue: Server) -> Non
     blocker = random_soup(BLOCKER_TRIANGLES, seed=7).tobytes()
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         running = pool.submit(httpx.post, f"{url}/v1/bvh", content=blocker,
-                              params={"stats_only": "true"}, headers={"Content-Type": RAW},
+                              params=BLOCKER_PARAMS, headers={"Content-Type": RAW},
                               timeout=120)
         _wait_for(lambda: _in_flight(url) == 1, what="the blocker to start")
         body = random_soup(50).tobytes()
