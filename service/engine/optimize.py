@@ -47,6 +47,7 @@ from .pointer_tree import (
     collapse_and_lay_out,
     collapsed_layout,
     dirty_roots,
+    grown_links,
     interior_levels,
     rows,
     side_by_side,
@@ -435,12 +436,7 @@ class DeviceSteps:
             totals[r] = split_offset[r, -1]
             split_offset[r] -= splits
         n_new = n_old + 2 * int(totals.sum())
-        left = np.empty(n_new, dtype=np.int32)
-        right = np.empty(n_new, dtype=np.int32)
-        left[:n_old], right[:n_old] = result.left, result.right
-        left[n_old:] = -1
-        right[n_old:] = -1
-        prim = np.full(n_new, -1, dtype=np.int32)
+        left, right, prim = grown_links(result, n_new)
         lo = np.empty((n_new, 4), dtype=np.float32)
         hi = np.empty((n_new, 4), dtype=np.float32)
         round_free = (n_old + 2 * (np.cumsum(totals) - totals)).astype(np.int32)

@@ -107,6 +107,18 @@ def treelet_roots(left: np.ndarray, right: np.ndarray, levels: list[np.ndarray],
             for level, deep, big in roots]
 
 
+def grown_links(result: BuildResult, n_new: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``left``, ``right`` of ``result`` widened to ``n_new`` nodes (the new ones leaves),
+    and ``prim`` = -1 for all of them: the arrays a leaf split fills."""
+    n_old = result.node_count
+    left = np.empty(n_new, dtype=np.int32)
+    right = np.empty(n_new, dtype=np.int32)
+    left[:n_old], right[:n_old] = result.left, result.right
+    left[n_old:] = -1
+    right[n_old:] = -1
+    return left, right, np.full(n_new, -1, dtype=np.int32)
+
+
 def split_leaves(result: BuildResult, prim_lo: np.ndarray,
                  prim_hi: np.ndarray) -> tuple[np.ndarray, ...]:
     """The tree with every leaf split into leaves of one primitive (halves of its
@@ -119,12 +131,7 @@ def split_leaves(result: BuildResult, prim_lo: np.ndarray,
     slot = np.flatnonzero(result.left < 0).astype(np.int32)
     count = result.count[slot]
     n_new = n_old + 2 * int(np.sum(np.maximum(count.astype(np.int64) - 1, 0)))
-    left = np.empty(n_new, dtype=np.int32)
-    right = np.empty(n_new, dtype=np.int32)
-    left[:n_old], right[:n_old] = result.left, result.right
-    left[n_old:] = -1
-    right[n_old:] = -1
-    prim = np.full(n_new, -1, dtype=np.int32)
+    left, right, prim = grown_links(result, n_new)
     first = result.first[slot]
     free = n_old
     split_rounds, singles = [], []
