@@ -13,10 +13,8 @@
 
 #define BIN_RECORDS (3 * BINS) /* records per bin slot */
 
-/* a < b ? a : b per lane: PoCL's fmin bit for bit on non-NaN operands (zero signs
- * included), inlined in every kernel; -level_min(-a, -b) is its fmax. */
+/* common.h min8 for a whole bin record (lo, -hi, cen, -cen). */
 inline float16 level_min16(float16 a, float16 b) { return a < b ? a : b; }
-inline float8 level_min8(float8 a, float8 b) { return a < b ? a : b; }
 
 inline float16 bin_record(float4 lo, float4 hi, float4 cen) {
     return (float16)(lo, -hi, cen, -cen);
@@ -102,9 +100,9 @@ inline float level_best_plane(const float16 *bins, const int *bin_n, int nb, flo
     float8 b0 = (float8)(INFINITY), b1 = b0, b2 = b0;
     int4 n = (int4)(0);
     for (int p = 0; p < nb - 1; ++p) {
-        b0 = level_min8(b0, bins[p].lo);
-        b1 = level_min8(b1, bins[BINS + p].lo);
-        b2 = level_min8(b2, bins[2 * BINS + p].lo);
+        b0 = min8(b0, bins[p].lo);
+        b1 = min8(b1, bins[BINS + p].lo);
+        b2 = min8(b2, bins[2 * BINS + p].lo);
         n += (int4)(bin_n[p], bin_n[BINS + p], bin_n[2 * BINS + p], 0);
         left_area[p] = level_areas3(b0, b1, b2, area_scale);
         left_n[p] = n;
@@ -114,9 +112,9 @@ inline float level_best_plane(const float16 *bins, const int *bin_n, int nb, flo
     float4 axis_best = (float4)(INFINITY);
     int4 axis_plane = (int4)(-1);
     for (int p = nb - 2; p >= 0; --p) {
-        b0 = level_min8(b0, bins[p + 1].lo);
-        b1 = level_min8(b1, bins[BINS + p + 1].lo);
-        b2 = level_min8(b2, bins[2 * BINS + p + 1].lo);
+        b0 = min8(b0, bins[p + 1].lo);
+        b1 = min8(b1, bins[BINS + p + 1].lo);
+        b2 = min8(b2, bins[2 * BINS + p + 1].lo);
         n += (int4)(bin_n[p + 1], bin_n[BINS + p + 1], bin_n[2 * BINS + p + 1], 0);
         float4 metric = left_area[p] * convert_float4(left_n[p])
                         + level_areas3(b0, b1, b2, area_scale) * convert_float4(n);
@@ -150,10 +148,6 @@ inline int split_decision(int n, int best_axis, float best_metric, float node_ar
     return MODE_SPLIT_BIN;
 }
 
-/* What the plan gives a node of n primitives with centroid extent `extent` at `depth`:
- * one primitive: a leaf; at most subtree_threshold: deferred; no extent or too deep: split
- * by index (or a leaf); otherwise binned. The partition asks it of the children it is about
- * to bin, so both always agree. */
 /* Binned level nodes of at most this many primitives are binned from their primitives by
  * evaluate_splits (chunk_runs = DIRECT_RUNS), not from runs their parent's partition wrote:
  * a run's bins cost more than reading so few primitives again. Above every default
@@ -161,6 +155,10 @@ inline int split_decision(int n, int best_axis, float best_metric, float node_ar
 #define DIRECT_BIN_MAX 256
 #define DIRECT_RUNS (-2)
 
+/* What the plan gives a node of n primitives with centroid extent `extent` at `depth`:
+ * one primitive: a leaf; at most subtree_threshold: deferred; no extent or too deep: split
+ * by index (or a leaf); otherwise binned. The partition asks it of the children it is about
+ * to bin, so both always agree. */
 inline int plan_mode(int n, float4 extent, int depth, int subtree_threshold, int max_leaf) {
     if (n == 1) return MODE_LEAF;
     if (n <= subtree_threshold) return MODE_SMALL;

@@ -32,6 +32,8 @@ inline float4 box_centroid(float4 lo, float4 hi) { return 0.5f * lo + 0.5f * hi;
  * leaves its builtins as out-of-line calls in all but the smallest kernels. */
 inline float4 min4(float4 a, float4 b) { return a < b ? a : b; }
 inline float4 max4(float4 a, float4 b) { return a > b ? a : b; }
+/* For boxes packed as (lo, -hi): one minimum updates both corners. */
+inline float8 min8(float8 a, float8 b) { return a < b ? a : b; }
 
 /* Half surface area of a box after scaling by the power of two `scale`; empty boxes give 0. */
 inline float half_area(float4 lo, float4 hi, float scale) {

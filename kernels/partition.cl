@@ -89,7 +89,7 @@ __kernel void finish_children(__global const int *level, __global const int *nod
     for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? empty_lo() : empty_hi();
     for (int c = node_chunk_begin[i]; c < node_chunk_end[i]; ++c) {
         __global const float4 *in = chunk_boxes + 8 * c;
-        for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? fmin(b[k], in[k]) : fmax(b[k], in[k]);
+        for (int k = 0; k < 8; ++k) b[k] = (k % 2 == 0) ? min4(b[k], in[k]) : max4(b[k], in[k]);
     }
     int left = node_left[i];
     node_lo[left] = b[0]; node_hi[left] = b[1]; node_clo[left] = b[2]; node_chi[left] = b[3];
@@ -165,10 +165,10 @@ __kernel void partition_scatter(__global const int4 *chunks, int n_chunks, int a
         idx_tmp[out] = idx[j]; tmp_lo[out] = lo; tmp_hi[out] = hi;
         float16 rec = bin_record(lo, hi, cen);
         float8 box = rec.lo, cbox = rec.hi;
-        l_box = goes_left ? level_min8(l_box, box) : l_box;
-        l_cen = goes_left ? level_min8(l_cen, cbox) : l_cen;
-        r_box = goes_left ? r_box : level_min8(r_box, box);
-        r_cen = goes_left ? r_cen : level_min8(r_cen, cbox);
+        l_box = goes_left ? min8(l_box, box) : l_box;
+        l_cen = goes_left ? min8(l_cen, cbox) : l_cen;
+        r_box = goes_left ? r_box : min8(r_box, box);
+        r_cen = goes_left ? r_cen : min8(r_cen, cbox);
         int4 k = goes_left ? bins_of(cen, l_clo, l_scale, l_top)
                            : bins_of(cen, r_clo, r_scale, r_top) + (int4)(BIN_RECORDS);
         int kx = k.x, ky = BINS + k.y, kz = 2 * BINS + k.z;

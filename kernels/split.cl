@@ -55,9 +55,9 @@ __kernel void evaluate_splits(__global const int *level, float area_scale,
         float8 cen = bins[base + b].hi;
         if (b <= best_plane) {
             n_left += bin_n[base + b];
-            left = level_min8(left, cen);
+            left = min8(left, cen);
         } else {
-            right = level_min8(right, cen);
+            right = min8(right, cen);
         }
     }
     node_n_left[i] = n_left;

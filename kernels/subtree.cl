@@ -17,20 +17,10 @@
 
 #define STACK_SIZE (MAX_DEPTH + 2)
 
-/* In this large kernel PoCL left fmin, fmax, min and select as out-of-line calls, one per
- * use (its object code shows them; the small level kernels inline them), so the hot loops
- * here use plain compares and selects instead. min8 equals PoCL's fmin bit for bit on non-NaN operands
- * (it computes a < b ? a : b, zero signs included), and -min8(-a, -b) its fmax(a, b); the
- * device refuses NaN. */
-inline float8 min8(float8 a, float8 b) { return a < b ? a : b; }
+/* In this large kernel PoCL left min and select as out-of-line calls, one per use (its
+ * object code shows them), so the hot loops here use plain compares and selects instead,
+ * as common.h's min4/max4/min8 do for fmin and fmax. */
 inline int min_int(int a, int b) { return a < b ? a : b; }
-
-/* common.h half_area, bins_for and bin_of without builtin calls (same operations). */
-inline float area_of(float4 lo, float4 hi, float scale) {
-    float4 d = (hi - lo) * scale;
-    d = d > 0.0f ? d : (float4)(0.0f);
-    return d.x * d.y + d.y * d.z + d.z * d.x;
-}
 
 inline int subtree_bins(int n, int adaptive) { return adaptive ? min_int(BINS, 4 + n / 16) : BINS; }
 
@@ -41,12 +31,12 @@ inline int subtree_bin(float c, float c_lo, float k, int nb) {
 /* Boxes as (lo, -hi) in one float8, so one minimum updates both corners. */
 inline float8 pack_box(float4 lo, float4 hi) { return (float8)(lo, -hi); }
 
-inline float packed_area(float8 box, float scale) { return area_of(box.lo, -box.hi, scale); }
+inline float packed_area(float8 box, float scale) { return half_area(box.lo, -box.hi, scale); }
 
 /* Half area of a node: the small node's from the node arrays (the level's box), a
  * descendant's from the box its own pass took. */
 inline float node_area(int here, float8 box, float4 root_lo, float4 root_hi, float scale) {
-    return here ? packed_area(box, scale) : area_of(root_lo, root_hi, scale);
+    return here ? packed_area(box, scale) : half_area(root_lo, root_hi, scale);
 }
 
 /* A bin: its packed box and its count in one 64-byte record, so that one byte offset per
@@ -263,8 +253,8 @@ __kernel void build_subtrees(__global const int *small_nodes, __global const int
                 float4 lo_a = pos_lo[first], hi_a = pos_hi[first];
                 float4 lo_b = pos_lo[first + 1], hi_b = pos_hi[first + 1];
                 int a_left = axis_of(box_centroid(lo_a, hi_a), axis) == axis_of(c_lo, axis);
-                float area_a = area_of(lo_a, hi_a, area_scale);
-                float area_b = area_of(lo_b, hi_b, area_scale);
+                float area_a = half_area(lo_a, hi_a, area_scale);
+                float area_b = half_area(lo_b, hi_b, area_scale);
                 best = a_left ? area_a * 1.0f + area_b * 1.0f : area_b * 1.0f + area_a * 1.0f;
             }
             mode = split_decision(n, axis, best, node_area(here, box, t_lo[slot], t_hi[slot],
