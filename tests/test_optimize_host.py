@@ -170,7 +170,11 @@ def test_prim_boxes_and_areas_are_the_plain_ones(scene: str) -> None:
         _same(fast, plain)
     lo, hi = plain_prim_boxes(tri)
     scale = F32(2.0 ** 3)
-    _same(optimize.half_area4(lo, hi, scale), half_area32(lo[:, :3], hi[:, :3], scale))
+    # float4 rows give the (..., 3) boxes' bits, which are the kernel's formula's
+    d = np.maximum((hi[:, :3] - lo[:, :3]) * scale, F32(0))
+    plain = d[:, 0] * d[:, 1] + d[:, 1] * d[:, 2] + d[:, 2] * d[:, 0]
+    _same(half_area32(lo, hi, scale), plain)
+    _same(half_area32(lo[:, :3], hi[:, :3], scale), plain)
     assert optimize.prim_boxes(tri[:0])[0].shape == (0, 4)
 
 

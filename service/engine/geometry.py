@@ -57,9 +57,16 @@ def half_area(lo: np.ndarray, hi: np.ndarray, scale: float) -> np.ndarray:
 
 
 def half_area32(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.ndarray:
-    """common.h ``half_area``: float32, the kernel's operation order, on (..., 3)."""
-    d = np.maximum((hi - lo) * scale, F32(0))
-    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+    """common.h ``half_area``: float32, the kernel's operation order, on (..., 3) boxes or
+    (..., 4) float4 rows (w unused); one temporary, worked on in place."""
+    d = np.subtract(hi, lo)
+    d *= scale
+    np.maximum(d, F32(0), out=d)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    area = x * y
+    area += y * z
+    area += z * x
+    return area
 
 
 def bins_for(n: int, bins: int, adaptive: bool) -> int:

@@ -87,19 +87,6 @@ def node_cost(count: np.ndarray, area: np.ndarray, children: np.ndarray,
     return np.where(as_leaf, leaf, interior).astype(F32), as_leaf
 
 
-def half_area4(lo: np.ndarray, hi: np.ndarray, scale: np.float32) -> np.ndarray:
-    """``geometry.half_area32`` of (n, 4) float4 rows, bit for bit: the same float32
-    operations in the same order, on whole rows (numpy runs them as one long loop each)."""
-    d = np.subtract(hi, lo)
-    d *= scale
-    np.maximum(d, F32(0), out=d)
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
-    area = x * y
-    area += y * z
-    area += z * x
-    return area
-
-
 def subtree_costs(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarray,
                   prim: np.ndarray, options: BuildOptions, scale: np.float32,
                   levels: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +102,7 @@ def subtree_costs(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.nd
             count[level] = count[left[level]] + count[right[level]]
         return count
 
-    count, area = side_by_side(counts, lambda: half_area4(lo, hi, scale))
+    count, area = side_by_side(counts, lambda: half_area32(lo, hi, scale))
     cost = np.where(leaf, F32(options.c_isect) * area, F32(0)).astype(F32)
     for level in reversed(levels):
         cost[level] = node_cost(count[level], area[level],
@@ -247,8 +234,8 @@ def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarra
     (every node's is ``node_cost`` of its children's; tests check it against
     ``subtree_costs``)."""
     interior = np.flatnonzero(left >= 0)
-    area = half_area4(rows(lo)[interior].view(F32).reshape(-1, 4),
-                      rows(hi)[interior].view(F32).reshape(-1, 4), scale)
+    area = half_area32(rows(lo)[interior].view(F32).reshape(-1, 4),
+                       rows(hi)[interior].view(F32).reshape(-1, 4), scale)
     children = node_costs[left[interior]] + node_costs[right[interior]]
     leaf = left < 0
     leaf[interior] = node_cost(count[interior], area, children, options)[1]

@@ -100,8 +100,6 @@ def tree_statistics(result: BuildResult, options: BuildOptions,
     """The float64 statistics (README, "Statistics") of a tree; ``parallel=False`` keeps
     them on the calling thread (see ``cost_statistics``)."""
     depth = result.depth if result.depth is not None else node_depths(result.left)
-    # Leaf counts and depth sums chunk by chunk: no temporaries the size of the tree (they
-    # would add to the build's peak memory).
     # The leaves' sizes and depths from passes over all nodes, not from copies of the
     # leaves' entries: interior nodes count 0, and every leaf holds at least one primitive,
     # so the histogram of all counts with bin 0 cleared is the leaves'. The sums are of
