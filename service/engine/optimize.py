@@ -244,8 +244,10 @@ def collapsed(lo: np.ndarray, hi: np.ndarray, left: np.ndarray, right: np.ndarra
 
 class DeviceSteps:
     """The optimiser's device steps on ``device``: the pass (``restructure``, one launch per
-    depth), the bottom-up costs (``subtree_costs``) and the final leaf choices
-    (``collapsed``), the latter two with the signatures of their numpy twins here. A device
+    depth), the split of the greedy leaves (``split_leaves``), the bottom-up costs
+    (``subtree_costs``), the final leaf choices (``collapsed``), the layout's primitive slots
+    (``primitive_slots``) and its gather (``gather_layout``), each with the signature of its
+    numpy twin (module docstring). A device
     that computes on the host's memory works on the tree's arrays in place; another gets
     them uploaded and downloaded once a step."""
 
@@ -320,9 +322,8 @@ class DeviceSteps:
         n = left.shape[0]
         count = np.empty(n, dtype=np.int32)
         cost_of = np.empty(n, dtype=F32)
-        nodes = np.concatenate(levels) if levels else np.zeros(1, np.int32)
         arrays = {"lo": lo, "hi": hi, "left": left, "right": right, "count": count,
-                  "cost_of": cost_of, "nodes": nodes.astype(np.int32, copy=False)}
+                  "cost_of": cost_of, "nodes": _level_nodes(levels)}
         queue, constants = self.device.queue, self.constants
 
         def launch(buffers: dict) -> None:
@@ -357,7 +358,6 @@ class DeviceSteps:
         self._run(arrays, launch, ("as_leaf",))
         return as_leaf
 
-
     def primitive_slots(self, left: np.ndarray, right: np.ndarray, prim: np.ndarray,
                         size: np.ndarray, levels: list[np.ndarray],
                         ) -> tuple[np.ndarray, np.ndarray]:
@@ -365,9 +365,8 @@ class DeviceSteps:
         n = left.shape[0]
         first = np.zeros(n, dtype=np.int32)
         prim_index = np.empty(int(size[0]), dtype=np.int32)
-        nodes = np.concatenate(levels) if levels else np.zeros(1, np.int32)
         arrays = {"left": left, "right": right, "prim": prim, "count": size, "first": first,
-                  "prim_index": prim_index, "nodes": nodes.astype(np.int32, copy=False)}
+                  "prim_index": prim_index, "nodes": _level_nodes(levels)}
         queue = self.device.queue
 
         def launch(buffers: dict) -> None:
@@ -385,7 +384,6 @@ class DeviceSteps:
 
         self._run(arrays, launch, ("first", "prim_index"))
         return first, prim_index
-
 
     def gather_layout(self, order: np.ndarray, new_left: np.ndarray, lo: np.ndarray,
                       hi: np.ndarray, first: np.ndarray,
@@ -467,6 +465,13 @@ def split_rounds(most: int) -> np.ndarray:
     width = max(len(row) for row in rounds)
     return np.array([row + [0] * (width - len(row)) for row in rounds],
                     dtype=np.int32).reshape(most + 1, width)
+
+
+def _level_nodes(levels: list[np.ndarray]) -> np.ndarray:
+    """The interior levels' nodes as one int32 array, level after level (the kernels read
+    a level at its offset; one dummy entry for a tree without interior nodes)."""
+    nodes = np.concatenate(levels) if levels else np.zeros(1, np.int32)
+    return nodes.astype(np.int32, copy=False)
 
 
 def _chunks(n: int) -> int:
