@@ -50,12 +50,12 @@ from .pointer_tree import (
     grown_links,
     interior_levels,
     rows,
-    side_by_side,
     split_leaves,
     treelet_roots,
     xyz_rows,
 )
 from .result import BuildResult
+from .threads import side_by_side
 
 #: ``optimize="auto"`` stops after a pass that lowers the SAH cost by less than this share.
 AUTO_MIN_GAIN = 2.5e-3

@@ -12,28 +12,15 @@ steps (``optimize.DeviceSteps``); the twin optimiser (``optimize_twin``) runs th
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
 from .result import BuildResult
-from .threads import run_pieces
+from .threads import side_by_side
 
 _ROW = np.dtype((np.void, 16))
 #: The x, y, z of a float4 row or of a triangle corner.
 XYZ_ITEM = np.dtype((np.void, 12))
-
-
-def side_by_side(*tasks: Callable[[], Any]) -> list[Any]:
-    """Every task's result, the tasks run on this thread and the helper (``threads``; numpy
-    releases the GIL in its array loops). Each task must only write its own arrays."""
-    results: list[Any] = [None] * len(tasks)
-
-    def run(k: int) -> None:
-        results[k] = tasks[k]()
-
-    run_pieces(len(tasks), run)
-    return results
 
 
 def rows(boxes: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import concurrent.futures
 import threading
 from collections.abc import Callable
+from typing import Any
 
 _helper: concurrent.futures.ThreadPoolExecutor | None = None
 _helper_lock = threading.Lock()
@@ -43,3 +44,15 @@ def run_pieces(count: int, work: Callable[[int], None]) -> None:
     take_pieces()
     if not helper.cancel():  # started (or done): it may still be in its last piece
         helper.result()
+
+
+def side_by_side(*tasks: Callable[[], Any]) -> list[Any]:
+    """Every task's result, the tasks run on this thread and the helper (``run_pieces``;
+    numpy releases the GIL in its array loops). Each task must only write its own arrays."""
+    results: list[Any] = [None] * len(tasks)
+
+    def run(k: int) -> None:
+        results[k] = tasks[k]()
+
+    run_pieces(len(tasks), run)
+    return results
