@@ -419,10 +419,9 @@ class DeviceBuild:
                            node_count=out.buffers["out_count"], partial=partial)
             kern.fold_sums(queue, 1, n_partials=n_sum_chunks, partial=partial)
             copies.append((totals, partial))
+        # The primitive order: idx itself on the host's memory, else copied home; the sweep's
+        # x list (positions) is copied over it, idx being spent after primitive_bounds.
         prim_index = self.prim_index
-        if self.index_buffer is not self.idx:  # the sweep's x list: positions
-            prim_index = new_array((self.n_tri,), _I32)
-            self.host_bytes += prim_index.nbytes
         if self.index_buffer is not self.idx or not self.host_memory:
             copies.append((prim_index, self.index_buffer))
         out.copy_home(queue)
