@@ -72,6 +72,23 @@ def renamed_to_kept(result_or_arrays: Any, kept: np.ndarray) -> dict[str, Any]:
     return arrays
 
 
+def node_records(result: BuildResult) -> list[tuple[object, ...]]:
+    """Every node as (first, count, is_leaf, box), sorted: the tree without its numbering.
+    A node and its only-child chain cannot share all of these (children hold fewer
+    primitives), so equal lists mean equal trees."""
+    size = np.where(result.left < 0, result.count, 0).astype(np.int64)
+    depth = node_depths(result.left)
+    interior = np.flatnonzero(result.left >= 0)
+    for level in range(int(depth.max()) - 1, -1, -1):
+        nodes = interior[depth[interior] == level]
+        kids = result.left[nodes]
+        size[nodes] = size[kids] + size[kids + 1]
+    return sorted(
+        (int(result.first[i]), int(size[i]), bool(result.left[i] < 0),
+         result.node_min[i].tobytes(), result.node_max[i].tobytes())
+        for i in range(result.node_count))
+
+
 def assert_same_arrays(a: Any, b: Any) -> None:
     """The seven arrays of ``a`` and ``b`` are byte-identical (same dtype, shape and bytes)."""
     arrays_a, arrays_b = tree_arrays(a), tree_arrays(b)

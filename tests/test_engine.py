@@ -36,7 +36,7 @@ from conftest import (
     random_soup,
     sphere_triangles,
 )
-from invariants import assert_same_arrays, check_tree, renamed_to_kept
+from invariants import assert_same_arrays, check_tree, node_records, renamed_to_kept
 
 
 def _module_exists(name: str) -> bool:
@@ -198,24 +198,7 @@ def test_subtree_threshold_gives_the_same_tree(name: str, base: BuildOptions) ->
     assert relative(level.stats["sah_cost"], mixed.stats["sah_cost"]) < THRESHOLD_RTOL
     assert np.array_equal(level.prim_index, mixed.prim_index)
     assert level.node_count == mixed.node_count
-    assert _node_records(level) == _node_records(mixed)
-
-
-def _node_records(result: BuildResult) -> list[tuple[object, ...]]:
-    """Every node as (first, count, is_leaf, box), sorted: the tree without its numbering.
-    A node and its only-child chain cannot share all of these (children hold fewer
-    primitives), so equal lists mean equal trees."""
-    size = np.where(result.left < 0, result.count, 0).astype(np.int64)
-    depth = node_depths(result.left)
-    interior = np.flatnonzero(result.left >= 0)
-    for level in range(int(depth.max()) - 1, -1, -1):
-        nodes = interior[depth[interior] == level]
-        kids = result.left[nodes]
-        size[nodes] = size[kids] + size[kids + 1]
-    return sorted(
-        (int(result.first[i]), int(size[i]), bool(result.left[i] < 0),
-         result.node_min[i].tobytes(), result.node_max[i].tobytes())
-        for i in range(result.node_count))
+    assert node_records(level) == node_records(mixed)
 
 
 @pytest.mark.parametrize("threshold", THRESHOLDS)
@@ -233,7 +216,7 @@ def test_exact_inputs_give_the_twin_tree(name: str, base: BuildOptions, threshol
         assert_same_arrays(result, twin)
     else:  # small subtrees are numbered depth first: compare without the numbering
         assert np.array_equal(result.prim_index, twin.prim_index)
-        assert _node_records(result) == _node_records(twin)
+        assert node_records(result) == node_records(twin)
     assert result.stats["sah_cost"] == twin.stats["sah_cost"]
 
 
@@ -257,7 +240,7 @@ def test_children_of_an_index_split_are_binned_by_their_own_pass(threshold: int)
     if threshold == 0:
         assert_same_arrays(result, twin)
     else:
-        assert _node_records(result) == _node_records(twin)
+        assert node_records(result) == node_records(twin)
     assert np.array_equal(result.prim_index, twin.prim_index)
 
 
@@ -727,7 +710,6 @@ def test_device_depths_match_the_tree_walk(options):
     """The builder's depths (level ranges + pack_subtrees) against their numpy twin,
     ``stats.node_depths``; the statistics use them instead of walking the tree."""
     from clbvh.service.engine import build
-    from clbvh.service.engine.stats import node_depths
 
     rng = np.random.default_rng(21)
     for triangles in (rng.random((20_000, 3, 3), dtype=np.float32),

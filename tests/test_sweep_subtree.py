@@ -13,7 +13,7 @@ import pytest
 from clbvh.service.engine import build
 from clbvh.service.engine.options import BuildOptions
 from clbvh.service.engine.sweep import sorted_lists
-from invariants import check_tree
+from invariants import check_tree, node_records
 from test_engine import peeling_chains
 
 F32 = np.float32
@@ -38,17 +38,6 @@ OPTIONS = [
                  id="leaf1"),
     pytest.param(BuildOptions(method="sweep", c_trav=0.05, max_leaf_size=16), id="leaf16"),
 ]
-
-
-def node_records(result) -> list[tuple[object, ...]]:
-    """The tree without its numbering: (first, primitives below, leaf, box) per node."""
-    size = np.where(result.left < 0, result.count, 0).astype(np.int64)
-    for node in range(result.node_count - 1, -1, -1):  # children follow their parents
-        if result.left[node] >= 0:
-            size[node] = size[result.left[node]] + size[result.right[node]]
-    return sorted((int(result.first[i]), int(size[i]), bool(result.left[i] < 0),
-                   result.node_min[i].tobytes(), result.node_max[i].tobytes())
-                  for i in range(result.node_count))
 
 
 @pytest.mark.parametrize("options", OPTIONS)
