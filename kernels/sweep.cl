@@ -18,6 +18,7 @@
  */
 #include "common.h"
 #include "bins.h"
+#include "sweep.h"
 
 __kernel void sweep_chunk_boxes(__global const int4 *chunks, int n_chunks, int n_tri,
                                 __global const int *node_mode, __global const int *lists,
@@ -78,27 +79,13 @@ __kernel void sweep_chunk_eval(__global const int4 *chunks, int n_chunks, int n_
     if (node_mode[node] != MODE_BIN) return;
     int first = node_first[node], n = node_count[node];
     for (int axis = 0; axis < 3; ++axis) {
-        __global const int *list = lists + (size_t)axis * n_tri;
-        // Forward scan: left side of the plane after position j holds [first, j].
-        float4 lo = chunk_before[6 * c + 2 * axis], hi = chunk_before[6 * c + 2 * axis + 1];
-        for (int j = chunk.y; j < chunk.z; ++j) {
-            int p = list[j];
-            lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
-            left_area[j] = half_area(lo, hi, area_scale);
-        }
-        // Backward scan: right side holds (j, first + n).
-        lo = chunk_after[6 * c + 2 * axis]; hi = chunk_after[6 * c + 2 * axis + 1];
-        float best = INFINITY;
-        int best_k = -1;
-        for (int j = chunk.z - 1; j >= chunk.y; --j) {
-            int k = j - first + 1;  // primitives on the left
-            if (k < n) {
-                float metric = left_area[j] * (float)k + half_area(lo, hi, area_scale) * (float)(n - k);
-                if (metric <= best) { best = metric; best_k = k; }  // <=: lowest position
-            }
-            int p = list[j];
-            lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
-        }
+        int best_k;
+        float best = sweep_planes(lists + (size_t)axis * n_tri, chunk.y, chunk.z, first, n,
+                                  chunk_before[6 * c + 2 * axis],
+                                  chunk_before[6 * c + 2 * axis + 1],
+                                  chunk_after[6 * c + 2 * axis],
+                                  chunk_after[6 * c + 2 * axis + 1], area_scale, prim_lo,
+                                  prim_hi, left_area, &best_k);
         chunk_best[3 * c + axis] = (float2)(best, as_float(best_k));
     }
 }

@@ -14,36 +14,9 @@
  */
 #include "common.h"
 #include "bins.h"
+#include "sweep.h"
 
 #define SWEEP_STACK (MAX_DEPTH + 2)
-
-/* The sweep's best plane on one axis list segment (sweep_chunk_eval and sweep_decide's
- * rules in one pass): metric SA(L)·N(L) + SA(R)·N(R), the lowest position on ties; k = the
- * primitives on the left, or -1 when no plane has a finite metric. */
-inline float sweep_axis(__global const int *list, int first, int n, float area_scale,
-                        __global const float4 *prim_lo, __global const float4 *prim_hi,
-                        __global float *left_area, int *best_k) {
-    // Forward scan: left side of the plane after position j holds [first, j].
-    float4 lo = empty_lo(), hi = empty_hi();
-    for (int j = first; j < first + n - 1; ++j) {
-        int p = list[j];
-        lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
-        left_area[j] = half_area(lo, hi, area_scale);
-    }
-    // Backward scan: right side holds (j, first + n).
-    lo = empty_lo(); hi = empty_hi();
-    float best = INFINITY;
-    int k_best = -1;
-    for (int j = first + n - 1; j > first; --j) {
-        int p = list[j];
-        lo = min4(lo, prim_lo[p]); hi = max4(hi, prim_hi[p]);
-        int k = j - first;  // primitives on the left of the plane before position j
-        float metric = left_area[j - 1] * (float)k + half_area(lo, hi, area_scale) * (float)(n - k);
-        if (metric <= best) { best = metric; k_best = k; }  // <=: lowest position
-    }
-    *best_k = best < INFINITY ? k_best : -1;
-    return best;
-}
 
 __kernel void sweep_subtrees(__global const int *small_nodes, __global const int *small_depth,
                              int n_small, int n_tri, float area_scale, float c_trav,
@@ -83,8 +56,10 @@ __kernel void sweep_subtrees(__global const int *small_nodes, __global const int
             int best_axis = -1;
             for (int a = 0; a < 3; ++a) {
                 int axis_k;
-                float axis_best = sweep_axis(in + (size_t)a * n_tri, first, n, area_scale,
-                                             prim_lo, prim_hi, left_area, &axis_k);
+                float axis_best = sweep_planes(in + (size_t)a * n_tri, first, first + n,
+                                               first, n, empty_lo(), empty_hi(), empty_lo(),
+                                               empty_hi(), area_scale, prim_lo, prim_hi,
+                                               left_area, &axis_k);
                 if (axis_k >= 0 && axis_best < best) { best = axis_best; best_axis = a; plane = axis_k; }
             }
             mode = split_decision(n, best_axis, best, half_area(t_lo[slot], t_hi[slot], area_scale),
